@@ -1,0 +1,83 @@
+"""Configuration: every shipped file loads; bad ones give one clear line and exit status 2."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from follower.cli import main
+from follower.config import ConfigError, load_config, parse_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_configs_load(path):
+    config = load_config(path)
+    assert config.daemon.rate_hz == 30
+
+
+def test_defaults_are_the_designs():
+    c = parse_config({})
+    assert c.link.kind == "sim" and c.video.kind == "sim"
+    assert c.supervisor.frame_max_age_ms == 150 and c.supervisor.odometry_max_age_ms == 500
+    assert c.fence.x == (-2.4, 2.4) and c.fence.z == (0.5, 2.0) and c.fence.delay == 0.1
+    assert c.controller.distance == 1.5 and c.controller.tau == 0.5
+    assert c.console.command.startswith("tcp://127.0.0.1")
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"fence": {"margin": -1}}, "fence.margin = -1"),
+        ({"daemon": {"rate_hz": "fast"}}, "daemon.rate_hz = 'fast'"),
+        ({"daemon": {"rate": 30}}, "unknown key 'daemon.rate'"),
+        ({"link": {"kind": "mavlink", "adress": "udpin:0.0.0.0:14550"}}, "unknown key 'link.adress'"),
+        ({"link": {"kind": "carrier-pigeon"}}, "link.kind = 'carrier-pigeon'"),
+        ({"video": {"kind": "rtsp"}}, "missing key 'video.url'"),
+        ({"fence": {"x": [2.0, -2.0]}}, "fence.x must be"),
+        ({"policies": {"load": ["a1"], "active": "a2"}}, "policies.active='a2'"),
+        ({"console": {"command": "tcp://0.0.0.0:5555"}}, "curve_secret_key"),
+        ({"supervisor": {"frame_max_age_ms": 0}}, "supervisor.frame_max_age_ms = 0"),
+    ],
+)
+def test_bad_values_name_the_key(data, message):
+    with pytest.raises(ConfigError, match=None) as info:
+        parse_config(data, "x.toml")
+    text = str(info.value)
+    assert text.startswith("x.toml: ") and message in text and "\n" not in text
+
+
+def test_remote_console_with_curve_keys_is_accepted(tmp_path):
+    c = parse_config(
+        {"console": {"command": "tcp://0.0.0.0:5555", "curve_secret_key": str(tmp_path / "server.key_secret"),
+                     "curve_authorized_keys": str(tmp_path)}}
+    )
+    assert c.console.command == "tcp://0.0.0.0:5555"
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[daemon\nrate_hz = 30\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_cli_check_exits_2_with_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[link]\nkind = "mavlink"\ndeadman_ms = 99999\n')
+    proc = subprocess.run(
+        [sys.executable, "-m", "follower.cli", "config", "check", str(bad)], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "link.deadman_ms = 99999" in lines[0] and str(bad) in lines[0]
+    assert proc.stdout == ""
+
+
+def test_cli_check_accepts_a_good_file(capsys):
+    assert main(["config", "check", str(ROOT / "configs" / "bebop.toml")]) == 0
+    assert "ok" in capsys.readouterr().out
