@@ -1,0 +1,318 @@
+"""The supervisor: a pure state machine that decides, every tick, what may reach the vehicle.
+
+No IO and no clock of its own: every call takes `now` (seconds, the same clock as the input times,
+e.g. time.monotonic()), so tests drive it with plain numbers.
+
+States and what the caller sends in each (`Decision.output`):
+
+- PASSIVE  (start)  nothing at all: the vehicle is not ours until an operator engages.
+- ENGAGED           the policy's command (after the fence), but only on a tick with no fault.
+- HOLD              hover: zero tilt, zero climb, zero yaw rate.
+- LANDING           a landing (the link adapter's land); ends in PASSIVE when the link reports landed.
+
+Operator requests (`request`): engage, hold, land, release.
+
+- engage   PASSIVE/HOLD -> ENGAGED. Refused while any fault is present, before the first tick, and
+           while LANDING (hold first). If the last fault cleared less than `holdoff_ms` ago it goes
+           to HOLD and becomes ENGAGED once the hold-off has passed.
+- hold     PASSIVE/ENGAGED/LANDING -> HOLD, and cancels any automatic return to ENGAGED.
+- land     ENGAGED/HOLD -> LANDING. Refused in PASSIVE (the vehicle is not under our control).
+- release  HOLD -> PASSIVE: stop sending anything (a pilot takes over). Only from HOLD, so that the
+           last thing sent is a hover.
+
+Faults (checked every tick): frame or odometry missing, older than its limit, non-finite or from
+the future; black or corrupt frame; non-finite or late policy output; outside the fence margin.
+Any fault in ENGAGED forces HOLD with the fault as the reason. A fault that has stayed gone for the
+hold-off returns HOLD to ENGAGED on its own. Serious faults (outside the fence margin, a policy that
+gave non-finite output `nan_latch_count` times within `nan_window_s`) latch: the supervisor stays
+in HOLD until an operator engages again. Faults do not move PASSIVE (it sends nothing anyway) nor
+LANDING (a landing is not aborted by a stale frame).
+
+Every state change is a Transition with its reason; `step()` returns those made since the previous
+step, including the ones made by `request()`, so the caller logs them in one place.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import NamedTuple
+
+import numpy as np
+
+from follower.core.types import IMAGE_SHAPE
+
+
+class State(StrEnum):
+    PASSIVE = "passive"
+    ENGAGED = "engaged"
+    HOLD = "hold"
+    LANDING = "landing"
+
+
+class Output(StrEnum):
+    """What the caller sends to the vehicle this tick."""
+
+    NOTHING = "nothing"  # PASSIVE: no command at all
+    POLICY = "policy"  # the policy's (fenced) command
+    HOVER = "hover"
+    LAND = "land"
+
+
+class Fault(StrEnum):
+    FRAME_MISSING = "frame_missing"
+    FRAME_STALE = "frame_stale"
+    FRAME_BLACK = "frame_black"
+    FRAME_CORRUPT = "frame_corrupt"
+    ODOMETRY_MISSING = "odometry_missing"
+    ODOMETRY_STALE = "odometry_stale"
+    OUTPUT_NONFINITE = "output_nonfinite"
+    OUTPUT_LATE = "output_late"
+    OUTSIDE_MARGIN = "outside_margin"
+
+
+# Faults that need an operator engage after they clear (the fence's margin means something already
+# went wrong; a policy that keeps producing NaN is broken, not glitching).
+SERIOUS = frozenset({Fault.OUTSIDE_MARGIN})
+
+REQUESTS = ("engage", "hold", "land", "release")
+
+# An input time ahead of `now` by more than this is a clock mix-up, not a fresh input.
+FUTURE_TOLERANCE_S = 0.005
+
+
+@dataclass(frozen=True, slots=True)
+class TickInputs:
+    """What the tick knows about its inputs. Times are on the same clock as `now`; None = never received."""
+
+    frame_time: float | None
+    odometry_time: float | None
+    frame_black: bool = False
+    frame_corrupt: bool = False
+    output_finite: bool = True  # True when the policy was not run
+    output_late: bool = False
+    outside_margin: bool = False
+    landed: bool = False  # the link reports the vehicle on the ground (ends LANDING)
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    time: float
+    source: State
+    target: State
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    state: State
+    output: Output
+    faults: tuple[str, ...]  # Fault values present this tick
+    reason: str  # why the supervisor is in `state`
+    transitions: list[Transition] = field(default_factory=list)
+    latched: bool = False  # a serious fault needs an operator engage
+    resume_in: float | None = None  # seconds of hold-off left before HOLD returns to ENGAGED
+
+    @property
+    def fly(self) -> bool:
+        """Whether the policy's command may be sent this tick."""
+        return self.output is Output.POLICY
+
+
+class Reply(NamedTuple):
+    ok: bool
+    message: str
+
+
+_OUTPUTS = {
+    State.PASSIVE: Output.NOTHING,
+    State.ENGAGED: Output.POLICY,
+    State.HOLD: Output.HOVER,
+    State.LANDING: Output.LAND,
+}
+
+
+class Supervisor:
+    """See the module docstring. `config` is a follower.config.SupervisorSection (or anything with
+    frame_max_age_ms, odometry_max_age_ms, holdoff_ms)."""
+
+    def __init__(self, config, *, nan_latch_count: int = 3, nan_window_s: float = 10.0) -> None:
+        self.frame_max_age = config.frame_max_age_ms / 1000.0
+        self.odometry_max_age = config.odometry_max_age_ms / 1000.0
+        self.holdoff = config.holdoff_ms / 1000.0
+        self.nan_latch_count = nan_latch_count
+        self.nan_window_s = nan_window_s
+        self.state = State.PASSIVE
+        self.reason = "start"
+        self.faults: tuple[str, ...] = ()
+        self.fault_details: tuple[str, ...] = ()
+        self.latched = False
+        self._auto_resume = False  # operator wants ENGAGED; HOLD is only waiting for faults to clear
+        self._stepped = False
+        self._clear_since: float | None = None  # first tick of the current fault-free run
+        self._nonfinite: deque[float] = deque()
+        self._pending: list[Transition] = []
+
+    # -- faults -------------------------------------------------------------------------------
+
+    def _check_time(self, now: float, t: float | None, max_age: float, what: str,
+                    missing: Fault, stale: Fault, out: list[tuple[Fault, str]]) -> None:
+        if t is None:
+            out.append((missing, f"no {what} yet"))
+            return
+        age = now - t
+        # NaN compares false with everything: test finiteness first or a NaN time would pass.
+        if not math.isfinite(age):
+            out.append((stale, f"{what} time is not finite ({t!r})"))
+        elif age > max_age:
+            out.append((stale, f"{what} {age * 1000:.0f} ms old (limit {max_age * 1000:.0f} ms)"))
+        elif age < -FUTURE_TOLERANCE_S:
+            out.append((stale, f"{what} time {-age * 1000:.0f} ms ahead of the clock"))
+
+    def _faults(self, now: float, inputs: TickInputs) -> list[tuple[Fault, str]]:
+        found: list[tuple[Fault, str]] = []
+        self._check_time(now, inputs.frame_time, self.frame_max_age, "frame",
+                         Fault.FRAME_MISSING, Fault.FRAME_STALE, found)
+        self._check_time(now, inputs.odometry_time, self.odometry_max_age, "odometry",
+                         Fault.ODOMETRY_MISSING, Fault.ODOMETRY_STALE, found)
+        if inputs.frame_black:
+            found.append((Fault.FRAME_BLACK, "frame is black"))
+        if inputs.frame_corrupt:
+            found.append((Fault.FRAME_CORRUPT, "frame is corrupt"))
+        if not inputs.output_finite:
+            found.append((Fault.OUTPUT_NONFINITE, "policy output is not finite"))
+        if inputs.output_late:
+            found.append((Fault.OUTPUT_LATE, "policy output missed its deadline"))
+        if inputs.outside_margin:
+            found.append((Fault.OUTSIDE_MARGIN, "outside the fence margin"))
+        return found
+
+    def _repeated_nonfinite(self, now: float, nonfinite: bool) -> bool:
+        if nonfinite:
+            self._nonfinite.append(now)
+        while self._nonfinite and now - self._nonfinite[0] > self.nan_window_s:
+            self._nonfinite.popleft()
+        return len(self._nonfinite) >= self.nan_latch_count
+
+    # -- transitions --------------------------------------------------------------------------
+
+    def _go(self, now: float, target: State, reason: str) -> None:
+        if target is not self.state:
+            self._pending.append(Transition(now, self.state, target, reason))
+        self.state = target
+        self.reason = reason
+
+    def _held_off(self, now: float) -> bool:
+        return not self.faults and self._clear_since is not None and now - self._clear_since >= self.holdoff
+
+    def step(self, now: float, inputs: TickInputs) -> Decision:
+        found = self._faults(now, inputs)
+        self.faults = tuple(f.value for f, _ in found)
+        self.fault_details = tuple(d for _, d in found)
+        self._stepped = True
+        if found:
+            self._clear_since = None
+        elif self._clear_since is None:
+            self._clear_since = now
+
+        serious = [d for f, d in found if f in SERIOUS]
+        if self._repeated_nonfinite(now, not inputs.output_finite):
+            serious.append(f"policy output not finite {len(self._nonfinite)} times "
+                           f"within {self.nan_window_s:g} s")
+
+        if self.state is State.LANDING:
+            if inputs.landed:
+                self._go(now, State.PASSIVE, "landed")
+        elif self.state in (State.ENGAGED, State.HOLD):
+            if serious and not self.latched:
+                self.latched = True
+                self._auto_resume = False
+                self._go(now, State.HOLD, f"{'; '.join(serious)}: needs an operator engage")
+            elif found and self.state is State.ENGAGED:
+                self._go(now, State.HOLD, "; ".join(self.fault_details))
+            elif self.state is State.HOLD and self._auto_resume and self._held_off(now):
+                self._go(now, State.ENGAGED, f"faults clear for {self.holdoff * 1000:.0f} ms")
+
+        resume_in = None
+        if self.state is State.HOLD and self._auto_resume and not self.faults and self._clear_since is not None:
+            resume_in = max(0.0, self.holdoff - (now - self._clear_since))
+        transitions, self._pending = self._pending, []
+        return Decision(self.state, _OUTPUTS[self.state], self.faults, self.reason, transitions,
+                        self.latched, resume_in)
+
+    # -- operator -----------------------------------------------------------------------------
+
+    def request(self, now: float, command: str) -> Reply:
+        """An operator request; refused ones change nothing and say why."""
+        s = self.state
+        if command == "engage":
+            if s is State.ENGAGED:
+                return Reply(True, "already engaged")
+            if s is State.LANDING:
+                return Reply(False, "landing: send hold first to abort the landing")
+            if not self._stepped:
+                return Reply(False, "no inputs yet")
+            if self.faults:
+                return Reply(False, "cannot engage: " + "; ".join(self.fault_details))
+            self.latched = False
+            self._auto_resume = True
+            self._nonfinite.clear()  # the operator has seen the NaN latch; count afresh
+            if self._held_off(now):
+                self._go(now, State.ENGAGED, "operator engage")
+                return Reply(True, "engaged")
+            wait = self.holdoff - (now - self._clear_since)
+            self._go(now, State.HOLD, "operator engage: waiting for the hold-off")
+            return Reply(True, f"engaging after {wait * 1000:.0f} ms of hold-off")
+        if command == "hold":
+            self._auto_resume = False
+            if s is State.HOLD:
+                self.reason = "operator hold"
+                return Reply(True, "holding")
+            self._go(now, State.HOLD, "operator hold")
+            return Reply(True, "holding")
+        if command == "land":
+            if s is State.PASSIVE:
+                return Reply(False, "passive: the vehicle is not under our control")
+            if s is State.LANDING:
+                return Reply(True, "already landing")
+            self._auto_resume = False
+            self._go(now, State.LANDING, "operator land")
+            return Reply(True, "landing")
+        if command == "release":
+            if s is State.PASSIVE:
+                return Reply(True, "already passive")
+            if s is not State.HOLD:
+                return Reply(False, f"{s.value}: hold first, then release")
+            self._auto_resume = False
+            self.latched = False
+            self._go(now, State.PASSIVE, "operator release")
+            return Reply(True, "passive")
+        return Reply(False, f"unknown request {command!r}; one of {', '.join(REQUESTS)}")
+
+
+class FrameVerdict(NamedTuple):
+    black: bool
+    corrupt: bool
+    reason: str | None  # None when the frame is fine
+
+
+def judge_frame(frame, black_level: float, shape: tuple[int, ...] = IMAGE_SHAPE) -> FrameVerdict:
+    """Is a preprocessed frame usable? Black: mean level below `black_level`. Corrupt: not a uint8
+    array of `shape` (a float array could hold NaN), or every pixel the same value (a decoder that
+    lost the stream fills grey or green). A few microseconds on 60x108x3."""
+    if not isinstance(frame, np.ndarray):
+        return FrameVerdict(False, True, f"frame is a {type(frame).__name__}, not an array")
+    if frame.dtype != np.uint8:
+        return FrameVerdict(False, True, f"frame dtype {frame.dtype}, expected uint8")
+    if frame.shape != tuple(shape):
+        return FrameVerdict(False, True, f"frame shape {frame.shape}, expected {tuple(shape)}")
+    # Integer sum: exact and cheaper than mean(); 60*108*3*255 fits easily in uint32.
+    total = int(frame.sum(dtype=np.uint64))
+    mean = total / frame.size
+    if mean < black_level:
+        return FrameVerdict(True, False, f"frame mean level {mean:.1f} below {black_level:g}")
+    if frame.max() == frame.min():
+        return FrameVerdict(False, True, f"every pixel is {int(frame.flat[0])}")
+    return FrameVerdict(False, False, None)
