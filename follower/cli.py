@@ -14,6 +14,8 @@ import sys
 COMMAND_MODULES = (
     "follower.commands.config",
     "follower.commands.demo",
+    "follower.commands.data",
+    "follower.commands.sim",
 )
 
 
