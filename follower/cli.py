@@ -15,7 +15,6 @@ COMMAND_MODULES = (
     "follower.commands.config",
     "follower.commands.demo",
     "follower.commands.data",
-    "follower.commands.sim",
 )
 
 
