@@ -1,0 +1,262 @@
+"""Synthetic data acquisition: sessions of a user and a drone flown by C_acq, recorded at 30 Hz.
+
+Per frame: motion -> Snapshot -> renderer -> transmission artifacts -> record
+(image, pose = relative_pose, odom = the drone's held optical-flow reading, velocity = true yaw-frame
+velocity, t); then C_acq flies the drone one tick. Labels are controller C on (pose, true velocity)
+with delay 0, computed per session from the stored float32 values so that they match exactly.
+
+Sessions are independent: session i draws only from SeedSequence([seed, i]), so a session's
+bytes depend on (seed, i, minutes) and not on which worker made it or how many there were. Workers
+each own one renderer (a GL context per process); results are written in session order.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import queue
+import signal
+import threading
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from follower.core.controller import control
+from follower.core.types import IMAGE_SHAPE
+from follower.learn.dataset import Session, write_dataset
+from follower.sim.artifacts import KINDS, Artifacts
+from follower.sim.state import project, projected_radius_px, relative_pose
+from follower.sim.world import World
+
+GENERATOR = "follower.sim.acquire"
+GENERATOR_VERSION = 1
+FPS = 30.0
+MAX_PEOPLE = 4
+
+
+@dataclass(frozen=True)
+class AcquireConfig:
+    users: int = 15
+    minutes: float = 3.0
+    seed: int = 0
+    test_sessions: int = 3
+    supersample: int = 2
+
+    @property
+    def frames(self) -> int:
+        return max(1, int(round(self.minutes * 60.0 * FPS)))
+
+
+def session_name(index: int) -> str:
+    return f"session_{index:02d}"
+
+
+def session_seed(seed: int, index: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), int(index)])
+
+
+def default_renderer(supersample: int = 2):
+    """The MuJoCo renderer (imported here so that motion-only users never load MuJoCo)."""
+    from follower.sim.render import Renderer
+
+    return Renderer(width=IMAGE_SHAPE[1], height=IMAGE_SHAPE[0], max_people=MAX_PEOPLE, supersample=supersample)
+
+
+def _head_visible(pose_xyz: np.ndarray) -> bool:
+    uv = project(pose_xyz)
+    if uv is None:
+        return False
+    r = projected_radius_px(float(pose_xyz[0]))
+    return -r < uv[0] < IMAGE_SHAPE[1] + r and -r < uv[1] < IMAGE_SHAPE[0] + r
+
+
+def record_session(
+    index: int,
+    config: AcquireConfig,
+    renderer,
+    progress: Callable[[int], None] | None = None,
+) -> Session:
+    """Simulate and render one session. `progress(n)` is called with frame counts as they are done."""
+    ss = session_seed(config.seed, index)
+    world = World(ss)
+    renderer.new_session(world.looks, np.random.default_rng(world.render_seed))
+    artifacts = Artifacts(np.random.default_rng(world.artifact_seed))
+    n = config.frames
+    dt = 1.0 / FPS
+    image = np.empty((n, *IMAGE_SHAPE), dtype=np.uint8)
+    pose = np.empty((n, 4), dtype=np.float32)
+    odom = np.empty((n, 2), dtype=np.float32)
+    velocity = np.empty((n, 2), dtype=np.float32)
+    t = np.arange(n, dtype=np.float64) * dt
+    frame_lights = np.empty(n, dtype=np.uint8)
+    frame_artifact = np.empty(n, dtype=np.uint8)
+    frame_people = np.empty(n, dtype=np.uint8)  # people drawn
+    frame_crowd = np.empty(n, dtype=np.uint8)  # bystanders whose head is in view
+    distance = np.empty(n, dtype=np.float32)
+    done = 0
+    for k in range(n):
+        snap = world.snapshot()
+        p = world.pose()
+        img, kind = artifacts.apply(renderer.render(snap))
+        image[k] = img
+        pose[k] = p
+        odom[k] = world.drone.odometry()
+        velocity[k] = world.drone.velocity_yaw()
+        distance[k] = math.hypot(p[0], p[1])
+        frame_lights[k] = world.lights.code
+        frame_artifact[k] = kind
+        frame_people[k] = len(snap.people)
+        frame_crowd[k] = sum(
+            _head_visible(relative_pose(look, st, snap.camera)[:3]) for look, st in snap.people[1:]
+        )
+        world.step(world.acq_control(dt), dt)
+        if progress is not None and (k + 1) % 30 == 0:
+            progress(k + 1 - done)
+            done = k + 1
+    if progress is not None and n > done:
+        progress(n - done)
+    labels = control(pose.astype(np.float64), velocity.astype(np.float64)).astype(np.float32)
+    look = world.look
+    activities = Counter(world.person.history)
+    attrs = {
+        "index": index,
+        "seed": int(config.seed),
+        "generator": GENERATOR,
+        "generator_version": GENERATOR_VERSION,
+        "fps": FPS,
+        "user_height": look.height,
+        "user_width": look.width,
+        "headwear": look.headwear,
+        "skin": list(look.skin),
+        "hair": list(look.hair),
+        "shirt": list(look.shirt),
+        "trousers": list(look.trousers),
+        "bystanders": len(world.bystanders),
+        "activities": dict(sorted(activities.items())),
+        "dark_fraction": float(np.mean(frame_lights & 16 > 0)),
+        "artifact_fraction": float(np.mean(frame_artifact > 0)),
+        "artifact_kinds": json.dumps(KINDS),
+        "lighting_bits": "1,2: overhead lights on; 4,8: spots on; 16: dark spell",
+        # Per-frame annotations (small arrays; HDF5 attributes hold up to 64 kB each).
+        "frame_lights": frame_lights,
+        "frame_artifact": frame_artifact,
+        "frame_people": frame_people,
+        "frame_crowd": frame_crowd,
+    }
+    return Session(
+        name=session_name(index),
+        image=image,
+        pose=pose,
+        odom=odom,
+        velocity=velocity,
+        control=labels,
+        t=t,
+        attrs=attrs,
+    )
+
+
+def test_split(config: AcquireConfig) -> list[str]:
+    """The default test sessions: `test_sessions` whole sessions drawn from the seed (never all)."""
+    n = min(config.test_sessions, max(0, config.users - 2))
+    rng = np.random.default_rng(np.random.SeedSequence([int(config.seed), 7_357]))
+    chosen = sorted(int(i) for i in rng.choice(config.users, size=n, replace=False)) if n else []
+    return [session_name(i) for i in chosen]
+
+
+# --- workers --------------------------------------------------------------------------------------
+
+_W: dict = {}
+
+
+def _worker_init(config: AcquireConfig, progress_q, renderer_factory) -> None:
+    # The parent handles Ctrl-C and terminates the pool; workers must not die half-way on their own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _W["config"] = config
+    _W["q"] = progress_q
+    _W["renderer"] = renderer_factory(config.supersample)
+
+
+def _worker_session(index: int) -> Session:
+    q = _W["q"]
+    return record_session(index, _W["config"], _W["renderer"], progress=q.put)
+
+
+def iter_sessions(
+    config: AcquireConfig,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+    renderer_factory: Callable = default_renderer,
+) -> Iterator[Session]:
+    """Sessions 0..users-1 in order, made by `workers` processes (1: in this process)."""
+    if workers <= 1:
+        renderer = renderer_factory(config.supersample)
+        try:
+            for i in range(config.users):
+                yield record_session(i, config, renderer, progress=progress)
+        finally:
+            renderer.close()
+        return
+    ctx = mp.get_context("spawn")  # a fresh process per worker: no GL state inherited through fork
+    q = ctx.Queue()
+    stop = threading.Event()
+
+    def pump() -> None:
+        while not stop.is_set():
+            try:
+                k = q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError):
+                return
+            if progress is not None:
+                progress(k)
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    pool = ctx.Pool(min(workers, config.users), initializer=_worker_init, initargs=(config, q, renderer_factory))
+    try:
+        # chunksize 1 and ordered: sessions come back in order however long each took.
+        yield from pool.imap(_worker_session, range(config.users), chunksize=1)
+        pool.close()
+        pool.join()
+    finally:
+        pool.terminate()
+        stop.set()
+        reader.join(timeout=2.0)
+
+
+def acquire(
+    out: str | Path,
+    config: AcquireConfig,
+    workers: int = 2,
+    show_progress: bool = True,
+    renderer_factory: Callable = default_renderer,
+) -> Path:
+    """Generate the dataset into `out` atomically (a complete file or none)."""
+    out = Path(out)
+    bar = None
+    if show_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.users * config.frames, unit="frame", desc=f"acquire {out.name}", smoothing=0.05)
+    attrs = {
+        "generator": GENERATOR,
+        "generator_version": GENERATOR_VERSION,
+        "seed": int(config.seed),
+        "users": int(config.users),
+        "minutes": float(config.minutes),
+        "fps": FPS,
+        "supersample": int(config.supersample),
+        "test_sessions": json.dumps(test_split(config)),
+        "split": "test: whole sessions in test_sessions; validation: follower.learn.dataset.split "
+        "(val_mode='frames' draws 13k random training frames as the paper did; 'sessions' holds out users)",
+    }
+    try:
+        return write_dataset(out, iter_sessions(config, workers, bar.update if bar else None, renderer_factory), attrs)
+    finally:
+        if bar is not None:
+            bar.close()
