@@ -1,0 +1,208 @@
+"""The MuJoCo renderer: shape, determinism, and that the head lands where `project` says it does."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+render = pytest.importorskip("follower.sim.render")  # sets MUJOCO_GL=egl before importing mujoco
+
+from follower.sim.render import Renderer  # noqa: E402
+from follower.sim.state import (  # noqa: E402
+    CameraState,
+    Lighting,
+    PersonLook,
+    PersonState,
+    Snapshot,
+    focal_length_px,
+    head_centre,
+    project,
+    relative_pose,
+)
+
+LOOK = PersonLook(height=1.78, width=0.45, skin=(0.8, 0.6, 0.48), hair=(0.15, 0.1, 0.05),
+                  shirt=(0.2, 0.4, 0.75), trousers=(0.2, 0.2, 0.25))
+TALL_CAP = PersonLook(height=1.95, width=0.5, skin=(0.5, 0.35, 0.25), hair=(0.05, 0.05, 0.05),
+                      shirt=(0.85, 0.2, 0.2), trousers=(0.35, 0.35, 0.4), headwear="cap")
+SHORT_BAND = PersonLook(height=1.62, width=0.4, skin=(0.95, 0.8, 0.7), hair=(0.8, 0.6, 0.3),
+                        shirt=(0.9, 0.9, 0.85), trousers=(0.1, 0.2, 0.45), headwear="headband")
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = Renderer(max_people=4, seed=0)
+    yield r
+    r.close()
+
+
+def facing(look, x, y, cam_x, cam_y, crouch=0.0, turn=0.0):
+    """A person at (x, y) facing the point (cam_x, cam_y), head turned by `turn`."""
+    yaw = math.atan2(cam_y - y, cam_x - x)
+    return (look, PersonState(x=x, y=y, body_yaw=yaw, head_yaw=yaw + turn, crouch=crouch))
+
+
+def person_mask(renderer, snap, without):
+    """Pixels that change when the people listed in `without` (indices) are removed."""
+    kept = tuple(p for i, p in enumerate(snap.people) if i not in without)
+    full = renderer.render(snap).astype(int)
+    empty = renderer.render(Snapshot(camera=snap.camera, people=kept, lighting=snap.lighting)).astype(int)
+    return np.abs(full - empty).sum(axis=2) > 24
+
+
+def head_top_and_u(mask, u_guess, half_width):
+    """Top row of the silhouette near column u_guess and the mean column of its first few rows."""
+    cols = slice(max(int(u_guess - half_width), 0), min(int(u_guess + half_width) + 1, mask.shape[1]))
+    sub = mask[:, cols]
+    rows = np.flatnonzero(sub.any(axis=1))
+    assert rows.size, "nothing of the person is visible near the predicted column"
+    top = int(rows[0])
+    band = sub[top : top + 3]
+    ys, xs = np.nonzero(band)
+    return top, float(xs.mean() + cols.start + 0.5)
+
+
+def test_shape_dtype_and_range(renderer):
+    renderer.new_session([LOOK], np.random.default_rng(1))
+    cam = CameraState(x=-1.5, y=0.0, z=1.65, yaw=0.0)
+    img = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.5, 0),)))
+    assert img.shape == (60, 108, 3) and img.dtype == np.uint8
+    assert 30 < img.mean() < 220 and img.std() > 10  # a lit, structured room, not a blank frame
+
+
+def test_same_seed_same_pixels_and_other_seed_other_room(renderer):
+    snap = Snapshot(camera=CameraState(x=-1.5, y=0.3, z=1.6, yaw=0.1),
+                    people=(facing(LOOK, 0, 0, -1.5, 0.3), facing(TALL_CAP, 2.0, 1.0, -1.5, 0.3)))
+    other = Renderer(max_people=4, seed=0)
+    try:
+        renderer.new_session([LOOK, TALL_CAP], np.random.default_rng(7))
+        other.new_session([LOOK, TALL_CAP], np.random.default_rng(7))
+        a = renderer.render(snap)
+        b = other.render(snap)
+        assert np.array_equal(a, b)
+        assert np.array_equal(a, renderer.render(snap))  # rendering has no hidden state
+        other.new_session([LOOK, TALL_CAP], np.random.default_rng(8))
+        assert np.abs(other.render(snap).astype(int) - a).mean() > 3  # a new session looks different
+    finally:
+        other.close()
+
+
+CASES = [
+    # (look, camera, person position, crouch)
+    (LOOK, CameraState(x=-1.5, y=0.0, z=1.66, yaw=0.0), (0.0, 0.0), 0.0),
+    (LOOK, CameraState(x=-1.0, y=0.2, z=1.4, yaw=0.0), (0.0, 0.0), 0.0),
+    (TALL_CAP, CameraState(x=-2.0, y=0.5, z=1.5, yaw=-0.6), (0.0, 0.0), 0.0),
+    (SHORT_BAND, CameraState(x=1.0, y=-1.0, z=1.8, yaw=math.pi - 0.3), (-1.2, -0.2), 0.0),
+    (LOOK, CameraState(x=-1.2, y=0.0, z=1.5, yaw=-0.3), (0.0, -0.3), 0.7),
+    (TALL_CAP, CameraState(x=-4.2, y=0.0, z=1.6, yaw=0.0), (0.0, 0.6), 0.0),
+]
+
+
+@pytest.mark.parametrize("look,cam,pos,crouch", CASES)
+def test_head_is_where_project_predicts(renderer, look, cam, pos, crouch):
+    renderer.new_session([look], np.random.default_rng(3))
+    person = facing(look, pos[0], pos[1], cam.x, cam.y, crouch=crouch)
+    snap = Snapshot(camera=cam, people=(person,))
+    rel = relative_pose(look, person[1], cam)
+    u, v = project(rel[:3])
+    assert 10 < u < 98 and 10 < v < 50, "test case must keep the head well inside the image"
+    mask = person_mask(renderer, snap, without={0})
+    f = focal_length_px()
+    # The top of the silhouette is the top of the hair (or the cap), 0.12-0.15 m above the centre.
+    _, v_top_pred = project(rel[:3] + np.array([0.0, 0.0, 0.135]))
+    r_px = f * 0.1 / rel[0]
+    top, u_top = head_top_and_u(mask, u, 1.5 * r_px + 2)
+    # Measured errors are below 0.7 px; a 3 cm misplacement at 1.5 m is 1.3 px.
+    assert abs(u_top - u) < 1.0
+    assert abs(top - v_top_pred) < 1.2
+
+
+def head_width_px(renderer, dist):
+    cam = CameraState(x=-dist, y=0.0, z=float(head_centre(LOOK, PersonState(0, 0, 0, 0))[2]), yaw=0.0)
+    snap = Snapshot(camera=cam, people=(facing(LOOK, 0.0, 0.0, -dist, 0.0),))
+    mask = person_mask(renderer, snap, without={0})
+    u, v = project(relative_pose(LOOK, snap.people[0][1], cam)[:3])
+    row = mask[int(v)]
+    return int(row.sum()), u, row
+
+
+def test_projected_size_shrinks_with_distance(renderer):
+    renderer.new_session([LOOK], np.random.default_rng(4))
+    f = focal_length_px()
+    widths = []
+    for dist in (1.0, 1.5, 2.5, 4.0):
+        w, u, row = head_width_px(renderer, dist)
+        # At the centre's row the silhouette is the head (with hair): about 2 x 0.09 m wide.
+        expected = 2 * 0.09 * f / dist
+        assert abs(w - expected) < 1.5 + 0.2 * expected, (dist, w, expected)
+        widths.append(w)
+    assert widths == sorted(widths, reverse=True) and widths[0] > 2.5 * widths[-1]
+
+
+def test_dark_spell_is_much_darker(renderer):
+    renderer.new_session([LOOK], np.random.default_rng(5))
+    cam = CameraState(x=-1.5, y=0.0, z=1.6, yaw=0.0)
+    people = (facing(LOOK, 0, 0, -1.5, 0),)
+    lit = renderer.render(Snapshot(camera=cam, people=people, lighting=Lighting()))
+    dark = renderer.render(Snapshot(camera=cam, people=people, lighting=Lighting(dark=True)))
+    assert dark.mean() < 0.15 * lit.mean()
+
+
+def test_lights_toggle_and_move(renderer):
+    renderer.new_session([LOOK], np.random.default_rng(6))
+    cam = CameraState(x=-1.5, y=0.0, z=1.6, yaw=0.0)
+    people = (facing(LOOK, 0, 0, -1.5, 0),)
+    base = renderer.render(Snapshot(camera=cam, people=people, lighting=Lighting()))
+    no_overhead = renderer.render(Snapshot(camera=cam, people=people, lighting=Lighting(overhead_on=(False, False))))
+    assert no_overhead.mean() < base.mean() - 10
+    moved = Lighting(spot_pos=((-1.0, 2.0, 1.8), (3.0, 3.0, 2.5)), spot_color=((1.0, 0.5, 0.2), (1.0, 1.0, 1.0)))
+    warm = renderer.render(Snapshot(camera=cam, people=people, lighting=moved)).astype(int)
+    assert np.abs(warm - base).mean() > 2
+    assert (warm[..., 0] - warm[..., 2]).mean() > (base[..., 0].astype(int) - base[..., 2]).mean()  # warmer
+
+
+def test_person_behind_camera_is_not_visible(renderer):
+    renderer.new_session([LOOK], np.random.default_rng(9))
+    cam = CameraState(x=0.0, y=0.0, z=1.6, yaw=0.0)
+    behind = (facing(LOOK, -1.5, 0.0, 0.0, 0.0),)
+    assert np.array_equal(renderer.render(Snapshot(camera=cam, people=behind)),
+                          renderer.render(Snapshot(camera=cam, people=())))
+    # ...and the same person in front is visible (the comparison above can fail).
+    ahead = (facing(LOOK, 1.5, 0.0, 0.0, 0.0),)
+    assert not np.array_equal(renderer.render(Snapshot(camera=cam, people=ahead)),
+                              renderer.render(Snapshot(camera=cam, people=())))
+
+
+def test_several_people_each_where_predicted(renderer):
+    looks = [LOOK, TALL_CAP, SHORT_BAND]
+    renderer.new_session(looks, np.random.default_rng(10))
+    cam = CameraState(x=-2.0, y=0.0, z=1.6, yaw=0.0)
+    people = (facing(LOOK, 0.0, 0.0, -2.0, 0.0), facing(TALL_CAP, 1.5, 1.6, -2.0, 0.0),
+              facing(SHORT_BAND, 2.5, -2.2, -2.0, 0.0))
+    snap = Snapshot(camera=cam, people=people)
+    for k, (look, state) in enumerate(people):
+        rel = relative_pose(look, state, cam)
+        u, _ = project(rel[:3])
+        _, v_top = project(rel[:3] + np.array([0.0, 0.0, 0.135]))
+        mask = person_mask(renderer, snap, without={k})
+        r_px = focal_length_px() * 0.1 / rel[0]
+        top, u_top = head_top_and_u(mask, u, 1.5 * r_px + 2)
+        assert abs(u_top - u) < 1.0 and abs(top - v_top) < 1.2, k
+
+
+def test_headwear_and_facing_change_only_the_head(renderer):
+    cam = CameraState(x=-1.2, y=0.0, z=1.66, yaw=0.0)
+    capped = PersonLook(**{**LOOK.__dict__, "headwear": "cap"})
+    renderer.new_session([LOOK], np.random.default_rng(11))
+    bare = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.2, 0),))).astype(int)
+    with_cap = renderer.render(Snapshot(camera=cam, people=(facing(capped, 0, 0, -1.2, 0),))).astype(int)
+    back = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.2, 0, turn=math.pi),))).astype(int)
+    u, v = project(relative_pose(LOOK, facing(LOOK, 0, 0, -1.2, 0)[1], cam)[:3])
+    r_px = focal_length_px() * 0.12 / 1.2
+    for other in (with_cap, back):
+        changed = np.abs(other - bare).sum(axis=2) > 24
+        ys, xs = np.nonzero(changed)
+        assert ys.size > 10  # the cap / the back of the head are visible
+        # Everything that changed is on or right around the head.
+        assert np.all(np.abs(xs + 0.5 - u) < 2.5 * r_px) and np.all(np.abs(ys + 0.5 - v) < 2.5 * r_px)
