@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES = (
     "follower.commands.config",
     "follower.commands.demo",
+    "follower.commands.console",
     "follower.commands.sim",
     "follower.commands.data",
 )

@@ -1,0 +1,165 @@
+"""`follower console ...`: talk to a running daemon's console (see follower.daemon.console).
+
+    follower console status | policies | use NAME | engage | hold | land | release
+    follower console set PARAM VALUE
+    follower console watch [--count N]
+    follower console keys --out DIR [--client NAME]
+
+Endpoints come from --endpoint / --status-endpoint, else from --config FILE's [console] section,
+else the loopback defaults. CURVE keys: --keys DIR (the folder `keys` wrote), else the folder of the
+config's console.curve_secret_key when the config sets one. Replies are printed as JSON; a refused
+request or no answer within --timeout prints one line on stderr and exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ACTIONS = {
+    "status": "the daemon's state, policy, faults and input ages",
+    "policies": "the loaded policies and which one is active",
+    "use": "switch the active policy (takes effect on the next tick)",
+    "engage": "let the policy fly (refused while a fault is present)",
+    "hold": "hover and stay hovering",
+    "land": "land the vehicle",
+    "release": "from hold: stop sending commands (passive)",
+    "set": "set a runtime parameter",
+}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("console", help="talk to a running daemon (status, use, engage, hold, land, watch, keys)",
+                       description=__doc__.split("\n\n")[0])
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="FILE", help="daemon config whose [console] section names the endpoints")
+    common.add_argument("--endpoint", metavar="EP", help="command (REP) endpoint, e.g. tcp://127.0.0.1:5555")
+    common.add_argument("--status-endpoint", metavar="EP", help="status (PUB) endpoint, for watch")
+    common.add_argument("--timeout", type=float, default=2.0, metavar="S", help="seconds to wait for the daemon (default 2)")
+    common.add_argument("--keys", metavar="DIR", help="CURVE key folder from `follower console keys`")
+    common.add_argument("--client", default="client", metavar="NAME", help="client key name in --keys (default client)")
+    csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    for name, help_text in ACTIONS.items():
+        a = csub.add_parser(name, help=help_text, parents=[common])
+        if name == "use":
+            a.add_argument("policy", metavar="NAME")
+        elif name == "set":
+            a.add_argument("param", metavar="PARAM")
+            a.add_argument("value", metavar="VALUE", help="a JSON number, true/false, or text")
+        a.set_defaults(handler=_request)
+    w = csub.add_parser("watch", help="print the status stream, one JSON line per message", parents=[common])
+    w.add_argument("--count", type=int, metavar="N", help="exit after N messages (with --timeout: exit 1 if silent)")
+    w.set_defaults(handler=_watch)
+    k = csub.add_parser("keys", help="generate server and client CURVE key pairs")
+    k.add_argument("--out", required=True, metavar="DIR", help="folder for the keys (authorized client keys go in DIR/authorized)")
+    k.add_argument("--client", default="client", metavar="NAME", help="client key name (default client)")
+    k.add_argument("--force", action="store_true", help="replace an existing server key (its clients lose access)")
+    k.set_defaults(handler=_keys)
+
+
+def _fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 1
+
+
+class _Refused(Exception):
+    """A local problem (bad config, unreadable keys); str() is the message."""
+
+
+def _settings(args):
+    """(command endpoint, status endpoint, CurveClientKeys | None) from the arguments."""
+    from follower.config import ConfigError, ConsoleSection, load_config
+    from follower.daemon.console import CurveClientKeys
+
+    section = ConsoleSection()
+    if args.config:
+        try:
+            section = load_config(args.config).console
+        except ConfigError as exc:
+            raise _Refused(str(exc)) from None
+    keys_dir = args.keys or (Path(section.curve_secret_key).parent if section.curve_secret_key else None)
+    curve = None
+    if keys_dir:
+        try:
+            curve = CurveClientKeys.from_dir(keys_dir, args.client)
+        except (OSError, ValueError) as exc:
+            raise _Refused(f"cannot load CURVE keys from {keys_dir}: {exc}") from None
+    return args.endpoint or section.command, args.status_endpoint or section.status, curve
+
+
+def _value(text: str):
+    try:
+        value = json.loads(text)
+    except ValueError:
+        return text
+    return value if isinstance(value, (int, float, bool, str)) else text
+
+
+def _request(args) -> int:
+    from follower.daemon.console import ConsoleClient, ConsoleTimeout
+
+    try:
+        endpoint, _, curve = _settings(args)
+    except _Refused as exc:
+        return _fail(str(exc))
+    request = {"cmd": args.action}
+    if args.action == "use":
+        request["policy"] = args.policy
+    elif args.action == "set":
+        request.update(param=args.param, value=_value(args.value))
+    with ConsoleClient(endpoint, timeout=args.timeout, curve=curve) as client:
+        try:
+            reply = client.request(request)
+        except ConsoleTimeout as exc:
+            return _fail(str(exc))
+    if not reply.get("ok", False):
+        return _fail(str(reply.get("error", reply)))
+    print(json.dumps(reply, indent=2))
+    return 0
+
+
+def _watch(args) -> int:
+    from follower.daemon.console import StatusWatcher
+
+    try:
+        _, endpoint, curve = _settings(args)
+    except _Refused as exc:
+        return _fail(str(exc))
+    seen = 0
+    warned = False
+    with StatusWatcher(endpoint, curve=curve) as watcher:
+        while args.count is None or seen < args.count:
+            status = watcher.next(timeout=args.timeout)
+            if status is None:
+                if args.count is not None:
+                    return _fail(f"no status from {endpoint} within {args.timeout:g} s (is the daemon running?)")
+                if not warned:
+                    print(f"waiting: no status from {endpoint} for {args.timeout:g} s", file=sys.stderr)
+                    warned = True
+                continue
+            warned = False
+            seen += 1
+            print(json.dumps(status, separators=(",", ":")), flush=True)
+    return 0
+
+
+def _keys(args) -> int:
+    from follower.daemon.console import create_keys
+
+    try:
+        paths = create_keys(args.out, client=args.client, force=args.force)
+    except (OSError, ValueError) as exc:
+        return _fail(str(exc))
+    out = Path(args.out).resolve()
+    print(f"server key pair:  {paths['server_public']}, {paths['server_secret']}")
+    print(f"client key pair:  {paths['client_public']}, {paths['client_secret']}")
+    print(f"authorized keys:  {paths['authorized']} (copy further client .key files here)")
+    print("\nin the daemon's config:\n")
+    print("[console]")
+    print(f'curve_secret_key = "{out / "server.key_secret"}"')
+    print(f'curve_authorized_keys = "{out / "authorized"}"')
+    print(f"\non a client: follower console status --endpoint tcp://HOST:5555 --keys DIR --client {args.client}")
+    print("(DIR holding server.key and the client's .key_secret)")
+    return 0

@@ -1,0 +1,431 @@
+"""The operator console over ZMQ: a REP socket for commands and a PUB socket for status.
+
+Server (in the daemon): `ConsoleServer(config, handler)` binds both sockets. It is synchronous and
+never blocks: the asyncio tick calls `poll()` once per tick (at 30 Hz a command waits at most one
+tick) and `publish_if_due(now, make_status)` every tick (status goes out at 10 Hz). No thread, no
+zmq.asyncio, so the handler always runs on the loop's thread, between ticks, and can touch the
+runtime's state without locks. (With CURVE, zmq.auth's ThreadAuthenticator answers ZAP requests in
+its own thread; it never calls our code.)
+
+Requests are one JSON object per message, validated with pydantic before the handler sees them:
+
+    {"cmd": "status"} | {"cmd": "policies"} | {"cmd": "use", "policy": "a2"} | {"cmd": "engage"}
+    | {"cmd": "hold"} | {"cmd": "land"} | {"cmd": "release"} | {"cmd": "set", "param": P, "value": V}
+
+Anything else (not JSON, not an object, NaN, over MAX_REQUEST bytes, several frames, an unknown
+command, a missing or extra or mistyped argument) gets {"ok": false, "error": "..."} and the handler
+is not called. A handler that raises, or returns something that is not a JSON object, also gives an
+error reply: a REP socket must answer every request, or that client is stuck. Messages over
+MAX_WIRE bytes are refused by libzmq itself (ZMQ_MAXMSGSIZE: the peer is disconnected without a
+reply), so a client cannot make the daemon allocate much.
+
+Status messages are two frames: the topic b"status" and a JSON object.
+
+Client: `ConsoleClient(endpoint).request({...})` with a timeout (raises ConsoleTimeout, and opens
+a fresh socket afterwards, since a REQ socket without its reply cannot send again); `StatusWatcher`
+subscribes to status. Both take optional CurveClientKeys.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Callable, Literal, Union
+
+import zmq
+import zmq.auth
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, TypeAdapter, ValidationError
+
+log = logging.getLogger(__name__)
+
+MAX_REQUEST = 4096  # bytes: larger requests get an error reply
+MAX_WIRE = 65536  # bytes: ZMQ_MAXMSGSIZE; larger messages are dropped by libzmq with the connection
+STATUS_TOPIC = b"status"
+STATUS_PERIOD = 0.1  # s: 10 Hz
+MAX_PER_POLL = 16  # requests served per poll(), so a flood cannot stretch a tick
+
+
+# -- request shapes -----------------------------------------------------------------------------
+
+
+class _Req(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class StatusReq(_Req):
+    cmd: Literal["status"]
+
+
+class PoliciesReq(_Req):
+    cmd: Literal["policies"]
+
+
+class UseReq(_Req):
+    cmd: Literal["use"]
+    policy: StrictStr = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+class EngageReq(_Req):
+    cmd: Literal["engage"]
+
+
+class HoldReq(_Req):
+    cmd: Literal["hold"]
+
+
+class LandReq(_Req):
+    cmd: Literal["land"]
+
+
+class ReleaseReq(_Req):
+    cmd: Literal["release"]
+
+
+class SetReq(_Req):
+    cmd: Literal["set"]
+    param: StrictStr = Field(pattern=r"^[a-z_][a-z0-9_.]{0,63}$")
+    # Strict: "1" stays a string, true stays a bool; the handler decides what the parameter accepts.
+    value: Union[StrictBool, StrictInt, StrictFloat, Annotated[StrictStr, Field(max_length=256)]]
+
+
+Request = Annotated[
+    Union[StatusReq, PoliciesReq, UseReq, EngageReq, HoldReq, LandReq, ReleaseReq, SetReq],
+    Field(discriminator="cmd"),
+]
+COMMANDS = ("status", "policies", "use", "engage", "hold", "land", "release", "set")
+_REQUEST = TypeAdapter(Request)
+
+
+class RequestError(ValueError):
+    """A request that is refused before the handler; str() is the error sent back."""
+
+
+def _reject_constant(name: str):
+    raise RequestError(f"{name} is not valid JSON")
+
+
+def parse_request(raw: bytes) -> dict:
+    """Validate one request message; returns the normalised request or raises RequestError."""
+    if len(raw) > MAX_REQUEST:
+        raise RequestError(f"request too large ({len(raw)} bytes, limit {MAX_REQUEST})")
+    try:
+        data = json.loads(raw, parse_constant=_reject_constant)
+    except RequestError:
+        raise
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RequestError(f"not JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise RequestError(f"a request is a JSON object, got {type(data).__name__}")
+    if "cmd" not in data:
+        raise RequestError(f"missing 'cmd'; one of {', '.join(COMMANDS)}")
+    if not isinstance(data["cmd"], str) or data["cmd"] not in COMMANDS:
+        raise RequestError(f"unknown command {data['cmd']!r}; one of {', '.join(COMMANDS)}")
+    try:
+        return _REQUEST.validate_python(data).model_dump()
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in err["loc"][1:])  # drop the union tag
+        if err["type"] == "extra_forbidden":
+            raise RequestError(f"{data['cmd']}: unexpected argument {loc!r}") from None
+        if err["type"] == "missing":
+            raise RequestError(f"{data['cmd']}: missing argument {loc!r}") from None
+        raise RequestError(f"{data['cmd']}: {loc}: {err['msg']}") from None
+
+
+# -- JSON out -----------------------------------------------------------------------------------
+
+
+def _plain(obj: Any) -> Any:
+    """JSON-ready copy: non-finite floats become null (strict JSON has no NaN), numpy becomes lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if hasattr(obj, "tolist"):  # numpy arrays and scalars
+        return _plain(obj.tolist())
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def to_json(obj: Any) -> bytes:
+    return json.dumps(_plain(obj), allow_nan=False, separators=(",", ":")).encode()
+
+
+def error(message: str) -> dict:
+    return {"ok": False, "error": message}
+
+
+# -- CURVE --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CurveClientKeys:
+    """What a client needs: the server's public key and its own key pair (zmq.auth certificate files)."""
+
+    server_public: bytes
+    public: bytes
+    secret: bytes
+
+    @classmethod
+    def load(cls, server_key_file: str | Path, client_secret_file: str | Path) -> "CurveClientKeys":
+        server_public, _ = zmq.auth.load_certificate(str(server_key_file))
+        public, secret = zmq.auth.load_certificate(str(client_secret_file))
+        if secret is None:
+            raise ValueError(f"{client_secret_file} holds no secret key (use the .key_secret file)")
+        return cls(server_public, public, secret)
+
+    @classmethod
+    def from_dir(cls, keys_dir: str | Path, client: str = "client") -> "CurveClientKeys":
+        """The layout `follower console keys --out DIR` writes."""
+        d = Path(keys_dir)
+        return cls.load(d / "server.key", d / f"{client}.key_secret")
+
+    def apply(self, sock: zmq.Socket) -> None:
+        sock.curve_serverkey = self.server_public
+        sock.curve_publickey = self.public
+        sock.curve_secretkey = self.secret
+
+
+def create_keys(out_dir: str | Path, client: str = "client", force: bool = False) -> dict[str, Path]:
+    """Server and client CURVE key pairs in out_dir, the client's public key authorized in
+    out_dir/authorized. An existing server key is kept unless force (its clients would lose access)."""
+    if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", client) is None:
+        raise ValueError(f"client name {client!r}: use letters, digits, - and _")
+    if client == "server":
+        raise ValueError("the client cannot be called 'server'")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    authorized = out / "authorized"
+    authorized.mkdir(exist_ok=True)
+    paths: dict[str, Path] = {}
+    server_secret = out / "server.key_secret"
+    if force or not server_secret.exists():
+        zmq.auth.create_certificates(str(out), "server")
+    paths["server_public"], paths["server_secret"] = out / "server.key", server_secret
+    pub, sec = zmq.auth.create_certificates(str(out), client)
+    shutil.copy(pub, authorized / Path(pub).name)
+    paths["client_public"], paths["client_secret"] = Path(pub), Path(sec)
+    paths["authorized"] = authorized
+    for p in out.glob("*.key_secret"):
+        p.chmod(0o600)
+    return paths
+
+
+# -- server -------------------------------------------------------------------------------------
+
+
+class ConsoleServer:
+    """Binds config.command (REP) and config.status (PUB); see the module docstring.
+
+    `handler(request: dict) -> dict` is called with a validated request; its dict is the reply
+    ("ok": true is added when it does not say).
+    """
+
+    def __init__(self, config, handler: Callable[[dict], dict], *, context: zmq.Context | None = None) -> None:
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self.handler = handler
+        self.auth = None
+        self._next_status = -math.inf
+        self.rep = self.pub = None
+        try:
+            curve = config.curve_secret_key is not None
+            if curve:
+                from zmq.auth.thread import ThreadAuthenticator
+
+                if config.curve_authorized_keys is None:
+                    raise ValueError("console.curve_secret_key needs console.curve_authorized_keys")
+                public, secret = zmq.auth.load_certificate(str(config.curve_secret_key))
+                if secret is None:
+                    raise ValueError(f"{config.curve_secret_key} holds no secret key")
+                # The authenticator must run before the first connection arrives, so before bind.
+                self.auth = ThreadAuthenticator(self.context, log=logging.getLogger(__name__ + ".auth"))
+                self.auth.start()
+                self.auth.configure_curve(domain="*", location=str(config.curve_authorized_keys))
+            self.rep = self._socket(zmq.REP, curve and (public, secret))
+            self.rep.setsockopt(zmq.MAXMSGSIZE, MAX_WIRE)
+            self.rep.bind(config.command)
+            self.pub = self._socket(zmq.PUB, curve and (public, secret))
+            self.pub.setsockopt(zmq.SNDHWM, 50)  # a slow subscriber loses status, never stalls us
+            self.pub.setsockopt(zmq.MAXMSGSIZE, 1024)  # subscribers send only subscriptions
+            self.pub.bind(config.status)
+        except BaseException:
+            self.close()
+            raise
+        self.command_endpoint = self.rep.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.status_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def _socket(self, kind: int, keys) -> zmq.Socket:
+        sock = self.context.socket(kind)
+        sock.setsockopt(zmq.LINGER, 0)
+        if keys:
+            sock.curve_publickey, sock.curve_secretkey = keys
+            sock.curve_server = True
+        return sock
+
+    # -- commands --
+
+    def poll(self, timeout_ms: int = 0) -> int:
+        """Serve the waiting requests (at most MAX_PER_POLL); returns how many. Waits up to
+        timeout_ms for the first one (0: never blocks)."""
+        served = 0
+        if timeout_ms and not self.rep.poll(timeout_ms, zmq.POLLIN):
+            return 0
+        while served < MAX_PER_POLL:
+            try:
+                frames = self.rep.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            self.rep.send(self._answer(frames))
+            served += 1
+        return served
+
+    def _answer(self, frames: list[bytes]) -> bytes:
+        if len(frames) != 1:
+            return to_json(error(f"a request is one message frame, got {len(frames)}"))
+        try:
+            request = parse_request(frames[0])
+        except RequestError as exc:
+            return to_json(error(str(exc)))
+        try:
+            reply = self.handler(request)
+            if not isinstance(reply, dict):
+                raise TypeError(f"handler returned {type(reply).__name__}, not a dict")
+            reply = {"ok": True, **reply} if "ok" not in reply else reply
+            return to_json(reply)
+        except Exception as exc:  # the client must get an answer, whatever the handler did
+            log.exception("console handler failed on %r", request)
+            return to_json(error(f"internal error: {type(exc).__name__}: {exc}"))
+
+    # -- status --
+
+    def publish(self, status: dict) -> bool:
+        """Send one status message now; False if it was dropped (no subscriber room)."""
+        try:
+            self.pub.send_multipart([STATUS_TOPIC, to_json(status)], zmq.NOBLOCK)
+            return True
+        except zmq.Again:
+            return False
+
+    def publish_if_due(self, now: float, make_status: Callable[[], dict]) -> bool:
+        """Publish make_status() if STATUS_PERIOD has passed since the last one (call every tick)."""
+        if now < self._next_status:
+            return False
+        # Next slot from the schedule, not from now, so 30 Hz ticks give 10 Hz on average; after a
+        # stall (or the first time) start afresh rather than sending a burst.
+        self._next_status += STATUS_PERIOD
+        if self._next_status <= now:
+            self._next_status = now + STATUS_PERIOD
+        self.publish(make_status())
+        return True
+
+    def close(self) -> None:
+        for sock in (self.rep, self.pub):
+            if sock is not None:
+                sock.close(linger=0)
+        if self.auth is not None:
+            self.auth.stop()
+            self.auth = None
+        if self._own_context:
+            self.context.term()
+
+    def __enter__(self) -> "ConsoleServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# -- client -------------------------------------------------------------------------------------
+
+
+class ConsoleTimeout(Exception):
+    pass
+
+
+class ConsoleClient:
+    """Request/reply to a ConsoleServer. A timeout raises ConsoleTimeout and resets the socket."""
+
+    def __init__(self, endpoint: str, timeout: float = 2.0, curve: CurveClientKeys | None = None,
+                 *, context: zmq.Context | None = None) -> None:
+        self.endpoint = endpoint
+        self.timeout = timeout
+        self.curve = curve
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self._sock: zmq.Socket | None = None
+
+    def _socket(self) -> zmq.Socket:
+        if self._sock is None:
+            sock = self.context.socket(zmq.REQ)
+            sock.setsockopt(zmq.LINGER, 0)
+            if self.curve:
+                self.curve.apply(sock)
+            sock.connect(self.endpoint)
+            self._sock = sock
+        return self._sock
+
+    def request_raw(self, payload: bytes) -> dict:
+        sock = self._socket()
+        sock.send(payload)
+        if not sock.poll(int(self.timeout * 1000), zmq.POLLIN):
+            sock.close(linger=0)
+            self._sock = None
+            raise ConsoleTimeout(f"no reply from {self.endpoint} within {self.timeout:g} s (is the daemon running?)")
+        return json.loads(sock.recv())
+
+    def request(self, request: dict) -> dict:
+        return self.request_raw(json.dumps(request).encode())
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+        if self._own_context:
+            self.context.term()
+
+    def __enter__(self) -> "ConsoleClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class StatusWatcher:
+    """Subscribes to the status stream; `next(timeout)` returns one status dict or None."""
+
+    def __init__(self, endpoint: str, curve: CurveClientKeys | None = None, *, context: zmq.Context | None = None) -> None:
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self.sock = self.context.socket(zmq.SUB)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        if curve:
+            curve.apply(self.sock)
+        self.sock.setsockopt(zmq.SUBSCRIBE, STATUS_TOPIC)
+        self.sock.connect(endpoint)
+        self.endpoint = endpoint
+
+    def next(self, timeout: float) -> dict | None:
+        if not self.sock.poll(int(timeout * 1000), zmq.POLLIN):
+            return None
+        frames = self.sock.recv_multipart()
+        return json.loads(frames[-1])
+
+    def close(self) -> None:
+        self.sock.close(linger=0)
+        if self._own_context:
+            self.context.term()
+
+    def __enter__(self) -> "StatusWatcher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
