@@ -1,0 +1,1 @@
+"""The control daemon: the asyncio tick, console, flight log, sd_notify."""

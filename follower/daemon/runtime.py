@@ -1,0 +1,282 @@
+"""The tick: one asyncio loop at a fixed rate on absolute deadlines.
+
+Each tick takes the newest frame and odometry, runs the active policy in the one inference thread,
+lets the supervisor decide, clamps through the fence, sends, and logs. A tick whose inference is not
+back within the deadline sends hover (the supervisor sees `output_late`), and while the inference
+thread is still busy with a late frame the next ticks do not queue more work behind it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from follower.config import Config, ControllerParams
+from follower.core import fence as fence_mod
+from follower.core.supervisor import Decision, Output, Supervisor, TickInputs, judge_frame
+from follower.daemon.interfaces import FrameSource, Link
+from follower.policy.approaches import A1
+from follower.policy.base import Outputs, Policy
+
+log = logging.getLogger("follower.daemon")
+
+
+@dataclass
+class TickRecord:
+    """Everything one tick knew and did; the flight log's /tick message."""
+
+    tick: int
+    time: float
+    policy: str
+    state: str
+    output: str
+    faults: tuple[str, ...]
+    reason: str
+    frame_time: float | None
+    frame_seq: int | None
+    frame_age: float | None
+    odometry_time: float | None
+    odometry_age: float | None
+    odom: tuple[float, float] | None
+    raw: list[float] | None  # the policy's command before the fence
+    pose: list[float] | None  # the policy's estimated head pose (A1, A3)
+    command: list[float] | None  # what was sent (fenced), None when nothing was sent
+    inference_ms: float | None
+    late_ms: float  # how late the tick started after its deadline
+
+    def as_dict(self) -> dict:
+        return self.__dict__.copy()
+
+
+@dataclass
+class Stats:
+    ticks: int = 0
+    deadline_misses: int = 0  # ticks that started a full period late (their slot was skipped)
+    late_inferences: int = 0
+    per_policy_ticks: dict[str, int] = field(default_factory=dict)
+
+
+class Daemon:
+    def __init__(
+        self,
+        config: Config,
+        camera: FrameSource,
+        link: Link,
+        policies: dict[str, Policy],
+        clock,
+        *,
+        flight_log=None,
+        notifier=None,
+        on_tick=None,
+    ):
+        if config.policies.active not in policies:
+            raise ValueError(f"active policy {config.policies.active!r} not loaded ({sorted(policies)})")
+        self.config = config
+        self.camera = camera
+        self.link = link
+        self.policies = policies
+        self.active = config.policies.active
+        self.clock = clock
+        self.flight_log = flight_log
+        self.notifier = notifier
+        self.on_tick = on_tick  # called with each TickRecord (the demo uses it)
+        self.supervisor = Supervisor(config.supervisor)
+        self.fence = config.fence
+        self.controller = config.controller
+        self.period = 1.0 / config.daemon.rate_hz
+        self.deadline = config.daemon.inference_deadline_ms / 1000.0
+        self.stats = Stats()
+        self.last: TickRecord | None = None
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+        self._busy: Future | None = None
+        self._stop = asyncio.Event()
+        self._apply_controller(self.controller)
+
+    # ---- operator interface (the console calls these) ----
+
+    def use(self, name: str) -> tuple[bool, str]:
+        if name not in self.policies:
+            return False, f"unknown policy {name!r}; loaded: {sorted(self.policies)}"
+        self.active = name
+        return True, f"using {name}"
+
+    def request(self, command: str) -> tuple[bool, str]:
+        return tuple(self.supervisor.request(self.clock.now(), command))
+
+    def set_param(self, param: str, value) -> tuple[bool, str]:
+        """Change a controller C parameter live (`controller.<name>`), validated like the config."""
+        section, _, key = param.partition(".")
+        if section != "controller" or key not in ControllerParams.model_fields:
+            return False, f"unknown parameter {param!r}; settable: controller.{{{','.join(ControllerParams.model_fields)}}}"
+        try:
+            params = ControllerParams(**{**self.controller.model_dump(), key: value})
+        except Exception as exc:
+            return False, f"{param} = {value!r}: {str(exc).splitlines()[-1].strip()}"
+        self._apply_controller(params)
+        return True, f"{param} = {getattr(params, key)}"
+
+    def _apply_controller(self, params: ControllerParams) -> None:
+        self.controller = params
+        for policy in self.policies.values():
+            if isinstance(policy, A1):
+                policy.controller_params = params.model_dump()
+
+    def status(self) -> dict:
+        r = self.last
+        return {
+            "state": self.supervisor.state.value,
+            "policy": self.active,
+            "policies": sorted(self.policies),
+            "ticks": self.stats.ticks,
+            "deadline_misses": self.stats.deadline_misses,
+            "late_inferences": self.stats.late_inferences,
+            "faults": list(r.faults) if r else [],
+            "reason": r.reason if r else "starting",
+            "command": r.command if r else None,
+            "pose": r.pose if r else None,
+            "frame_age": r.frame_age if r else None,
+            "odometry_age": r.odometry_age if r else None,
+        }
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ---- the tick ----
+
+    async def run(self, duration: float | None = None) -> Stats:
+        """Tick until stop() (or for `duration` seconds of the daemon's clock)."""
+        start = self.clock.now()
+        k = 0
+        try:
+            while not self._stop.is_set():
+                slot = start + k * self.period
+                if duration is not None and slot - start >= duration - 1e-9:
+                    break
+                await self.clock.sleep_until(slot)
+                now = self.clock.now()
+                late = now - slot
+                if late >= self.period:  # skip the slots we missed instead of bursting to catch up
+                    missed = int(late // self.period)
+                    self.stats.deadline_misses += missed
+                    k += missed
+                    slot = start + k * self.period
+                await self.tick(now, late=max(0.0, now - slot))
+                k += 1
+        finally:
+            self.shutdown()
+        return self.stats
+
+    async def tick(self, now: float, late: float = 0.0) -> TickRecord:
+        frame = self.camera.latest()
+        sample = self.link.latest()
+        odo = sample.odometry if sample else None
+        policy = self.policies[self.active]
+
+        verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level) if frame else None
+        position = odo.position if odo else None
+        outside = bool(position is not None and np.all(np.isfinite(position)) and fence_mod.outside_margin(position, self.fence))
+
+        outputs, inference_ms, late_output = None, None, False
+        inputs_usable = frame is not None and verdict is not None and not (verdict.black or verdict.corrupt)
+        inputs_usable = inputs_usable and odo is not None and odo.is_finite
+        if inputs_usable and self.supervisor.state.value in ("engaged", "hold"):
+            outputs, inference_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
+        finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
+
+        decision: Decision = self.supervisor.step(
+            now,
+            TickInputs(
+                frame_time=frame.time if frame else None,
+                odometry_time=sample.time if sample else None,
+                frame_black=bool(verdict and verdict.black),
+                frame_corrupt=bool(verdict and verdict.corrupt),
+                output_finite=finite,
+                output_late=late_output,
+                outside_margin=outside,
+                landed=bool(sample and sample.landed),
+            ),
+        )
+        command = self._act(decision, outputs, odo, now)
+
+        record = TickRecord(
+            tick=self.stats.ticks,
+            time=now,
+            policy=self.active,
+            state=decision.state.value,
+            output=decision.output.value,
+            faults=decision.faults,
+            reason=decision.reason,
+            frame_time=frame.time if frame else None,
+            frame_seq=frame.seq if frame else None,
+            frame_age=(now - frame.time) if frame else None,
+            odometry_time=sample.time if sample else None,
+            odometry_age=(now - sample.time) if sample else None,
+            odom=(float(odo.vx), float(odo.vy)) if odo else None,
+            raw=outputs.control.tolist() if outputs is not None else None,
+            pose=outputs.pose.tolist() if outputs is not None and outputs.pose is not None else None,
+            command=command,
+            inference_ms=inference_ms,
+            late_ms=1000.0 * late,
+        )
+        self._account(record, decision, frame)
+        return record
+
+    async def _infer(self, policy: Policy, image, odom) -> tuple[Outputs | None, float | None, bool]:
+        if self._busy is not None and not self._busy.done():
+            self.stats.late_inferences += 1
+            return None, None, True  # the thread is still on an earlier, late frame
+        t0 = time.perf_counter()
+        self._busy = self._executor.submit(policy.step, image, odom)
+        try:
+            outputs = await asyncio.wait_for(asyncio.wrap_future(self._busy), timeout=self.deadline)
+        except asyncio.TimeoutError:
+            self.stats.late_inferences += 1
+            return None, None, True
+        except Exception as exc:  # a policy that raises is treated like one that returns NaN
+            log.error("policy %s failed: %s", policy.name, exc)
+            return Outputs(np.full(4, np.nan)), None, False
+        return outputs, 1000.0 * (time.perf_counter() - t0), False
+
+    def _act(self, decision: Decision, outputs: Outputs | None, odo, now: float) -> list[float] | None:
+        if decision.output is Output.NOTHING:
+            return None
+        if decision.output is Output.LAND:
+            self.link.land(now)
+            return None
+        if decision.output is Output.POLICY and outputs is not None:
+            velocity = odo.velocity_world[:2] if odo.velocity_world is not None else None
+            u = fence_mod.clamp(outputs.control, odo.position, velocity, odo.yaw, self.fence)
+            self.link.send(u, now)
+            return u.tolist()
+        self.link.hover(now)
+        return [0.0, 0.0, 0.0, 0.0]
+
+    def _account(self, record: TickRecord, decision: Decision, frame) -> None:
+        self.stats.ticks += 1
+        self.stats.per_policy_ticks[record.policy] = self.stats.per_policy_ticks.get(record.policy, 0) + 1
+        self.last = record
+        for tr in decision.transitions:
+            log.info("%s -> %s: %s", tr.source.value, tr.target.value, tr.reason)
+            if self.flight_log is not None:
+                self.flight_log.transition(tr)
+        if self.flight_log is not None:
+            self.flight_log.tick(record.as_dict(), frame.image if frame is not None else None)
+        if self.notifier is not None and record.late_ms < 1000.0 * self.period:
+            self.notifier.watchdog()  # only a tick that ran on time proves the loop is healthy
+        if self.on_tick is not None:
+            self.on_tick(record)
+
+    def shutdown(self) -> None:
+        """Hover if we were flying, flush the log, stop the inference thread."""
+        if self.supervisor.state.value in ("engaged", "hold"):
+            self.link.hover(self.clock.now())
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        if self.flight_log is not None:
+            self.flight_log.close()
+            self.flight_log = None

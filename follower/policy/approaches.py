@@ -1,0 +1,48 @@
+"""The paper's three approaches as policy plugins (registered as entry points a1, a2, a3)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from follower.core.controller import control
+from follower.policy.base import Outputs, Policy
+
+
+class A1(Policy):
+    """Mediated: M1 estimates the head pose, the hand-designed controller C turns it into a control."""
+
+    approach = "A1"
+    roles = ("m1",)
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # Controller C's parameters: the manifest's, changed live by the console's `set`.
+        manifest_params = self.manifest.controller
+        self.controller_params: dict = manifest_params.model_dump() if manifest_params is not None else {}
+
+    def infer(self, images, odom) -> Outputs:
+        pose = self.models["m1"].run(image=images)["pose"].astype(np.float64)
+        return Outputs(control(pose, np.asarray(odom, dtype=np.float64), **self.controller_params), pose)
+
+
+class A2(Policy):
+    """End-to-end: M2 maps image and odometry straight to a control."""
+
+    approach = "A2"
+    roles = ("m2",)
+
+    def infer(self, images, odom) -> Outputs:
+        u = self.models["m2"].run(image=images, odom=odom)["control"]
+        return Outputs(u.astype(np.float64))
+
+
+class A3(Policy):
+    """Mediated with a learned controller: M1 estimates the pose, the MLP M3 replaces controller C."""
+
+    approach = "A3"
+    roles = ("m1", "m3")
+
+    def infer(self, images, odom) -> Outputs:
+        pose = self.models["m1"].run(image=images)["pose"]
+        u = self.models["m3"].run(pose=pose, odom=odom)["control"]
+        return Outputs(u.astype(np.float64), pose.astype(np.float64))

@@ -1,0 +1,68 @@
+"""The Policy protocol every approach plugin implements.
+
+A policy maps a preprocessed image (60, 108, 3) RGB uint8 and odometry (vx, vy) to a control
+(ax, ay, vz, wz) in SI units, and exposes its intermediate outputs (the estimated head pose for the
+mediated approaches) for the flight log. `infer` works on batches (evaluation, replay); `step` is the
+single-frame call of the 30 Hz tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from follower.core.types import IMAGE_SHAPE
+from follower.policy.onnx import OnnxModel
+
+
+class PolicyError(Exception):
+    """A policy that cannot be loaded or does not match its manifest; the message names the file."""
+
+
+@dataclass(frozen=True)
+class Outputs:
+    control: np.ndarray  # (N, 4) or (4,) for step()
+    pose: np.ndarray | None = None  # the estimated head pose, for approaches that have one
+
+
+class Policy:
+    """Base class of approach plugins. Subclasses set `approach`, `roles` and implement `infer`."""
+
+    approach: ClassVar[str]
+    roles: ClassVar[tuple[str, ...]]  # the ONNX models it needs, by manifest role
+
+    def __init__(self, name: str, folder: Path, manifest, models: dict[str, OnnxModel]):
+        self.name = name
+        self.folder = folder
+        self.manifest = manifest
+        self.models = models
+
+    @classmethod
+    def from_manifest(cls, folder: Path, manifest) -> "Policy":
+        missing = [r for r in cls.roles if r not in manifest.models]
+        if missing:
+            raise PolicyError(f"{folder / 'policy.toml'}: approach {cls.approach} needs models {missing}")
+        models = {role: OnnxModel(folder / manifest.models[role].file) for role in cls.roles}
+        return cls(manifest.name, folder, manifest, models)
+
+    def infer(self, images: np.ndarray, odom: np.ndarray) -> Outputs:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def step(self, image: np.ndarray, odom) -> Outputs:
+        """One frame: image (60, 108, 3) uint8 RGB, odom (2,) -> control (4,) and pose (4,) or None."""
+        if image.shape != IMAGE_SHAPE or image.dtype != np.uint8:
+            raise ValueError(f"policy {self.name}: image must be {IMAGE_SHAPE} uint8, got {image.shape} {image.dtype}")
+        out = self.infer(image[None], np.asarray(odom, dtype=np.float32).reshape(1, 2))
+        return Outputs(out.control[0], None if out.pose is None else out.pose[0])
+
+    def warm_up(self, steps: int = 5) -> None:
+        """Run a few frames so that the first real tick pays no allocation or graph set-up cost."""
+        frame = np.full(IMAGE_SHAPE, 128, dtype=np.uint8)
+        for _ in range(steps):
+            self.step(frame, (0.0, 0.0))
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name!r} from {self.folder}>"

@@ -1,0 +1,170 @@
+"""The tick loop against the simulated world, on a virtual clock."""
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from follower.config import parse_config
+from follower.daemon.runtime import Daemon
+from follower.sim.render import Renderer
+from tests.simflight import NanPolicy, SlowPolicy, TruePosePolicy, make_flight
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = Renderer()
+    yield r
+    r.close()
+
+
+def build(renderer, policies=None, config=None, seed=0):
+    flight, clock, camera, link = make_flight(renderer, seed)
+    policies = policies or {"truth": TruePosePolicy(flight)}
+    # A generous inference deadline: these tests are about the tick, not about how loaded the CI machine is.
+    config = config or parse_config(
+        {"daemon": {"inference_deadline_ms": 1000}, "policies": {"load": list(policies), "active": next(iter(policies))}}
+    )
+    records = []
+    daemon = Daemon(config, camera, link, policies, clock, on_tick=records.append)
+    return daemon, flight, clock, link, records
+
+
+async def fly(daemon, clock, seconds, script=()):
+    """Run the daemon for `seconds`, applying (time, callable) operator actions on the way."""
+    start = clock.now()
+
+    async def operator():
+        for at, action in script:
+            while clock.now() < start + at:
+                await asyncio.sleep(0)
+            action()
+
+    task = asyncio.ensure_future(operator())
+    await daemon.run(duration=seconds)
+    await task
+
+
+def test_starts_passive_and_sends_nothing(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    asyncio.run(fly(daemon, clock, 2.0))
+    assert len(records) == 60
+    assert {r.state for r in records} == {"passive"}
+    assert link.sent == 0 and all(r.command is None for r in records)
+
+
+def test_engaged_flies_every_tick_on_time_and_holds_the_user(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    asyncio.run(fly(daemon, clock, 12.0, [(0.5, lambda: daemon.request("engage"))]))
+    engaged = [r for r in records if r.state == "engaged"]
+    assert len(records) == 360 and daemon.stats.deadline_misses == 0
+    assert len(engaged) >= 330  # engage at 0.5 s plus the hold-off
+    times = np.array([r.time for r in records])
+    np.testing.assert_allclose(np.diff(times), 1 / 30, atol=1e-9)  # absolute deadlines: no drift
+    assert all(r.command is not None and r.output == "policy" for r in engaged)
+    pose = flight.truth()
+    assert abs(np.hypot(pose[0], pose[1]) - 1.5) < 0.3 and abs(np.arctan2(pose[1], pose[0])) < 0.3
+
+
+def test_switching_policies_mid_flight_loses_no_tick(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    other = TruePosePolicy(flight, name="other")
+    daemon.policies["other"] = other
+    script = [(0.2, lambda: daemon.request("engage")), (3.0, lambda: daemon.use("other")), (4.0, lambda: daemon.use("truth"))]
+    asyncio.run(fly(daemon, clock, 5.0, script))
+    assert [r.tick for r in records] == list(range(150))
+    engaged = [r for r in records if r.state == "engaged"]
+    assert all(r.command is not None for r in engaged)
+    names = [r.policy for r in engaged]
+    assert "other" in names and names[-1] == "truth"
+    switch = names.index("other")
+    assert engaged[switch].time - engaged[switch - 1].time == pytest.approx(1 / 30)
+    assert daemon.use("nope")[0] is False and daemon.active == "truth"
+
+
+def test_nan_output_holds_and_latches_after_repeats(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    daemon.policies["nan"] = NanPolicy(flight, "nan")
+    script = [(0.2, lambda: daemon.request("engage")), (2.0, lambda: daemon.use("nan")), (2.5, lambda: daemon.use("truth"))]
+    asyncio.run(fly(daemon, clock, 5.0, script))
+    during = [r for r in records if 2.05 < r.time - records[0].time < 2.45]
+    assert all(r.state == "hold" and r.command == [0.0, 0.0, 0.0, 0.0] for r in during)
+    assert "output_nonfinite" in during[0].faults
+    # Back on a good policy it stays in HOLD: repeated NaN latched, an operator must engage again.
+    assert records[-1].state == "hold" and "operator" in records[-1].reason
+
+
+def test_late_inference_sends_hover(renderer):
+    config = parse_config({"daemon": {"inference_deadline_ms": 25}, "policies": {"load": ["truth"], "active": "truth"}})
+    daemon, flight, clock, link, records = build(renderer, config=config)
+    daemon.policies["slow"] = SlowPolicy(flight, 0.06, "slow")  # deadline is 25 ms
+    script = [(0.2, lambda: daemon.request("engage")), (1.5, lambda: daemon.use("slow"))]
+    asyncio.run(fly(daemon, clock, 2.0, script))
+    slow = [r for r in records if r.policy == "slow"]
+    assert slow and all(r.command in (None, [0.0, 0.0, 0.0, 0.0]) for r in slow)
+    assert any("output_late" in r.faults for r in slow)
+    assert daemon.stats.late_inferences >= len(slow) - 1
+
+
+def test_frozen_camera_holds_then_resumes_after_holdoff(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    camera = daemon.camera
+    frozen = {"on": False, "frame": None}
+    real_latest = camera.latest
+
+    class FrozenCamera:
+        """The same simulated camera, but its stream can stall (as a frozen RTSP server does)."""
+
+        def latest(self):
+            if frozen["on"]:
+                return frozen["frame"]
+            frozen["frame"] = real_latest()
+            return frozen["frame"]
+
+        def close(self):
+            pass
+
+    daemon.camera = FrozenCamera()
+    script = [(0.2, lambda: daemon.request("engage")), (2.0, lambda: frozen.update(on=True)),
+              (3.0, lambda: frozen.update(on=False))]
+    asyncio.run(fly(daemon, clock, 5.0, script))
+    t0 = records[0].time
+    stale = [r for r in records if 2.3 < r.time - t0 < 3.0]
+    assert stale and all(r.state == "hold" and "frame_stale" in r.faults for r in stale)
+    assert records[-1].state == "engaged"  # fault gone for the hold-off: back on its own
+
+
+def test_outside_margin_hovers_and_needs_operator(renderer):
+    config = parse_config({"daemon": {"inference_deadline_ms": 1000}, "policies": {"load": ["truth"], "active": "truth"},
+                           "fence": {"x": [-0.6, 0.6], "margin": 0.1}})
+    daemon, flight, clock, link, records = build(renderer, config=config)
+    position = flight.drone.state.position
+
+    def push_out():  # as if a gust or a bad position estimate put the drone past the margin
+        position[0] = -1.0
+
+    def bring_back():
+        position[0] = 0.0
+
+    script = [(0.2, lambda: daemon.request("engage")), (2.0, push_out), (2.5, bring_back)]
+    asyncio.run(fly(daemon, clock, 4.0, script))
+    t0 = records[0].time
+    before = [r for r in records if 1.0 < r.time - t0 < 2.0]
+    outside = [r for r in records if 2.05 < r.time - t0 < 2.45]
+    after = [r for r in records if r.time - t0 > 3.5]
+    assert all(r.state == "engaged" for r in before)
+    assert all(min(r.command) >= -1.0 for r in before)
+    assert outside and all(r.state == "hold" and r.command == [0.0, 0.0, 0.0, 0.0] for r in outside)
+    assert "outside_margin" in outside[0].faults
+    # Inside again and fault-free, yet still holding: the latch waits for the operator.
+    assert after and all(r.state == "hold" and not r.faults for r in after)
+    assert daemon.request("engage")[0] is True
+
+
+def test_set_controller_parameter_live(renderer):
+    daemon, *_ = build(renderer)
+    assert daemon.set_param("controller.distance", 2.0) == (True, "controller.distance = 2.0")
+    assert daemon.controller.distance == 2.0
+    ok, message = daemon.set_param("controller.distance", -1)
+    assert not ok and "controller.distance" in message and daemon.controller.distance == 2.0
+    assert daemon.set_param("fence.margin", 0)[0] is False
