@@ -194,9 +194,11 @@ def test_several_people_each_where_predicted(renderer):
 def test_headwear_and_facing_change_only_the_head(renderer):
     cam = CameraState(x=-1.2, y=0.0, z=1.66, yaw=0.0)
     capped = PersonLook(**{**LOOK.__dict__, "headwear": "cap"})
+    # The same session draws (room, styles) with and without the cap: only the look differs.
+    renderer.new_session([capped], np.random.default_rng(11))
+    with_cap = renderer.render(Snapshot(camera=cam, people=(facing(capped, 0, 0, -1.2, 0),))).astype(int)
     renderer.new_session([LOOK], np.random.default_rng(11))
     bare = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.2, 0),))).astype(int)
-    with_cap = renderer.render(Snapshot(camera=cam, people=(facing(capped, 0, 0, -1.2, 0),))).astype(int)
     back = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.2, 0, turn=math.pi),))).astype(int)
     u, v = project(relative_pose(LOOK, facing(LOOK, 0, 0, -1.2, 0)[1], cam)[:3])
     r_px = focal_length_px() * 0.12 / 1.2
@@ -206,3 +208,18 @@ def test_headwear_and_facing_change_only_the_head(renderer):
         assert ys.size > 10  # the cap / the back of the head are visible
         # Everything that changed is on or right around the head.
         assert np.all(np.abs(xs + 0.5 - u) < 2.5 * r_px) and np.all(np.abs(ys + 0.5 - v) < 2.5 * r_px)
+
+
+def test_people_keep_their_slot_when_others_drop_out(renderer):
+    """A bystander who moves up in the snapshot's order keeps their style (their pool slot)."""
+    looks = [LOOK, TALL_CAP, SHORT_BAND]
+    renderer.new_session(looks, np.random.default_rng(12))
+    cam = CameraState(x=-2.0, y=0.0, z=1.6, yaw=0.0)
+    target = facing(LOOK, 0.0, 0.0, -2.0, 0.0)
+    second = facing(TALL_CAP, 1.5, 1.6, -2.0, 0.0)
+    third = facing(SHORT_BAND, 2.0, -1.6, -2.0, 0.0)
+    behind = facing(TALL_CAP, -4.0, 0.0, -2.0, 0.0)  # behind the camera: in the snapshot, not in view
+    all_three = renderer.render(Snapshot(camera=cam, people=(target, behind, third)))
+    two = renderer.render(Snapshot(camera=cam, people=(target, third)))
+    assert np.array_equal(all_three, two)  # the third person looks the same at index 2 or 1
+    assert not np.array_equal(two, renderer.render(Snapshot(camera=cam, people=(target, second))))

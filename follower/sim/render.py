@@ -393,13 +393,16 @@ class Renderer:
         self._rgb = np.empty((self._rh, self._rw, 3), dtype=np.uint8)
 
         self._slot_look: list[PersonLook | None] = [None] * self.max_people
+        self._look_slot: dict[PersonLook, int] = {}
         self._styles: list[dict] = []
         self.new_session([], np.random.default_rng(seed))
 
     # ----------------------------------------------------------------------------------------- session
     def new_session(self, looks, rng: np.random.Generator) -> None:
-        """Vary the room and the people's styles for a new session; `looks` are applied to slots in order.
+        """Vary the room and the people's styles for a new session; `looks` get pool slots in order.
 
+        A person keeps their slot (hence their style: hair length, sleeves, shoes) whenever their look
+        appears in a snapshot, whatever their index there; looks not given here take a free slot.
         Pixels after this depend only on this rng's draws and the snapshots rendered.
         """
         looks = list(looks)
@@ -418,8 +421,10 @@ class Renderer:
             for _ in range(self.max_people)
         ]
         self._slot_look = [None] * self.max_people
+        self._look_slot = {}
         for slot, look in enumerate(looks):
             self._apply_look(slot, look)
+            self._look_slot.setdefault(look, slot)
         self._randomise_room(rng)
         self._randomise_lights(rng)
 
@@ -543,9 +548,11 @@ class Renderer:
         people = snapshot.people
         if len(people) > self.max_people:
             raise ValueError(f"snapshot has {len(people)} people but the renderer's pool has {self.max_people}")
+        slots = self._assign_slots([look for look, _ in people])
+        placed = dict(zip(slots, people))
         for slot, (mb, mh) in enumerate(self._people):
-            if slot < len(people):
-                look, state = people[slot]
+            if slot in placed:
+                look, state = placed[slot]
                 if self._slot_look[slot] != look:
                     self._apply_look(slot, look)
                 drop = CROUCH_DROP * float(np.clip(state.crouch, 0.0, 1.0))
@@ -572,6 +579,26 @@ class Renderer:
         import cv2
 
         return cv2.resize(np.ascontiguousarray(frame), (self.width, self.height), interpolation=cv2.INTER_AREA)
+
+    def _assign_slots(self, looks) -> list[int]:
+        """A pool slot per person: their session slot if they have one, else a slot nobody claims."""
+        slots: list[int | None] = []
+        used = set()
+        for look in looks:
+            slot = self._look_slot.get(look)
+            if slot is None or slot in used:
+                slots.append(None)
+            else:
+                slots.append(slot)
+                used.add(slot)
+        claimed = set(self._look_slot.values())
+        spare = [s for s in range(self.max_people) if s not in used and s not in claimed]
+        spare += [s for s in range(self.max_people) if s not in used and s in claimed]
+        for i, slot in enumerate(slots):
+            if slot is None:
+                slots[i] = spare.pop(0)
+                used.add(slots[i])
+        return slots  # type: ignore[return-value]
 
     def _set_lights(self, lighting) -> None:
         m = self.model
