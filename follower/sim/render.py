@@ -83,6 +83,25 @@ _HEAD_PARTS = {
 }
 
 
+def _gl_context_class():
+    """The GL context for MUJOCO_GL, even when mujoco was imported before this module set it
+    (mujoco picks its `GLContext` at import time, and the glfw default fails headless)."""
+    backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    try:
+        if backend == "egl":
+            from mujoco.egl import GLContext
+        elif backend == "osmesa":
+            from mujoco.osmesa import GLContext
+        else:
+            GLContext = mujoco.GLContext
+    except ImportError as err:
+        raise RuntimeError(
+            f"cannot open a headless OpenGL context (MUJOCO_GL={backend}): {err}; "
+            "install the Debian packages with `bash scripts/system-deps.sh`"
+        ) from err
+    return GLContext
+
+
 def _fmt(values) -> str:
     return " ".join(f"{v:.6g}" for v in values)
 
@@ -378,7 +397,7 @@ class Renderer:
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
         self._glow_mat = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, "glow")
 
-        self._gl = mujoco.GLContext(self._rw, self._rh)
+        self._gl = _gl_context_class()(self._rw, self._rh)
         self._gl.make_current()
         self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_50)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
