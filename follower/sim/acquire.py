@@ -159,7 +159,7 @@ def record_session(
     )
 
 
-def test_split(config: AcquireConfig) -> list[str]:
+def default_test_sessions(config: AcquireConfig) -> list[str]:
     """The default test sessions: `test_sessions` whole sessions drawn from the seed (never all)."""
     n = min(config.test_sessions, max(0, config.users - 2))
     rng = np.random.default_rng(np.random.SeedSequence([int(config.seed), 7_357]))
@@ -251,7 +251,7 @@ def acquire(
         "minutes": float(config.minutes),
         "fps": FPS,
         "supersample": int(config.supersample),
-        "test_sessions": json.dumps(test_split(config)),
+        "test_sessions": json.dumps(default_test_sessions(config)),
         "split": "test: whole sessions in test_sessions; validation: follower.learn.dataset.split "
         "(val_mode='frames' draws 13k random training frames as the paper did; 'sessions' holds out users)",
     }

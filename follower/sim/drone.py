@@ -43,7 +43,7 @@ class DroneParams:
     vz_max: float = 1.0  # m/s
     tau_wz: float = 0.15  # s
     wz_max: float = 1.75  # rad/s; the authors' code scales yaw commands by 1.75 rad/s
-    gust_std: float = 0.12  # m/s^2, stationary std of the horizontal disturbance
+    gust_std: float = 0.06  # m/s^2, stationary std of the horizontal disturbance (indoors: draughts, rotor wash)
     gust_time: float = 0.6  # s, correlation time of the disturbance
     yaw_noise: float = 0.03  # rad/s, std of a yaw-rate disturbance
     z_noise: float = 0.02  # m/s, std of a climb-rate disturbance
@@ -175,4 +175,7 @@ class Drone:
             lagged = self._past_v[0][1]
             self._odom = self._odom_scale * lagged + self._odom_bias + self.rng.normal(0.0, p.odom_noise, 2)
             self._odom_t = s.t
-            self._next_odom = s.t + max(0.05, p.odom_period + p.odom_jitter * float(self.rng.standard_normal()))
+            # Scheduled from the previous due time, not from this tick, so the mean rate stays 1/period.
+            self._next_odom = max(self._next_odom, s.t - p.odom_period) + max(
+                0.05, p.odom_period + p.odom_jitter * float(self.rng.standard_normal())
+            )
