@@ -195,6 +195,14 @@ def _scene_xml(max_people: int, width: int, height: int) -> str:
             f'<geom name="poster{i}_fig" type="plane" size="0.2 0.15 0.5" pos="0 0 0.01" material="matte" rgba="0.3 0.3 0.6 1"/>'
             "</body>"
         )
+    # Ceiling lamps: glowing panels where the overhead lights hang (the light itself is invisible).
+    for i in range(2):
+        body.append(
+            f'<body name="lamp{i}" mocap="true" pos="0 0 {HIDDEN_Z}">'
+            f'<geom name="lamp{i}_panel" type="plane" size="0.6 0.3 0.5" pos="0 0 -0.012" xyaxes="1 0 0 0 -1 0" material="glow" rgba="1 1 0.95 1"/>'
+            f'<geom name="lamp{i}_rim" type="plane" size="0.64 0.34 0.5" pos="0 0 -0.006" xyaxes="1 0 0 0 -1 0" material="matte" rgba="0.6 0.6 0.6 1"/>'
+            "</body>"
+        )
     body.append(
         f'<body name="door" mocap="true" pos="0 0 {HIDDEN_Z}">'
         f'<geom name="door_leaf" type="plane" size="0.45 1.0 0.5" pos="0 0 0.005" material="matte" rgba="0.5 0.35 0.2 1"/>'
@@ -394,6 +402,7 @@ class Renderer:
             for g in (*body_geoms.values(), *head_geoms.values()):
                 m.geom_sameframe[g] = 0
         self._glow_geoms = [self._gid(f"window{i}_glass") for i in range(N_WINDOWS)]
+        self._lamp_geoms = [self._gid(f"lamp{i}_panel") for i in range(2)]
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
         self._glow_mat = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, "glow")
 
@@ -544,12 +553,15 @@ class Renderer:
         level = float(rng.uniform(0.75, 1.15))
         for k, lid in enumerate(self._lid[:2]):
             x = (-2.0 if k == 0 else 2.0) + float(rng.uniform(-1.0, 1.0))
-            m.light_pos[lid] = (x, float(rng.uniform(-1.5, 1.5)), ROOM_HEIGHT - 0.05)
-        self._base_diffuse = np.array([tint * 0.42 * level, tint * 0.42 * level, tint * 0.38 * level, tint * 0.38 * level])
+            y = float(rng.uniform(-1.5, 1.5))
+            m.light_pos[lid] = (x, y, ROOM_HEIGHT - 0.05)
+            self.data.mocap_pos[self._mocap(f"lamp{k}")] = (x, y, ROOM_HEIGHT)
+            self.data.mocap_quat[self._mocap(f"lamp{k}")] = _quat_yaw(float(rng.choice([0.0, math.pi / 2])))
+        self._base_diffuse = np.array([tint * 0.36 * level, tint * 0.36 * level, tint * 0.38 * level, tint * 0.38 * level])
         # Fixed-function spot lights cut their ambient term outside the cone, so indirect light (what
         # the walls bounce around) goes into the headlight's ambient, which has no cone; the headlight's
         # diffuse stays 0 so nothing depends on the camera's pose.
-        self._base_ambient = np.array([tint * 0.17 * level, tint * 0.17 * level, tint * 0.07, tint * 0.07])
+        self._base_ambient = np.array([tint * 0.19 * level, tint * 0.19 * level, tint * 0.07, tint * 0.07])
         self._base_specular = np.full((4, 3), 0.08)
 
     def _set_texture(self, name: str, pixels: np.ndarray) -> None:
@@ -643,6 +655,9 @@ class Renderer:
                 aim = np.array([0.0, 0.0, -1.0])
             m.light_dir[lid] = aim / np.linalg.norm(aim)
         m.geom_rgba[self._glow_geoms] = self._window_rgba * np.array([scale, scale, scale, 1.0])
+        for k, g in enumerate(self._lamp_geoms):
+            level = scale if on[k] else 0.0
+            m.geom_rgba[g] = (0.25 + 0.75 * level, 0.25 + 0.75 * level, 0.24 + 0.71 * level, 1.0)
         screen = SCREEN_DARK_FACTOR if lighting.dark else 1.0
         m.geom_rgba[self._screen_geoms] = self._screen_rgba * np.array([screen, screen, screen, 1.0])
 
@@ -709,7 +724,7 @@ def _floor_texture(rng, kind: str) -> np.ndarray:
         grain = cv2_resize_rows(rng.normal(0, 0.05, (n, 8)).astype(np.float32), n)
         img *= (1.0 + grain)[..., None]
     elif kind == "tiles":
-        base = np.array(rng.uniform(0.45, 0.85, 3)) if rng.random() < 0.5 else np.full(3, rng.uniform(0.5, 0.85))
+        base = np.array(rng.uniform(0.35, 0.7, 3)) if rng.random() < 0.5 else np.full(3, rng.uniform(0.4, 0.72))
         img = np.tile(base, (n, n, 1)).astype(np.float32)
         step = n // 4
         img[::step] *= 0.65
