@@ -41,6 +41,8 @@ import zmq
 import zmq.auth
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, TypeAdapter, ValidationError
 
+from follower.daemon.jsonable import dumps
+
 log = logging.getLogger(__name__)
 
 MAX_REQUEST = 4096  # bytes: larger requests get an error reply
@@ -140,23 +142,8 @@ def parse_request(raw: bytes) -> dict:
 # -- JSON out -----------------------------------------------------------------------------------
 
 
-def _plain(obj: Any) -> Any:
-    """JSON-ready copy: non-finite floats become null (strict JSON has no NaN), numpy becomes lists."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if hasattr(obj, "tolist"):  # numpy arrays and scalars
-        return _plain(obj.tolist())
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def to_json(obj: Any) -> bytes:
-    return json.dumps(_plain(obj), allow_nan=False, separators=(",", ":")).encode()
+    return dumps(obj)
 
 
 def error(message: str) -> dict:
