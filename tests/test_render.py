@@ -223,3 +223,66 @@ def test_people_keep_their_slot_when_others_drop_out(renderer):
     two = renderer.render(Snapshot(camera=cam, people=(target, third)))
     assert np.array_equal(all_three, two)  # the third person looks the same at index 2 or 1
     assert not np.array_equal(two, renderer.render(Snapshot(camera=cam, people=(target, second))))
+
+
+def test_renders_from_another_thread(renderer):
+    """The daemon's simulated camera may render from a worker thread (EGL binds contexts to threads)."""
+    import threading
+
+    renderer.new_session([LOOK], np.random.default_rng(13))
+    snap = Snapshot(camera=CameraState(x=-1.5, y=0.0, z=1.6, yaw=0.0), people=(facing(LOOK, 0, 0, -1.5, 0),))
+    here = renderer.render(snap)
+    out = {}
+
+    def work():
+        try:
+            out["image"] = renderer.render(snap)
+        except Exception as err:  # reported below, with the error
+            out["error"] = err
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert "error" not in out, out.get("error")
+    assert np.array_equal(out["image"], here)
+
+
+SUBPROCESS_RENDER = """
+import sys, numpy as np
+sys.path.insert(0, {tests!r})
+from test_render import LOOK, facing
+from follower.sim.render import Renderer
+from follower.sim.state import CameraState, Snapshot
+r = Renderer(max_people=4, seed=0)
+r.new_session([LOOK], np.random.default_rng(14))
+snap = Snapshot(camera=CameraState(x=-1.3, y=0.2, z=1.6, yaw=0.1), people=(facing(LOOK, 0, 0, -1.3, 0.2),))
+np.save(sys.argv[1], r.render(snap))
+"""
+
+
+def test_same_pixels_in_another_process(renderer, tmp_path):
+    """Acquisition workers are separate processes: a seed must give the same bytes in any of them."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "frame.npy"
+    code = SUBPROCESS_RENDER.format(tests=os.path.dirname(__file__))
+    subprocess.run([sys.executable, "-c", code, str(out)], check=True, timeout=60)
+    renderer.new_session([LOOK], np.random.default_rng(14))
+    snap = Snapshot(camera=CameraState(x=-1.3, y=0.2, z=1.6, yaw=0.1), people=(facing(LOOK, 0, 0, -1.3, 0.2),))
+    assert np.array_equal(np.load(out), renderer.render(snap))
+
+
+def test_bad_requests_are_refused():
+    r = Renderer(max_people=1, seed=0)
+    try:
+        with pytest.raises(ValueError, match="pool has 1"):
+            r.new_session([LOOK, TALL_CAP], np.random.default_rng(0))
+        cam = CameraState(x=-1.5, y=0.0, z=1.6, yaw=0.0)
+        with pytest.raises(ValueError, match="pool has 1"):
+            r.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.5, 0), facing(TALL_CAP, 1, 1, -1.5, 0))))
+    finally:
+        r.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        r.render(Snapshot(camera=cam, people=()))

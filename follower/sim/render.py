@@ -13,11 +13,14 @@ position is where the head lands in the image.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import threading
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must precede the mujoco import
 
+import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -100,6 +103,14 @@ def _gl_context_class():
             "install the Debian packages with `bash scripts/system-deps.sh`"
         ) from err
     return GLContext
+
+
+def _release_current(gl) -> None:
+    """Unbind `gl` from this thread (EGL only; other backends rebind freely)."""
+    if type(gl).__module__.startswith("mujoco.egl"):
+        import mujoco.egl as egl
+
+        egl.EGL.eglMakeCurrent(egl.EGL_DISPLAY, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_CONTEXT)
 
 
 def _fmt(values) -> str:
@@ -404,12 +415,12 @@ class Renderer:
         self._glow_geoms = [self._gid(f"window{i}_glass") for i in range(N_WINDOWS)]
         self._lamp_geoms = [self._gid(f"lamp{i}_panel") for i in range(2)]
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
-        self._glow_mat = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, "glow")
 
+        self._lock = threading.Lock()
         self._gl = _gl_context_class()(self._rw, self._rh)
-        self._gl.make_current()
-        self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_50)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        with self._current():
+            self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_50)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._scene = mujoco.MjvScene(m, maxgeom=1000)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
             self._scene.flags[flag] = 0
@@ -569,8 +580,8 @@ class Renderer:
         t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, name)
         adr, w, h, c = m.tex_adr[t], m.tex_width[t], m.tex_height[t], m.tex_nchannel[t]
         m.tex_data[adr : adr + w * h * c] = np.ascontiguousarray(pixels[:h, :w, :c]).reshape(-1)
-        self._gl.make_current()
-        mujoco.mjr_uploadTexture(m, self._ctx, t)
+        with self._current():
+            mujoco.mjr_uploadTexture(m, self._ctx, t)
 
     # ------------------------------------------------------------------------------------------ render
     def render(self, snapshot: Snapshot) -> np.ndarray:
@@ -600,16 +611,14 @@ class Renderer:
         self._set_lights(snapshot.lighting)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
-        self._gl.make_current()
-        mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
-        mujoco.mjr_render(self._viewport, self._scene, self._ctx)
-        mujoco.mjr_readPixels(self._rgb, None, self._viewport, self._ctx)
-        frame = self._rgb[::-1]  # GL rows run bottom-up
-        if (self.height, self.width) == IMAGE_SHAPE[:2]:
-            return preprocess(frame, color="rgb")
-        import cv2
-
-        return cv2.resize(np.ascontiguousarray(frame), (self.width, self.height), interpolation=cv2.INTER_AREA)
+        with self._current():
+            mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            mujoco.mjr_render(self._viewport, self._scene, self._ctx)
+            mujoco.mjr_readPixels(self._rgb, None, self._viewport, self._ctx)
+            frame = self._rgb[::-1]  # GL rows run bottom-up
+            if (self.height, self.width) == IMAGE_SHAPE[:2]:
+                return preprocess(frame, color="rgb")
+            return cv2.resize(np.ascontiguousarray(frame), (self.width, self.height), interpolation=cv2.INTER_AREA)
 
     def _assign_slots(self, looks) -> list[int]:
         """A pool slot per person: their session slot if they have one, else a slot nobody claims."""
@@ -661,12 +670,31 @@ class Renderer:
         screen = SCREEN_DARK_FACTOR if lighting.dark else 1.0
         m.geom_rgba[self._screen_geoms] = self._screen_rgba * np.array([screen, screen, screen, 1.0])
 
+    @contextlib.contextmanager
+    def _current(self):
+        """The GL context, current in this thread for the block only: an EGL context current in one
+        thread cannot be made current in another, and callers may render from a worker thread."""
+        with self._lock:
+            if getattr(self, "_ctx", "") is None:
+                raise RuntimeError("the renderer is closed")
+            self._gl.make_current()
+            try:
+                yield
+            finally:
+                _release_current(self._gl)
+
     def close(self) -> None:
         if getattr(self, "_ctx", None) is not None:
-            self._gl.make_current()
-            self._ctx.free()
+            with self._current():
+                self._ctx.free()
             self._ctx = None
             self._gl.free()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: GL may be gone already
+            pass
 
     def __enter__(self):
         return self
@@ -699,8 +727,6 @@ def _rgb_jitter(rng, rgb, amount):
 
 def _noise(rng, size, scale):
     """Smooth-ish noise: coarse random grid upsampled, plus fine grain."""
-    import cv2
-
     coarse = rng.normal(0, 1, (size // 16, size // 16)).astype(np.float32)
     smooth = cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC)
     return scale * smooth + 0.3 * scale * rng.normal(0, 1, (size, size)).astype(np.float32)
@@ -721,7 +747,7 @@ def _floor_texture(rng, kind: str) -> np.ndarray:
             img[r * rows] *= 0.6
             cut = int(rng.integers(0, n))
             img[r * rows:(r + 1) * rows, cut] *= 0.6
-        grain = cv2_resize_rows(rng.normal(0, 0.05, (n, 8)).astype(np.float32), n)
+        grain = cv2.resize(rng.normal(0, 0.05, (n, 8)).astype(np.float32), (n, n), interpolation=cv2.INTER_LINEAR)
         img *= (1.0 + grain)[..., None]
     elif kind == "tiles":
         base = np.array(rng.uniform(0.35, 0.7, 3)) if rng.random() < 0.5 else np.full(3, rng.uniform(0.4, 0.72))
@@ -735,12 +761,6 @@ def _floor_texture(rng, kind: str) -> np.ndarray:
         img = np.tile(base, (n, n, 1)).astype(np.float32)
         img *= (1.0 + _noise(rng, n, 0.08))[..., None]
     return _to_u8(img)
-
-
-def cv2_resize_rows(a: np.ndarray, n: int) -> np.ndarray:
-    import cv2
-
-    return cv2.resize(a, (n, n), interpolation=cv2.INTER_LINEAR)
 
 
 def _wall_texture(rng) -> np.ndarray:
