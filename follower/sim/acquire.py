@@ -29,6 +29,7 @@ from follower.core.controller import control
 from follower.core.types import IMAGE_SHAPE
 from follower.learn.dataset import Session, write_dataset
 from follower.sim.artifacts import KINDS, Artifacts
+from follower.sim.person import HEADWEAR
 from follower.sim.state import project, projected_radius_px, relative_pose
 from follower.sim.world import World
 
@@ -82,7 +83,8 @@ def record_session(
 ) -> Session:
     """Simulate and render one session. `progress(n)` is called with frame counts as they are done."""
     ss = session_seed(config.seed, index)
-    world = World(ss)
+    # Headwear cycles with the session index so that every kind is well represented (5 each of 15).
+    world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)])
     renderer.new_session(world.looks, np.random.default_rng(world.render_seed))
     artifacts = Artifacts(np.random.default_rng(world.artifact_seed))
     n = config.frames
@@ -157,6 +159,18 @@ def record_session(
         t=t,
         attrs=attrs,
     )
+
+
+def code_digest() -> str:
+    """SHA-256 over the simulator's sources: which world and renderer made a file (provenance)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    here = Path(__file__).parent
+    for name in ("state.py", "person.py", "drone.py", "world.py", "artifacts.py", "render.py", "acquire.py"):
+        f = here / name
+        h.update(name.encode() + b"\0" + (f.read_bytes() if f.exists() else b"") + b"\0")
+    return h.hexdigest()
 
 
 def default_test_sessions(config: AcquireConfig) -> list[str]:
@@ -251,6 +265,7 @@ def acquire(
         "minutes": float(config.minutes),
         "fps": FPS,
         "supersample": int(config.supersample),
+        "code_sha256": code_digest(),
         "test_sessions": json.dumps(default_test_sessions(config)),
         "split": "test: whole sessions in test_sessions; validation: follower.learn.dataset.split "
         "(val_mode='frames' draws 13k random training frames as the paper did; 'sessions' holds out users)",

@@ -74,9 +74,11 @@ class LightingSchedule:
 
     def step(self, dt: float) -> None:
         for i in range(2):
-            if self._event(1 / 45, dt):
+            # Lights go off less often than they come back on: overheads are on about 80% of the
+            # time, spots about 60%, so sessions are mostly lit, with dim stretches.
+            if self._event(1 / 15 if not self.overhead[i] else 1 / 60, dt):
                 self.overhead[i] = not self.overhead[i]
-            if self._event(1 / 30, dt):
+            if self._event(1 / 20 if not self.spot[i] else 1 / 30, dt):
                 self.spot[i] = not self.spot[i]
             if self._event(1 / 8, dt):
                 self.spot_goal[i] = self._random_spot_pos()
@@ -209,12 +211,13 @@ class World:
         *,
         n_bystanders: int | None = None,
         look: PersonLook | None = None,
+        headwear: str | None = None,
         drone_params: DroneParams = DroneParams(),
     ):
         (s_look, s_motion, s_by, s_light, s_drone, s_acq, self.render_seed, self.artifact_seed) = seed_seq.spawn(8)
         rng_look = np.random.default_rng(s_look)
         rng_by = np.random.default_rng(s_by)
-        self.look = look if look is not None else sample_look(rng_look)
+        self.look = look if look is not None else sample_look(rng_look, headwear=headwear)
         motion_rng = np.random.default_rng(s_motion)
         x, y = motion_rng.uniform(-2.5, 2.5, 2)
         yaw = float(motion_rng.uniform(-math.pi, math.pi))
