@@ -72,6 +72,9 @@ _HEAD_PARTS = {
     "head": "ellipsoid",
     "hair": "ellipsoid",
     "hair_long": "ellipsoid",
+    "bun": "sphere",
+    "beard": "ellipsoid",
+    "glasses": "capsule",
     "ear_l": "ellipsoid",
     "ear_r": "ellipsoid",
     "eye_l": "sphere",
@@ -331,10 +334,11 @@ def _person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     hair_front = style["hair_front"]
     hx = (a + hair_front) / 2.0 + 0.01
     head["hair"] = ((-(hx - hair_front), 0, 0.018), unit, (hx, b + 0.008, c + 0.008))
-    if style["long_hair"]:
-        head["hair_long"] = ((-0.05, 0, -0.1), unit, (0.07, b + 0.01, 0.16))
-    else:
-        head["hair_long"] = hidden
+    hair = style["hair"]
+    head["hair_long"] = ((-0.05, 0, -0.1), unit, (0.07, b + 0.01, 0.16)) if hair == "long" else hidden
+    head["bun"] = ((-0.1, 0, 0.06), unit, (0.045, 0, 0)) if hair == "bun" else hidden
+    # A beard wraps the chin and jaw (it must stand out of the head's surface there: x = 0.08 at z = -0.07).
+    head["beard"] = ((0.042, 0, -0.072), unit, (0.052, b - 0.012, 0.05)) if style["beard"] else hidden
     head["ear_l"] = ((-0.005, b - 0.005, 0.0), unit, (0.02, 0.012, 0.032))
     head["ear_r"] = ((-0.005, -(b - 0.005), 0.0), unit, (0.02, 0.012, 0.032))
 
@@ -353,6 +357,11 @@ def _person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     mz = -0.058
     mx = on_surface(0.0, mz) - 0.004
     head["mouth"] = _capsule((mx, 0.022, mz), (mx, -0.022, mz), 0.008)
+    if style["glasses"]:
+        gx = ex + 0.014
+        head["glasses"] = _capsule((gx - 0.004, eye_y + 0.03, eye_z + 0.004), (gx - 0.004, -(eye_y + 0.03), eye_z + 0.004), 0.007)
+    else:
+        head["glasses"] = hidden
     if look.headwear == "cap":
         # The crown must enclose the hair's top (centre 0.018 + semi 0.126 = 0.144 above the centre).
         head["cap"] = ((-0.008, 0, 0.06), unit, (a + 0.012, b + 0.014, 0.092))
@@ -453,7 +462,9 @@ class Renderer:
                 "girth": float(rng.uniform(0.9, 1.15)),
                 "arm_spread": float(rng.uniform(0.0, 0.08)),
                 "hair_front": float(rng.uniform(-0.02, 0.03)),
-                "long_hair": bool(rng.random() < 0.3),
+                "hair": str(rng.choice(["short", "long", "bun"], p=[0.6, 0.28, 0.12])),
+                "beard": bool(rng.random() < 0.15),
+                "glasses": bool(rng.random() < 0.25),
                 "sleeves": bool(rng.random() < 0.7),
                 "shoes": tuple(float(v) for v in rng.uniform(0.05, 0.35, 3)),
             }
@@ -484,7 +495,8 @@ class Renderer:
             "arm_l": sleeve, "arm_r": sleeve, "hand_l": look.skin, "hand_r": look.skin,
             "leg_l": look.trousers, "leg_r": look.trousers, "shoe_l": style["shoes"], "shoe_r": style["shoes"],
             "neck": look.skin,
-            "head": look.skin, "hair": look.hair, "hair_long": look.hair,
+            "head": look.skin, "hair": look.hair, "hair_long": look.hair, "bun": look.hair,
+            "beard": _shade(look.hair, 0.9), "glasses": (0.05, 0.05, 0.06),
             "ear_l": _shade(look.skin, 0.92), "ear_r": _shade(look.skin, 0.92),
             "eye_l": (0.08, 0.06, 0.05), "eye_r": (0.08, 0.06, 0.05),
             "brow_l": _shade(look.hair, 0.8), "brow_r": _shade(look.hair, 0.8),
