@@ -209,3 +209,15 @@ def test_log_survives_sigkill_to_its_last_complete_chunk(tmp_path):
     assert ticks == list(range(len(ticks)))  # a prefix, nothing torn or out of order
     assert len(ticks) >= flushed[-1]  # everything up to the last flush reported
     assert len(frames) == len(ticks) and all(f.shape == (60, 108, 3) for f in frames)
+
+
+def test_bad_frames_and_odd_values_do_not_break_the_log(tmp_path):
+    path = tmp_path / "f.mcap"
+    with FlightLog(path) as log:
+        log.tick({"tick": 0, "obj": object(), "set": {1}}, np.full((60, 108, 3), np.nan, np.float32), 0)
+        log.tick({"tick": 1}, np.zeros((60, 108), np.uint8), 1)
+        log.tick({"tick": 2}, frame_for(2), 2)
+    assert log.frames_skipped == 2
+    messages = list(read_flight(path))
+    assert [topic for topic, _, _ in messages] == [TICK, TICK, TICK, FRAME]
+    assert messages[0][2]["obj"].startswith("<object object")

@@ -209,6 +209,13 @@ def test_recovers_after_exactly_the_holdoff():
     assert d.transitions[0].reason == "faults clear for 500 ms"
 
 
+def test_reason_in_hold_follows_the_current_fault():
+    sup = engaged(10.0)
+    sup.step(10.1, good(10.1, frame_black=True))
+    d = sup.step(10.2, good(10.2, output_late=True))
+    assert d.state is State.HOLD and "deadline" in d.reason and d.transitions == []
+
+
 def test_fault_returning_during_holdoff_restarts_it():
     sup = engaged(10.0)
     sup.step(10.1, good(10.1, output_late=True))

@@ -232,6 +232,8 @@ class Supervisor:
                 self._go(now, State.HOLD, f"{'; '.join(serious)}: needs an operator engage")
             elif found and self.state is State.ENGAGED:
                 self._go(now, State.HOLD, "; ".join(self.fault_details))
+            elif found and self._auto_resume:
+                self.reason = "; ".join(self.fault_details)  # HOLD waiting: say what it waits for
             elif self.state is State.HOLD and self._auto_resume and self._held_off(now):
                 self._go(now, State.ENGAGED, f"faults clear for {self.holdoff * 1000:.0f} ms")
 

@@ -14,6 +14,9 @@ written). A SIGKILL therefore loses at most the chunk in progress; the summary a
 `close()` writes are then missing, and `read_flight` reads such a file up to its last complete
 chunk. (A power cut can lose what the OS had not yet written; fsync=True syncs every chunk.)
 
+Write errors (a full disk) raise OSError from tick(); the caller decides whether flying on without
+a log is acceptable.
+
 Cost per tick: a JSON encode (tens of microseconds) and, with frames, a JPEG encode of 108x60 (about
 0.1 ms); every flush a zstd compression of the chunk (about a millisecond for half a second of log).
 """
@@ -162,6 +165,7 @@ class FlightLog:
         self._pending_bytes = 0
         self._last_flush_ns: int | None = None
         self.ticks = 0
+        self.frames_skipped = 0
         self.closed = False
 
     def _channel(self, topic: str, schema: dict) -> int:
@@ -186,7 +190,11 @@ class FlightLog:
         log_time_ns = int(log_time_ns)
         self._add(TICK, dumps(record), log_time_ns)
         if self.frames and frame is not None:
-            self._add(FRAME, self._image(frame, log_time_ns), log_time_ns)
+            image = self._image(frame, log_time_ns)
+            if image is None:
+                self.frames_skipped += 1  # a corrupt frame is the supervisor's business, not a log crash
+            else:
+                self._add(FRAME, image, log_time_ns)
         self.ticks += 1
         self._maybe_flush(log_time_ns)
 
@@ -196,12 +204,16 @@ class FlightLog:
         self._add(TRANSITION, dumps(plain(record)), log_time_ns)
         self._maybe_flush(log_time_ns)
 
-    def _image(self, frame: np.ndarray, log_time_ns: int) -> bytes:
+    def _image(self, frame: np.ndarray, log_time_ns: int) -> bytes | None:
+        """The frame as a CompressedImage message, or None if it is not an RGB uint8 image."""
         cv2 = self._cv2
-        rgb = np.ascontiguousarray(frame, dtype=np.uint8)
-        ok, jpeg = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not (isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3
+                and frame.shape[2] == 3 and frame.shape[0] > 0 and frame.shape[1] > 0):
+            return None
+        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(frame[..., ::-1]),
+                                [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
-            raise ValueError(f"cannot encode a frame of shape {frame.shape} as JPEG")
+            return None
         sec, nsec = divmod(log_time_ns, 1_000_000_000)
         return dumps({
             "timestamp": {"sec": sec, "nsec": nsec},

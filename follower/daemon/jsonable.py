@@ -33,4 +33,6 @@ def plain(obj: Any) -> Any:
 
 
 def dumps(obj: Any) -> bytes:
-    return json.dumps(plain(obj), allow_nan=False, separators=(",", ":")).encode()
+    # default=repr: an object nobody taught us to encode is logged as its repr rather than failing
+    # the tick (or the console reply) that carried it.
+    return json.dumps(plain(obj), allow_nan=False, separators=(",", ":"), default=repr).encode()
