@@ -417,3 +417,10 @@ def test_create_keys_keeps_an_existing_server_key(tmp_path):
 def test_cli_with_unreadable_keys_exits_1(tmp_path, capsys):
     assert main(["console", "status", "--endpoint", "tcp://127.0.0.1:1", "--keys", str(tmp_path)]) == 1
     assert "cannot load CURVE keys" in capsys.readouterr().err
+
+
+def test_taken_port_raises_oserror_naming_the_endpoint(served):
+    taken = ConsoleSection(command=served.server.command_endpoint, status="tcp://127.0.0.1:*")
+    with pytest.raises(OSError, match="cannot bind the console to tcp://127.0.0.1:"):
+        ConsoleServer(taken, Recorder())
+    assert ask(served.server.command_endpoint, {"cmd": "status"})["ok"]  # the first server is unharmed

@@ -210,7 +210,8 @@ def create_keys(out_dir: str | Path, client: str = "client", force: bool = False
 
 
 class ConsoleServer:
-    """Binds config.command (REP) and config.status (PUB); see the module docstring.
+    """Binds config.command (REP) and config.status (PUB); see the module docstring. A bind that
+    fails (port taken, bad address) raises OSError naming the endpoint.
 
     `handler(request: dict) -> dict` is called with a validated request; its dict is the reply
     ("ok": true is added when it does not say).
@@ -239,16 +240,23 @@ class ConsoleServer:
                 self.auth.configure_curve(domain="*", location=str(config.curve_authorized_keys))
             self.rep = self._socket(zmq.REP, curve and (public, secret))
             self.rep.setsockopt(zmq.MAXMSGSIZE, MAX_WIRE)
-            self.rep.bind(config.command)
+            self._bind(self.rep, config.command)
             self.pub = self._socket(zmq.PUB, curve and (public, secret))
             self.pub.setsockopt(zmq.SNDHWM, 50)  # a slow subscriber loses status, never stalls us
             self.pub.setsockopt(zmq.MAXMSGSIZE, 1024)  # subscribers send only subscriptions
-            self.pub.bind(config.status)
+            self._bind(self.pub, config.status)
         except BaseException:
             self.close()
             raise
         self.command_endpoint = self.rep.getsockopt_string(zmq.LAST_ENDPOINT)
         self.status_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    @staticmethod
+    def _bind(sock: zmq.Socket, endpoint: str) -> None:
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as exc:  # as OSError, so "port taken" is handled like any socket error
+            raise OSError(exc.errno, f"cannot bind the console to {endpoint}: {exc.strerror}") from exc
 
     def _socket(self, kind: int, keys) -> zmq.Socket:
         sock = self.context.socket(kind)
