@@ -40,6 +40,7 @@ _STANDING = PersonState(x=0.0, y=0.0, body_yaw=0.0, head_yaw=0.0, crouch=0.0)
 ROOM_HALF = 5.0  # m: the room spans [-5, 5] x [-5, 5]
 ROOM_HEIGHT = 3.0  # m
 HIDDEN_Z = -50.0  # m: where unused bodies and hidden geoms go (below the opaque floor)
+HIDDEN_GROUP = 5  # geom group the renderer never draws: hidden geoms cost nothing per frame
 
 # Head ellipsoid semi-axes (front, side, up); their mean is about HEAD_RADIUS.
 HEAD_SEMI = (0.100, 0.082, 0.118)
@@ -421,6 +422,11 @@ class Renderer:
         for body_geoms, head_geoms in self._person_geoms:
             for g in (*body_geoms.values(), *head_geoms.values()):
                 m.geom_sameframe[g] = 0
+        # Per slot: its geom ids and the group each gets while the slot is in use (hidden parts: none).
+        self._slot_geoms = [
+            (np.array([*bg.values(), *hg.values()]), np.zeros(len(bg) + len(hg), dtype=m.geom_group.dtype))
+            for bg, hg in self._person_geoms
+        ]
         self._glow_geoms = [self._gid(f"window{i}_glass") for i in range(N_WINDOWS)]
         self._lamp_geoms = [self._gid(f"lamp{i}_panel") for i in range(2)]
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
@@ -434,6 +440,8 @@ class Renderer:
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
             self._scene.flags[flag] = 0
         self._opt = mujoco.MjvOption()
+        self._opt.geomgroup[:] = 1
+        self._opt.geomgroup[HIDDEN_GROUP] = 0
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "front")
@@ -489,6 +497,9 @@ class Renderer:
                 m.geom_pos[g] = pos
                 m.geom_quat[g] = quat
                 m.geom_size[g] = size
+        ids, groups = self._slot_geoms[slot]
+        groups[:] = [HIDDEN_GROUP if layout[name][0][2] == HIDDEN_Z else 0
+                     for layout, names in ((body, body_geoms), (head, head_geoms)) for name in names]
         sleeve = look.shirt if style["sleeves"] else look.skin
         colours = {
             "torso": look.shirt, "shoulders": look.shirt, "pelvis": look.trousers,
@@ -614,9 +625,12 @@ class Renderer:
                 d.mocap_quat[mb] = _quat_yaw(state.body_yaw)
                 d.mocap_pos[mh] = head_centre(look, state)
                 d.mocap_quat[mh] = _quat_yaw(state.head_yaw)
+                ids, groups = self._slot_geoms[slot]
+                m.geom_group[ids] = groups
             else:
                 d.mocap_pos[mb] = (0.0, 0.0, HIDDEN_Z)
                 d.mocap_pos[mh] = (0.0, 0.0, HIDDEN_Z)
+                m.geom_group[self._slot_geoms[slot][0]] = HIDDEN_GROUP
         cam = snapshot.camera
         d.mocap_pos[self._drone] = (cam.x, cam.y, cam.z)
         d.mocap_quat[self._drone] = _quat_yaw(cam.yaw)
