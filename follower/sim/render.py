@@ -50,6 +50,9 @@ N_DESKS = 4
 N_SHELVES = 2
 N_WINDOWS = 3
 N_POSTERS = 3
+N_BOXES = 3
+SHADOW_Z = 0.003  # m above the floor
+SHADOW_ALPHA = 0.35
 TEX_SIZE = 128
 DARK_FACTOR = 0.04  # light left during a dark spell
 SCREEN_DARK_FACTOR = 0.25  # screens keep glowing a little in the dark
@@ -68,6 +71,7 @@ _BODY_PARTS = {
     "shoe_l": "ellipsoid",
     "shoe_r": "ellipsoid",
     "neck": "capsule",
+    "shadow": "cylinder",
 }
 _HEAD_PARTS = {
     "head": "ellipsoid",
@@ -249,6 +253,11 @@ def _scene_xml(max_people: int, width: int, height: int) -> str:
             f'<geom name="shelf{i}_case" type="box" size="0.18 0.45 0.9" pos="-0.02 0 0.9" material="matte" rgba="0.55 0.45 0.35 1"/>'
             f"{books}</body>"
         )
+    for i in range(N_BOXES):
+        body.append(
+            f'<body name="box{i}" mocap="true" pos="0 0 {HIDDEN_Z}">'
+            f'<geom name="box{i}_box" type="box" size="0.2 0.3 0.2" pos="0 0 0.2" material="matte" rgba="0.6 0.45 0.3 1"/></body>'
+        )
     body.append(
         f'<body name="plant" mocap="true" pos="0 0 {HIDDEN_Z}">'
         '<geom name="plant_pot" type="cylinder" size="0.18 0.2" pos="0 0 0.2" material="matte" rgba="0.6 0.35 0.25 1"/>'
@@ -326,6 +335,9 @@ def _person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     neck_bot = shoulder_z - 0.04
     neck_top = hc - 0.07
     body["neck"] = _capsule((0, 0, neck_bot), (-0.01, 0, neck_top), 0.05)
+    # A soft dark patch on the floor stands in for the shadow (shadow maps cost 5-20x); render()
+    # keeps it on the floor when the body drops in a crouch.
+    body["shadow"] = ((0.02, 0, SHADOW_Z), unit, (half_w + 0.08, 0.001, 0))
 
     a, b, c = HEAD_SEMI
     head = {}
@@ -427,6 +439,7 @@ class Renderer:
             (np.array([*bg.values(), *hg.values()]), np.zeros(len(bg) + len(hg), dtype=m.geom_group.dtype))
             for bg, hg in self._person_geoms
         ]
+        self._shadow_geoms = [bg["shadow"] for bg, _ in self._person_geoms]
         self._glow_geoms = [self._gid(f"window{i}_glass") for i in range(N_WINDOWS)]
         self._lamp_geoms = [self._gid(f"lamp{i}_panel") for i in range(2)]
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
@@ -505,7 +518,7 @@ class Renderer:
             "torso": look.shirt, "shoulders": look.shirt, "pelvis": look.trousers,
             "arm_l": sleeve, "arm_r": sleeve, "hand_l": look.skin, "hand_r": look.skin,
             "leg_l": look.trousers, "leg_r": look.trousers, "shoe_l": style["shoes"], "shoe_r": style["shoes"],
-            "neck": look.skin,
+            "neck": look.skin, "shadow": (0.0, 0.0, 0.0),
             "head": look.skin, "hair": look.hair, "hair_long": look.hair, "bun": look.hair,
             "beard": _shade(look.hair, 0.9), "glasses": (0.05, 0.05, 0.06),
             "ear_l": _shade(look.skin, 0.92), "ear_r": _shade(look.skin, 0.92),
@@ -516,7 +529,7 @@ class Renderer:
         }
         for geoms in (body_geoms, head_geoms):
             for name, g in geoms.items():
-                m.geom_rgba[g] = _rgba(colours[name])
+                m.geom_rgba[g] = _rgba(colours[name], SHADOW_ALPHA if name == "shadow" else 1.0)
         self._slot_look[slot] = look
 
     def _randomise_room(self, rng: np.random.Generator) -> None:
@@ -530,12 +543,13 @@ class Renderer:
         # Slots along the walls: 4 walls x 5 slots of 2 m; floor items, a door, windows and posters.
         slots = [(w, k) for w in range(4) for k in range(5)]
         order = rng.permutation(len(slots))
-        floor_items = [f"desk{i}" for i in range(N_DESKS)] + [f"shelf{i}" for i in range(N_SHELVES)] + ["plant"]
+        floor_items = ([f"desk{i}" for i in range(N_DESKS)] + [f"shelf{i}" for i in range(N_SHELVES)] + ["plant"]
+                       + [f"box{i}" for i in range(N_BOXES)])
         n_floor = len(floor_items)
         taken = [slots[i] for i in order[:n_floor]]
         free = [slots[i] for i in order[n_floor:]]
         for name, (w, k) in zip(floor_items, taken):
-            depth = {"desk": 0.42, "shel": 0.2, "plan": 0.4}[name[:4]]
+            depth = {"desk": 0.42, "shel": 0.2, "plan": 0.4, "box": 0.3}[name.rstrip("0123456789")[:4]]
             pos, quat = _wall_frame(w, -4.0 + 2.0 * k + float(rng.uniform(-0.3, 0.3)), depth)
             self.data.mocap_pos[self._mocap(name)] = (pos[0], pos[1], 0.0)
             self.data.mocap_quat[self._mocap(name)] = _quat_mul(quat, _quat_yaw(float(rng.uniform(-0.08, 0.08))))
@@ -576,6 +590,14 @@ class Renderer:
             m.geom_size[g][:2] = rng.uniform((0.4, 0.4), (0.75, 0.6))
             m.geom_size[self._gid(f"window{i}_frame")][:2] = m.geom_size[g][:2] + 0.05
             m.geom_size[self._gid(f"window{i}_bar")][1] = m.geom_size[g][1]
+        for i in range(N_BOXES):
+            g = self._gid(f"box{i}_box")
+            size = rng.uniform((0.15, 0.2, 0.15), (0.3, 0.45, 0.5))
+            m.geom_size[g] = size
+            m.geom_pos[g] = (0.0, 0.0, size[2])
+            kind = rng.integers(3)  # cardboard, a grey cabinet, a coloured bin
+            base = ((0.6, 0.45, 0.3), (0.55, 0.56, 0.58), tuple(rng.uniform(0.1, 0.8, 3)))[kind]
+            m.geom_rgba[g] = _rgba(_rgb_jitter(rng, base, 0.05))
         m.geom_rgba[self._gid("plant_leaves")] = _rgba(_rgb_jitter(rng, (0.2, 0.45, 0.2), 0.08))
         self._window_rgba = m.geom_rgba[self._glow_geoms].copy()
         self._screen_rgba = m.geom_rgba[self._screen_geoms].copy()
@@ -622,6 +644,7 @@ class Renderer:
                     self._apply_look(slot, look)
                 drop = CROUCH_DROP * float(np.clip(state.crouch, 0.0, 1.0))
                 d.mocap_pos[mb] = (state.x, state.y, -drop)
+                m.geom_pos[self._shadow_geoms[slot], 2] = SHADOW_Z + drop
                 d.mocap_quat[mb] = _quat_yaw(state.body_yaw)
                 d.mocap_pos[mh] = head_centre(look, state)
                 d.mocap_quat[mh] = _quat_yaw(state.head_yaw)
@@ -783,7 +806,9 @@ def _floor_texture(rng, kind: str) -> np.ndarray:
         img[:, ::step] *= 0.65
         img *= (1.0 + _noise(rng, n, 0.03))[..., None]
     else:
-        base = np.array(rng.uniform(0.15, 0.55, 3))
+        carpets = [(0.35, 0.35, 0.38), (0.25, 0.3, 0.4), (0.4, 0.33, 0.25), (0.5, 0.45, 0.38), (0.28, 0.33, 0.28),
+                   (0.42, 0.22, 0.2), (0.2, 0.2, 0.22)]
+        base = np.array(_rgb_jitter(rng, carpets[int(rng.integers(len(carpets)))], 0.04))
         img = np.tile(base, (n, n, 1)).astype(np.float32)
         img *= (1.0 + _noise(rng, n, 0.08))[..., None]
     return _to_u8(img)
