@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "follower.commands.console",
     "follower.commands.sim",
     "follower.commands.data",
+    "follower.commands.learn",
 )
 
 

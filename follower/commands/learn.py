@@ -1,0 +1,86 @@
+"""`follower train` and `follower export`: learn M1/M2/M3 from a dataset; ship them as a policy folder.
+
+    follower train --model m1 --data data/synth.h5 --out runs/m1 [--size T] [--seed S] [--time-budget MIN]
+    follower export runs/m1 --out policies/a1                      # A1 = M1 + controller C
+    follower export runs/m2 --out policies/a2                      # A2 = M2
+    follower export --approach A3 --m1 runs/m1 --m3 runs/m3 --out policies/a3
+
+Running the same `train` command again resumes from DIR/checkpoint.pt.
+"""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train M1, M2 or M3 with the paper's procedure (resumable)")
+    p.add_argument("--model", required=True, choices=["m1", "m2", "m3"])
+    p.add_argument("--data", required=True, help="dataset HDF5 file")
+    p.add_argument("--out", required=True, help="run folder (checkpoint, model.pt, logs)")
+    p.add_argument("--size", type=int, default=None, help="train on T frames drawn at random (seeded)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-mode", choices=["frames", "sessions"], default="frames",
+                   help="validation: random frames of the training sessions (paper) or whole sessions")
+    p.add_argument("--val-frames", type=int, default=13_000)
+    p.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+                   help="stop before an epoch that would exceed MIN minutes of training in this folder")
+    p.add_argument("--epochs-max", type=int, default=200)
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                   help="auto: bf16 autocast for M1/M2 (measured fastest), fp32 for M3")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
+    p.set_defaults(handler=_train)
+
+    e = sub.add_parser("export", help="export trained runs to a policy folder (ONNX + policy.toml + model card)")
+    e.add_argument("run", nargs="?", help="a run folder (its model decides the approach: m1 -> A1, m2 -> A2)")
+    e.add_argument("--approach", choices=["A1", "A2", "A3"])
+    e.add_argument("--m1", help="run folder of M1 (A1, A3)")
+    e.add_argument("--m2", help="run folder of M2 (A2)")
+    e.add_argument("--m3", help="run folder of M3 (A3)")
+    e.add_argument("--out", required=True, help="policy folder, e.g. policies/a1")
+    e.add_argument("--name", help="policy name (default: the folder's name)")
+    e.add_argument("--description", help="one line for the manifest")
+    e.add_argument("--data", help="dataset for the parity check and metrics (default: the one trained on)")
+    e.add_argument("--parity-frames", type=int, default=64)
+    e.add_argument("--eval-max", type=int, default=None, help="evaluate R² on at most this many test frames")
+    e.add_argument("--no-metrics", action="store_true", help="skip the test-set R² evaluation")
+    e.set_defaults(handler=_export)
+
+
+def _train(args) -> int:
+    from follower.learn.dataset import DatasetError
+    from follower.learn.train import TrainConfig, TrainError, train
+
+    cfg = TrainConfig(
+        model=args.model, data=args.data, out=args.out, size=args.size, seed=args.seed, val_mode=args.val_mode,
+        val_frames=args.val_frames, time_budget_min=args.time_budget, epochs_max=args.epochs_max,
+        precision=args.precision, threads=args.threads,
+    )
+    try:
+        from tqdm import tqdm
+
+        result = train(cfg, progress=not args.no_progress, echo=tqdm.write)
+    except (TrainError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{result.out}: {result.epochs} epochs ({result.stop_reason}), best val {result.best_val:.4f} "
+          f"at epoch {result.best_epoch}, {result.train_seconds:.0f} s")
+    return 0
+
+
+def _export(args) -> int:
+    from follower.learn.dataset import DatasetError
+    from follower.learn.export import ExportError, export_policy, runs_from_args
+
+    try:
+        approach, runs = runs_from_args(args.approach, args.run, m1=args.m1, m2=args.m2, m3=args.m3)
+        manifest = export_policy(
+            approach, runs, args.out, name=args.name, description=args.description, data=args.data,
+            parity_frames=args.parity_frames, metrics=not args.no_metrics, eval_max=args.eval_max,
+        )
+    except (ExportError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.out}: policy {manifest.name!r} ({manifest.approach}) exported")
+    return 0

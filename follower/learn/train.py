@@ -1,0 +1,459 @@
+"""Training M1, M2, M3 with the paper's procedure, fast on a small CPU, resumable.
+
+Procedure (Mantegazza et al. 2019, and the authors' script):
+- loss: the sum over the 4 outputs of each output's mean absolute error (SI units, unweighted);
+- Adam, learning rate 1e-3, batch 64; reduce the learning rate x0.316 after 5 epochs without a better
+  validation loss; stop after 10; at most 200 epochs;
+- L2 1e-4 (Keras `l2(1e-4)`, i.e. 1e-4 * sum w^2) on convolution kernels only, applied as Adam weight decay
+  2e-4 on those tensors (the same gradient); no dropout;
+- horizontal flip with p = 0.5, which negates exactly y, theta (pose), vy (odometry), ay, wz (control);
+- M3 learns from the TRUE poses (at test time A3 feeds it M1's predictions);
+- unlike the authors' script, which kept the last epoch's weights, the best validation epoch is restored.
+
+Speed: images stay in memory as uint8 NHWC and are converted per batch inside the model; the permuted
+NCHW view is channels-last, and the model runs under bfloat16 autocast (this CPU has AMX-BF16), about 2x
+faster than float32 (bench/train_speed.py; docs/learning.md).
+
+Outputs in the run folder: checkpoint.pt (resume state, written atomically after every epoch; running the
+same command again resumes), model.pt (best weights + config + provenance, what export reads), run.json,
+history.json, train.log.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from follower.learn import models
+from follower.learn.dataset import Dataset, DatasetError, Index, split
+
+# What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
+PRECISION = "bf16"
+CHANNELS_LAST = True
+
+# Columns negated by the horizontal flip: pose (y, theta), odom (vy), control (ay, wz).
+FLIP_COLUMNS = {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
+
+# Which arrays each model reads and what it predicts.
+INPUTS = {"m1": ("image",), "m2": ("image", "odom"), "m3": ("pose", "odom")}
+TARGET = {"m1": "pose", "m2": "control", "m3": "control"}
+
+CHECKPOINT = "checkpoint.pt"
+MODEL_FILE = "model.pt"
+
+
+class TrainError(Exception):
+    """A run that cannot start or continue; the message says why."""
+
+
+@dataclass
+class TrainConfig:
+    model: str
+    data: str
+    out: str
+    size: int | None = None  # training frames drawn at random (seeded); None = the whole training split
+    seed: int = 0
+    val_mode: str = "frames"
+    val_frames: int = 13_000
+    split_seed: int = 0  # fixed, so every replica of a sweep sees the same validation set
+    time_budget_min: float | None = None
+    epochs_max: int = 200
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_factor: float = 0.316
+    lr_patience: int = 5
+    stop_patience: int = 10
+    l2: float = 1e-4
+    flip_p: float = 0.5
+    precision: str = "auto"  # "auto": PRECISION for the image models, fp32 for M3 (tiny; speed moot)
+    channels_last: bool = CHANNELS_LAST
+    threads: int | None = 2
+    eval_batch: int = 256
+
+    def __post_init__(self):
+        if self.precision == "auto":
+            self.precision = "fp32" if self.model == "m3" else PRECISION
+
+    # Keys that may change between a run and its resumption.
+    RESUMABLE_CHANGES = ("out", "time_budget_min", "epochs_max", "threads", "eval_batch")
+
+    def identity(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k in self.RESUMABLE_CHANGES:
+            d.pop(k)
+        d["data"] = str(Path(self.data).resolve())
+        return d
+
+
+# --- pieces (tested on their own) -------------------------------------------------------------------
+
+
+def summed_mae(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Sum over outputs of each output's mean absolute error."""
+    return (pred.float() - target.float()).abs().mean(dim=0).sum()
+
+
+def autocast(precision: str):
+    if precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+
+
+def flip(batch: dict[str, torch.Tensor], mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Mirror the rows of `batch` where `mask` is true: images left-right, and negate y, theta, vy, ay, wz.
+
+    `batch` maps array names (image (N, H, W, 3), pose, odom, control) to tensors; returns new tensors.
+    """
+    out = {}
+    for key, value in batch.items():
+        value = value.clone()
+        if key == "image":
+            value[mask] = value[mask].flip(2)
+        elif key in FLIP_COLUMNS:
+            cols = list(FLIP_COLUMNS[key])
+            sign = torch.ones(value.shape[-1], dtype=value.dtype)
+            sign[cols] = -1
+            value[mask] = value[mask] * sign
+        out[key] = value
+    return out
+
+
+def load_arrays(ds: Dataset, index: Index, keys: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """The rows `index` of the arrays `keys`, concatenated over sessions, as tensors (images stay uint8)."""
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    for session, rows in index:
+        if len(rows) == 0:
+            continue
+        rows = np.asarray(rows)
+        n = ds.session_length(session)
+        for k in keys:
+            if len(rows) * 4 < n and np.all(np.diff(rows) > 0):
+                a = ds.read(session, k, rows)  # few rows: read only those
+            else:
+                a = ds.read(session, k)[rows]
+            parts[k].append(a)
+    out = {}
+    for k in keys:
+        if not parts[k]:
+            raise DatasetError(f"{ds.path}: the selection is empty")
+        a = np.concatenate(parts[k])
+        out[k] = torch.from_numpy(np.ascontiguousarray(a if k == "image" else a.astype(np.float32)))
+    return out
+
+
+def subsample(index: Index, size: int | None, seed: int) -> Index:
+    """`size` frames drawn at random without replacement from `index` (seeded); all of them if None."""
+    total = sum(len(r) for _, r in index)
+    if size is None or size >= total:
+        if size is not None and size > total:
+            raise TrainError(f"--size {size} exceeds the {total} training frames available")
+        return index
+    if size <= 0:
+        raise TrainError(f"--size must be positive, got {size}")
+    chosen = np.zeros(total, bool)
+    chosen[np.random.default_rng([seed, 1]).choice(total, size=size, replace=False)] = True
+    out, start = [], 0
+    for s, rows in index:
+        mask = chosen[start : start + len(rows)]
+        out.append((s, np.asarray(rows)[mask]))
+        start += len(rows)
+    return [(s, r) for s, r in out if len(r)]
+
+
+def forward(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    return model(*(batch[k] for k in INPUTS[kind]))
+
+
+def evaluate(model, kind: str, arrays: dict[str, torch.Tensor], precision: str, batch_size: int = 256) -> float:
+    """Summed MAE over `arrays` (eval mode, no augmentation)."""
+    model.eval()
+    n = len(arrays[TARGET[kind]])
+    total = 0.0
+    with torch.no_grad(), autocast(precision):
+        for i in range(0, n, batch_size):
+            b = {k: v[i : i + batch_size] for k, v in arrays.items()}
+            pred = forward(model, kind, b).float()
+            total += float((pred - b[TARGET[kind]]).abs().sum(dim=0).sum())
+    return total / n
+
+
+def predict(model, kind: str, arrays: dict[str, torch.Tensor], precision: str = "fp32", batch_size: int = 256) -> np.ndarray:
+    model.eval()
+    n = len(arrays[INPUTS[kind][0]])
+    outs = []
+    with torch.no_grad(), autocast(precision):
+        for i in range(0, n, batch_size):
+            b = {k: v[i : i + batch_size] for k, v in arrays.items()}
+            outs.append(forward(model, kind, b).float().numpy())
+    return np.concatenate(outs)
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=10
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def _save_atomic(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _write_json(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam:
+    conv = {id(p) for p in models.conv_weights(model)}
+    decayed = [p for p in model.parameters() if id(p) in conv]
+    rest = [p for p in model.parameters() if id(p) not in conv]
+    groups = [{"params": rest, "weight_decay": 0.0}]
+    if decayed:
+        # Keras l2(c) adds c * sum(w^2) to the loss: gradient 2c*w, which is Adam's weight_decay = 2c.
+        groups.append({"params": decayed, "weight_decay": 2.0 * cfg.l2})
+    return torch.optim.Adam(groups, lr=cfg.lr)
+
+
+# --- the run ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    epochs: int
+    best_epoch: int
+    best_val: float
+    stop_reason: str
+    train_seconds: float
+    history: list
+
+
+class _Log:
+    def __init__(self, path: Path, echo):
+        self.path = path
+        self.echo = echo
+
+    def __call__(self, msg: str) -> None:
+        line = f"{_now()} {msg}"
+        with open(self.path, "a") as f:
+            f.write(line + "\n")
+        if self.echo:
+            self.echo(msg)
+
+
+def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult:
+    """Train (or resume) the run in `cfg.out`; returns when it stops. See the module docstring."""
+    from tqdm import tqdm
+
+    kind = cfg.model
+    if kind not in models.MODELS:
+        raise TrainError(f"unknown model {kind!r}: expected m1, m2 or m3")
+    if cfg.precision not in ("fp32", "bf16"):
+        raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = _Log(out / "train.log", echo)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+
+    ckpt_path = out / CHECKPOINT
+    state = None
+    if ckpt_path.exists():
+        try:
+            state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # a torn or foreign file
+            raise TrainError(f"{ckpt_path}: cannot read the checkpoint ({exc}); remove it to start over") from None
+        if state["identity"] != cfg.identity():
+            diff = {k: (state["identity"].get(k), v) for k, v in cfg.identity().items() if state["identity"].get(k) != v}
+            raise TrainError(f"{out} holds a different run (checkpoint vs now: {diff}); use another --out")
+
+    # Data: the paper's split, then the training subsample; everything in memory.
+    with Dataset(cfg.data) as ds:
+        sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, seed=cfg.split_seed)
+        train_index = subsample(sp.train, cfg.size, cfg.seed)
+        keys = tuple(INPUTS[kind]) + (TARGET[kind],)
+        keys = tuple(dict.fromkeys(keys))
+        t0 = time.perf_counter()
+        train_arrays = load_arrays(ds, train_index, keys)
+        val_arrays = load_arrays(ds, sp.val, keys)
+        load_s = time.perf_counter() - t0
+    n_train, n_val = len(train_arrays[TARGET[kind]]), len(val_arrays[TARGET[kind]])
+
+    if state is None:
+        torch.manual_seed(cfg.seed)  # the initial weights follow the seed
+    model = models.build(kind)
+    if cfg.channels_last and kind != "m3":
+        model = model.to(memory_format=torch.channels_last)
+    opt = make_optimizer(model, cfg)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience)
+
+    if state is None:
+        rng = np.random.default_rng([cfg.seed, 2])
+        state = {
+            "identity": cfg.identity(),
+            "config": dataclasses.asdict(cfg),
+            "epoch": 0,
+            "best_val": math.inf,
+            "best_epoch": 0,
+            "since_best": 0,
+            "best_state": None,
+            "history": [],
+            "train_seconds": 0.0,
+            "stopped_early": False,
+            "dataset_sha256": file_sha256(cfg.data),
+            "started": _now(),
+        }
+        log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
+            f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s")
+    else:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        rng = np.random.default_rng()
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        log(f"resume {kind} after epoch {state['epoch']} (best {state['best_val']:.4f} at epoch {state['best_epoch']}, "
+            f"{state['train_seconds']:.0f} s trained)")
+
+    budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
+    last_epoch_s = state["history"][-1]["seconds"] if state["history"] else 0.0
+    target_key = TARGET[kind]
+    stop_reason = "early_stopping" if state["stopped_early"] else None
+
+    while stop_reason is None:
+        if state["epoch"] >= cfg.epochs_max:
+            stop_reason = "epochs_max"
+            break
+        if budget_s is not None and state["train_seconds"] + last_epoch_s > budget_s:
+            stop_reason = "time_budget"
+            break
+        epoch = state["epoch"] + 1
+        e0 = time.perf_counter()
+        model.train()
+        perm = torch.from_numpy(rng.permutation(n_train))
+        steps = math.ceil(n_train / cfg.batch_size)
+        lr = opt.param_groups[0]["lr"]
+        prev_val = state["history"][-1]["val_loss"] if state["history"] else float("nan")
+        bar = tqdm(total=steps, desc=f"{kind} epoch {epoch}", unit="batch", disable=not progress, leave=False,
+                   dynamic_ncols=True)
+        loss_sum, seen, step_time = 0.0, 0, 0.0
+        for b in range(steps):
+            idx = perm[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+            s0 = time.perf_counter()
+            batch = {k: v[idx] for k, v in train_arrays.items()}
+            mask = torch.from_numpy(rng.random(len(idx)) < cfg.flip_p)
+            batch = flip(batch, mask)
+            with autocast(cfg.precision):
+                pred = forward(model, kind, batch)
+            loss = summed_mae(pred, batch[target_key])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step_time += time.perf_counter() - s0
+            loss_sum += float(loss.detach()) * len(idx)
+            seen += len(idx)
+            bar.update(1)
+            bar.set_postfix(train=f"{loss_sum / seen:.4f}", val=f"{prev_val:.4f}", lr=f"{lr:.2e}",
+                            ips=f"{seen / max(step_time, 1e-9):.0f}", refresh=False)
+        bar.close()
+        train_loss = loss_sum / max(seen, 1)
+        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch)
+        sched.step(val_loss)
+        seconds = time.perf_counter() - e0
+        improved = val_loss < state["best_val"]
+        if improved:
+            state["best_val"], state["best_epoch"], state["since_best"] = val_loss, epoch, 0
+            state["best_state"] = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+        else:
+            state["since_best"] += 1
+        ips = seen / max(step_time, 1e-9)
+        state["history"].append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
+                                 "images_per_s": ips, "seconds": seconds})
+        state["epoch"] = epoch
+        state["train_seconds"] += seconds
+        last_epoch_s = seconds
+        if state["since_best"] >= cfg.stop_patience:
+            state["stopped_early"] = True
+            stop_reason = "early_stopping"
+        state.update(model=model.state_dict(), optimizer=opt.state_dict(), scheduler=sched.state_dict(),
+                     numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state())
+        _save_atomic(state, ckpt_path)
+        _write_json(state["history"], out / "history.json")
+        log(f"epoch {epoch:3d}  train {train_loss:.4f}  val {val_loss:.4f}{' *' if improved else '  '}  lr {lr:.2e}  "
+            f"{ips:.0f} images/s  {seconds:.1f} s")
+
+    if state["best_state"] is None:
+        raise TrainError(f"{out}: no epoch completed (time budget too small?)")
+    return _finish(cfg, state, stop_reason, n_train, n_val, log)
+
+
+def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val: int, log) -> TrainResult:
+    out = Path(cfg.out)
+    provenance = {
+        "dataset": str(cfg.data),
+        "dataset_sha256": state["dataset_sha256"],
+        "seed": cfg.seed,
+        "train_size": n_train,
+        "val_size": n_val,
+        "val_mode": cfg.val_mode,
+        "epochs": state["epoch"],
+        "best_epoch": state["best_epoch"],
+        "best_val_loss": state["best_val"],
+        "stop_reason": stop_reason,
+        "training_seconds": round(state["train_seconds"], 1),
+        "precision": cfg.precision,
+        "commit": git_commit(),
+        "date": _now(),
+    }
+    _save_atomic({"kind": cfg.model, "state_dict": state["best_state"], "config": dataclasses.asdict(cfg),
+                  "provenance": provenance}, out / MODEL_FILE)
+    _write_json({"model": cfg.model, "config": dataclasses.asdict(cfg), "provenance": provenance}, out / "run.json")
+    log(f"done ({stop_reason}): {state['epoch']} epochs, best val {state['best_val']:.4f} at epoch "
+        f"{state['best_epoch']} restored, {state['train_seconds']:.0f} s -> {out / MODEL_FILE}")
+    return TrainResult(out, state["epoch"], state["best_epoch"], state["best_val"], stop_reason,
+                       state["train_seconds"], state["history"])
+
+
+def load_trained(run_dir: str | Path) -> tuple[torch.nn.Module, dict]:
+    """The best model of a finished run (eval mode, float32, contiguous) and its model.pt record."""
+    path = Path(run_dir) / MODEL_FILE
+    if not path.exists():
+        raise TrainError(f"{path}: no such file (has `follower train` finished in {run_dir}?)")
+    record = torch.load(path, map_location="cpu", weights_only=False)
+    model = models.build(record["kind"])
+    model.load_state_dict({k: v.contiguous() for k, v in record["state_dict"].items()})
+    model.eval()
+    return model, record

@@ -1,0 +1,131 @@
+"""Training: the flip augmentation, the loss going down, resuming, the time budget, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from follower.cli import main  # noqa: E402
+from follower.learn import train as T  # noqa: E402
+from follower.learn.dataset import Dataset, split  # noqa: E402
+from follower.learn.toydata import write_toy_dataset  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    # 4 sessions x 20 frames, one of them the test session: 48 training + 12 validation frames
+    return write_toy_dataset(tmp_path_factory.mktemp("data") / "toy.h5", sessions=4, frames=20, test=1)
+
+
+def test_flip_negates_exactly_y_theta_vy_ay_wz_and_mirrors_the_image():
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "image": torch.randint(0, 256, (6, 60, 108, 3), dtype=torch.uint8, generator=g),
+        "pose": torch.randn(6, 4, generator=g),
+        "odom": torch.randn(6, 2, generator=g),
+        "control": torch.randn(6, 4, generator=g),
+    }
+    mask = torch.tensor([True, False, True, True, False, False])
+    out = T.flip(batch, mask)
+    sign = {"pose": [1, -1, 1, -1], "odom": [1, -1], "control": [1, -1, 1, -1]}  # (x y z theta) (vx vy) (ax ay vz wz)
+    for key, s in sign.items():
+        s = torch.tensor(s, dtype=torch.float32)
+        torch.testing.assert_close(out[key][mask], batch[key][mask] * s, rtol=0, atol=0)
+        torch.testing.assert_close(out[key][~mask], batch[key][~mask], rtol=0, atol=0)
+    # images mirrored left-right (the width axis), and only the flipped ones
+    assert torch.equal(out["image"][mask], batch["image"][mask].flip(2))
+    assert torch.equal(out["image"][~mask], batch["image"][~mask])
+    assert not torch.equal(out["image"][mask], batch["image"][mask])
+    # the input is not modified, and flipping twice is the identity
+    again = T.flip(out, mask)
+    for key in batch:
+        assert torch.equal(again[key], batch[key])
+    assert T.FLIP_COLUMNS == {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
+
+
+def test_what_each_model_learns_from():
+    assert T.INPUTS == {"m1": ("image",), "m2": ("image", "odom"), "m3": ("pose", "odom")}  # M3: true poses
+    assert T.TARGET == {"m1": "pose", "m2": "control", "m3": "control"}
+
+
+def test_summed_mae():
+    pred = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    target = torch.tensor([[0.0, 2.0], [1.0, 0.0]])
+    assert float(T.summed_mae(pred, target)) == pytest.approx((1 + 2) / 2 + (0 + 4) / 2)
+
+
+def test_subsample_is_seeded_and_sized(data):
+    with Dataset(data) as ds:
+        sp = split(ds)
+    a = T.subsample(sp.train, 10, seed=3)
+    b = T.subsample(sp.train, 10, seed=3)
+    c = T.subsample(sp.train, 10, seed=4)
+    assert sum(len(r) for _, r in a) == 10
+    assert [(s, r.tolist()) for s, r in a] == [(s, r.tolist()) for s, r in b]
+    assert [(s, r.tolist()) for s, r in a] != [(s, r.tolist()) for s, r in c]
+    with pytest.raises(T.TrainError):
+        T.subsample(sp.train, 10_000, seed=0)
+
+
+def test_a_few_epochs_of_m1_lower_the_loss_and_restore_the_best(data, tmp_path):
+    cfg = T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "m1"), epochs_max=4, batch_size=16)
+    r = T.train(cfg, progress=False, echo=None)
+    losses = [h["train_loss"] for h in r.history]
+    assert len(losses) == 4 and losses[-1] < losses[0]
+    assert r.stop_reason == "epochs_max"
+    vals = [h["val_loss"] for h in r.history]
+    assert r.best_val == min(vals) and r.best_epoch == 1 + int(np.argmin(vals))
+    for name in ("checkpoint.pt", "model.pt", "run.json", "history.json", "train.log"):
+        assert (tmp_path / "m1" / name).exists(), name
+    run = json.loads((tmp_path / "m1" / "run.json").read_text())
+    assert run["provenance"]["train_size"] == 48 and run["provenance"]["precision"] == "bf16"
+    assert len(run["provenance"]["dataset_sha256"]) == 64
+
+
+def test_best_epoch_is_restored_not_the_last(data, tmp_path):
+    # M3 in fp32 is exact: the saved model reproduces the best validation loss
+    cfg = T.TrainConfig(model="m3", data=str(data), out=str(tmp_path / "m3"), epochs_max=8, batch_size=8, lr=3e-2)
+    r = T.train(cfg, progress=False, echo=None)
+    model, record = T.load_trained(tmp_path / "m3")
+    with Dataset(data) as ds:
+        val = T.load_arrays(ds, split(ds).val, ("pose", "odom", "control"))
+    assert T.evaluate(model, "m3", val, "fp32") == pytest.approx(r.best_val, rel=1e-6)
+    assert record["provenance"]["best_epoch"] == r.best_epoch
+
+
+def test_resume_continues_exactly_where_it_stopped(data, tmp_path):
+    base = dict(model="m3", data=str(data), batch_size=8)
+    straight = T.train(T.TrainConfig(out=str(tmp_path / "a"), epochs_max=4, **base), progress=False, echo=None)
+    first = T.train(T.TrainConfig(out=str(tmp_path / "b"), epochs_max=2, **base), progress=False, echo=None)
+    assert first.epochs == 2
+    resumed = T.train(T.TrainConfig(out=str(tmp_path / "b"), epochs_max=4, **base), progress=False, echo=None)
+    assert resumed.epochs == 4
+    assert [h["val_loss"] for h in resumed.history] == pytest.approx([h["val_loss"] for h in straight.history], rel=1e-6)
+    assert "resume m3 after epoch 2" in (tmp_path / "b" / "train.log").read_text()
+    # a different run in the same folder is refused
+    with pytest.raises(T.TrainError, match="different run"):
+        T.train(T.TrainConfig(out=str(tmp_path / "b"), epochs_max=4, **{**base, "seed": 5}), progress=False, echo=None)
+
+
+def test_time_budget_stops_between_epochs(data, tmp_path):
+    cfg = T.TrainConfig(model="m3", data=str(data), out=str(tmp_path / "t"), epochs_max=50, time_budget_min=0.0)
+    r = T.train(cfg, progress=False, echo=None)
+    assert r.stop_reason == "time_budget" and r.epochs == 1
+
+
+def test_train_command_runs_and_resumes(data, tmp_path, capsys):
+    out = tmp_path / "cli"
+    argv = ["train", "--model", "m2", "--data", str(data), "--out", str(out), "--no-progress", "--size", "20",
+            "--seed", "1", "--epochs-max"]
+    assert main(argv + ["1"]) == 0
+    assert main(argv + ["2"]) == 0  # the same command with more epochs resumes
+    history = json.loads((out / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [1, 2]
+    assert json.loads((out / "run.json").read_text())["provenance"]["train_size"] == 20
+    assert "images/s" in (out / "train.log").read_text()
+    assert main(["train", "--model", "m2", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "x")]) == 2
+    assert "no such file" in capsys.readouterr().err
