@@ -1,0 +1,370 @@
+"""Trained runs -> a policy folder: ONNX files, policy.toml, and a model card (README.md).
+
+    A1 = C(M1(image), odometry)   folder: m1.onnx, [controller] = follower.config.ControllerParams()
+    A2 = M2(image, odometry)      folder: m2.onnx
+    A3 = M3(M1(image), odometry)  folder: m1.onnx, m3.onnx
+
+Each model is exported with the input scaling inside the graph (uint8 NHWC images in; see
+follower.learn.models), opset 18, a dynamic batch dimension "N", and its weights inside the file (the
+TorchScript exporter, falling back to the dynamo exporter with external_data=False). Export
+then checks ONNX Runtime against PyTorch (float32, eval mode) on real frames of the dataset, prints the
+largest absolute difference and fails above 1e-4; and, unless told not to, evaluates the approach on the
+dataset's test sessions through ONNX Runtime (R² and RMSE per control variable, M1's pose R², and the
+mean predictor) for the manifest's [metrics] and the model card. The folder is written atomically
+(built beside it, then renamed into place) and read back with follower.policy.manifest.load_manifest.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from follower.config import ControllerParams
+from follower.core import controller
+from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
+from follower.learn import metrics as M
+from follower.learn import models
+from follower.learn.dataset import Dataset, split
+from follower.learn.train import INPUTS, TARGET, file_sha256, git_commit, load_arrays, load_trained
+from follower.policy.manifest import (
+    ROLE_IO,
+    ROLES,
+    InputSpec,
+    Manifest,
+    Metrics,
+    ModelEntry,
+    Provenance,
+    TensorSpec,
+    TrainingProvenance,
+    load_manifest,
+    sha256_file,
+    write_manifest,
+)
+from follower.video.preprocess import RESIZE
+
+OPSET = 18
+TOLERANCE = 1e-4
+PAPER_R2 = {"ax": 0.59, "ay": 0.57, "vz": 0.82, "wz": 0.88}  # real test set, trained on 50k frames
+DESCRIPTIONS = {
+    "A1": "mediated: M1 estimates the head pose from the image, controller C computes the control",
+    "A2": "end-to-end: M2 maps the image and odometry straight to the control",
+    "A3": "mediated, learned controller: M1 estimates the head pose, M3 (MLP) maps pose and odometry to the control",
+}
+
+
+class ExportError(Exception):
+    """An export that cannot be done or whose result disagrees with PyTorch; the message says why."""
+
+
+def runs_from_args(approach: str | None, run: str | None, *, m1=None, m2=None, m3=None) -> tuple[str, dict[str, Path]]:
+    """Which approach and which run folder per role, from the command line's forms."""
+    given = {k: Path(v) for k, v in (("m1", m1), ("m2", m2), ("m3", m3)) if v}
+    if run is not None:
+        path = Path(run)
+        try:
+            _, record = load_trained(path)
+        except Exception as exc:
+            raise ExportError(str(exc)) from None
+        kind = record["kind"]
+        if kind in given and given[kind] != path:
+            raise ExportError(f"{run} is an {kind} run and --{kind} {given[kind]} names another")
+        given[kind] = path
+        if approach is None:
+            approach = {"m1": "A1", "m2": "A2"}.get(kind) if len(given) == 1 else None
+    if approach is None:
+        approach = "A3" if set(given) == {"m1", "m3"} else None
+    if approach is None:
+        raise ExportError("say which approach: --approach A1|A2|A3 with --m1/--m2/--m3 run folders")
+    needed = ROLES[approach]
+    missing = [r for r in needed if r not in given]
+    extra = [r for r in given if r not in needed]
+    if missing or extra:
+        raise ExportError(f"{approach} needs run folders for {list(needed)}; missing {missing}, not used {extra}")
+    return approach, {r: given[r] for r in needed}
+
+
+def _quiet():
+    """The dynamo exporter is chatty (torchvision absent, treespec deprecations); keep the export readable."""
+    for name in ("torch.onnx", "torch._dynamo", "torch.export", "torch.fx"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore", module=r"torch\..*")
+    warnings.filterwarnings("ignore", category=FutureWarning)
+
+
+def export_onnx(model: torch.nn.Module, kind: str, path: str | Path) -> Path:
+    """Write `model` (float32, eval) to ONNX with the role's input and output names and a dynamic batch."""
+    import contextlib
+    import io
+
+    _quiet()
+    model = model.float().eval()
+    n = 2
+    examples = {
+        "image": torch.zeros((n, 60, 108, 3), dtype=torch.uint8),
+        "odom": torch.zeros((n, 2), dtype=torch.float32),
+        "pose": torch.zeros((n, 4), dtype=torch.float32),
+    }
+    names = list(INPUTS[kind])
+    output = TARGET[kind]
+    args = tuple(examples[k] for k in names)
+    path = Path(path)
+    sink = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(sink), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # "legacy TorchScript-based ONNX export"
+            # The TorchScript exporter: about 1.5 s here against 5-20 s for the dynamo exporter, same graph
+            # and parity; the dynamo exporter is the fallback.
+            torch.onnx.export(
+                model, args, str(path), input_names=names, output_names=[output],
+                dynamic_axes={**{k: {0: "N"} for k in names}, output: {0: "N"}}, opset_version=OPSET, dynamo=False,
+            )
+    except Exception as first:
+        try:
+            batch = torch.export.Dim("N", min=1, max=65536)
+            with contextlib.redirect_stdout(sink):
+                torch.onnx.export(
+                    model, args, str(path), input_names=names, output_names=[output],
+                    dynamic_shapes=tuple({0: batch} for _ in names), opset_version=OPSET, external_data=False,
+                    dynamo=True, verbose=False,
+                )
+        except Exception as exc:
+            raise ExportError(f"{path}: ONNX export of {kind} failed: {first}; with dynamo: {exc}\n"
+                              f"{sink.getvalue()[-2000:]}") from None
+    return path
+
+
+def _session(path: Path):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def _run(session, kind: str, arrays: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
+    n = len(arrays[INPUTS[kind][0]])
+    out = []
+    for i in range(0, n, batch):
+        feeds = {k: np.ascontiguousarray(arrays[k][i : i + batch]) for k in INPUTS[kind]}
+        out.append(session.run([TARGET[kind]], feeds)[0])
+    return np.concatenate(out)
+
+
+def parity(model: torch.nn.Module, kind: str, onnx_path: Path, arrays: dict[str, torch.Tensor]) -> float:
+    """Largest |ONNX Runtime - PyTorch| over `arrays` (float32, eval mode)."""
+    model = model.float().eval()
+    with torch.no_grad():
+        ref = model(*(arrays[k] for k in INPUTS[kind])).numpy()
+    got = _run(_session(onnx_path), kind, {k: v.numpy() for k, v in arrays.items()})
+    if got.shape != ref.shape:
+        raise ExportError(f"{onnx_path}: ONNX output shape {got.shape}, PyTorch {ref.shape}")
+    return float(np.max(np.abs(got.astype(np.float64) - ref.astype(np.float64))))
+
+
+def _sample_frames(ds: Dataset, n: int) -> dict[str, torch.Tensor]:
+    """`n` real frames spread over the test sessions (or the whole file if it names none)."""
+    sessions = ds.test_sessions() or ds.sessions
+    index = []
+    per = max(1, -(-n // len(sessions)))
+    for s in sessions:
+        length = ds.session_length(s)
+        index.append((s, np.unique(np.linspace(0, length - 1, min(per, length)).astype(int))))
+    arrays = load_arrays(ds, index, ("image", "pose", "odom", "control"))
+    return {k: v[:n] for k, v in arrays.items()}
+
+
+def evaluate_approach(approach: str, sessions: dict, arrays: dict[str, np.ndarray], params: ControllerParams | None):
+    """Control (and pose) predicted by an approach through ONNX Runtime, as the daemon computes them."""
+    pose = None
+    if approach == "A1":
+        pose = _run(sessions["m1"], "m1", arrays)
+        control = controller.control(pose.astype(np.float64), arrays["odom"].astype(np.float64), **params.model_dump())
+    elif approach == "A2":
+        control = _run(sessions["m2"], "m2", arrays)
+    else:
+        pose = _run(sessions["m1"], "m1", arrays)
+        control = _run(sessions["m3"], "m3", {"pose": pose.astype(np.float32), "odom": arrays["odom"]})
+    return np.asarray(control, np.float64), pose
+
+
+def _metrics(approach, sessions, ds: Dataset, params, eval_max: int | None) -> Metrics | None:
+    sp = split(ds)
+    test = sp.test
+    if not test:
+        return None
+    n_test = sum(len(r) for _, r in test)
+    if eval_max is not None and n_test > eval_max:
+        rng = np.random.default_rng(0)
+        keep = np.sort(rng.choice(n_test, size=eval_max, replace=False))
+        flat, out, start = np.zeros(n_test, bool), [], 0
+        flat[keep] = True
+        for s, rows in test:
+            out.append((s, rows[flat[start : start + len(rows)]]))
+            start += len(rows)
+        test = [(s, r) for s, r in out if len(r)]
+    arrays = {k: v.numpy() for k, v in load_arrays(ds, test, ("image", "pose", "odom", "control")).items()}
+    control, pose = evaluate_approach(approach, sessions, arrays, params)
+    labels = arrays["control"].astype(np.float64)
+    train_mean = load_arrays(ds, sp.train, ("control",))["control"].numpy().astype(np.float64).mean(axis=0)
+    result = Metrics(
+        split="test", frames=len(labels),
+        r2=M.per_variable(M.r2(labels, control)), rmse=M.per_variable(M.rmse(labels, control)),
+        pose_r2=M.per_variable(M.r2(arrays["pose"], pose), POSE_FIELDS) if pose is not None else {},
+        baseline_r2=M.per_variable(M.r2(labels, train_mean)),
+    )
+    return result
+
+
+def _io_entry(kind: str, path: Path, parameters: int) -> ModelEntry:
+    io = ROLE_IO[kind]
+    return ModelEntry(
+        file=path.name, sha256=sha256_file(path), parameters=parameters,
+        inputs={k: TensorSpec(shape=list(shape), dtype=dtype) for k, (shape, dtype) in io["inputs"].items()},
+        outputs={k: TensorSpec(shape=list(shape), dtype=dtype, fields=list(fields))
+                 for k, (shape, dtype, fields) in io["outputs"].items()},
+    )
+
+
+def _training_provenance(record: dict) -> TrainingProvenance:
+    p = record["provenance"]
+    keys = TrainingProvenance.model_fields
+    return TrainingProvenance(**{k: v for k, v in p.items() if k in keys})
+
+
+def export_policy(
+    approach: str,
+    runs: dict[str, str | Path],
+    out: str | Path,
+    *,
+    name: str | None = None,
+    description: str | None = None,
+    data: str | Path | None = None,
+    parity_frames: int = 64,
+    metrics: bool = True,
+    eval_max: int | None = None,
+    tolerance: float = TOLERANCE,
+    echo=print,
+) -> Manifest:
+    """Export the runs (role -> run folder) as policy folder `out`; returns the manifest read back."""
+    if approach not in ROLES:
+        raise ExportError(f"approach must be one of {sorted(ROLES)}, got {approach!r}")
+    if set(runs) != set(ROLES[approach]):
+        raise ExportError(f"{approach} needs run folders for {list(ROLES[approach])}, got {sorted(runs)}")
+    out = Path(out)
+    name = name or out.name
+    trained = {}
+    for role, run in runs.items():
+        try:
+            model, record = load_trained(run)
+        except Exception as exc:
+            raise ExportError(str(exc)) from None
+        if record["kind"] != role:
+            raise ExportError(f"{run} holds an {record['kind']} run, not {role}")
+        trained[role] = (model, record)
+    datasets = {Path(r["provenance"]["dataset"]) for _, r in trained.values()}
+    data = Path(data) if data is not None else sorted(datasets)[0]
+    data_sha = file_sha256(data)
+    for role, (_, record) in trained.items():
+        if record["provenance"]["dataset_sha256"] != data_sha:
+            echo(f"note: {role} was trained on {record['provenance']['dataset']} "
+                 f"(sha256 {record['provenance']['dataset_sha256'][:12]}), checking on {data} ({data_sha[:12]})")
+
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        with Dataset(data) as ds:
+            frames = _sample_frames(ds, parity_frames)
+            entries, sessions = {}, {}
+            for role, (model, record) in trained.items():
+                path = export_onnx(model, role, tmp / f"{role}.onnx")
+                diff = parity(model, role, path, frames)
+                echo(f"{role}: ONNX Runtime vs PyTorch on {len(frames['image'])} real frames: max |diff| = {diff:.3g}")
+                if not diff <= tolerance:
+                    raise ExportError(f"{path.name}: ONNX Runtime differs from PyTorch by {diff:.3g} > {tolerance:g}")
+                entries[role] = _io_entry(role, path, models.count_parameters(model))
+                sessions[role] = _session(path)
+            params = ControllerParams() if approach == "A1" else None
+            result = _metrics(approach, sessions, ds, params, eval_max) if metrics else None
+        now = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+        manifest = Manifest(
+            name=name, approach=approach, description=description or DESCRIPTIONS[approach],
+            input=InputSpec(width=108, height=60, color="rgb", resize=RESIZE, layout="NHWC", dtype="uint8",
+                            scaling=models.INPUT_SCALING),
+            models=entries, controller=params,
+            provenance=Provenance(dataset=str(data), dataset_sha256=data_sha, commit=git_commit(), date=now,
+                                  training={r: _training_provenance(rec) for r, (_, rec) in trained.items()}),
+            metrics=result,
+        )
+        write_manifest(manifest, tmp)
+        (tmp / "README.md").write_text(model_card(manifest))
+        load_manifest(tmp)  # what the runtime will do
+        if out.exists():
+            old = out.with_name(out.name + ".old")
+            shutil.rmtree(old, ignore_errors=True)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if result is not None:
+        echo("test R²: " + ", ".join(f"{k} {v:.3f}" for k, v in result.r2.items()))
+    return load_manifest(out)
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3f}"
+
+
+def model_card(m: Manifest) -> str:
+    """The folder's README.md."""
+    lines = [f"# Policy `{m.name}` ({m.approach})", "", m.description, ""]
+    lines += ["## Models", "", "| role | file | parameters | inputs | outputs |", "|---|---|---|---|---|"]
+    for role, e in m.models.items():
+        ins = ", ".join(f"`{k}` {v.dtype} {v.shape}" for k, v in e.inputs.items())
+        outs = ", ".join(f"`{k}` {v.dtype} {v.shape} ({', '.join(v.fields or [])})" for k, v in e.outputs.items())
+        lines.append(f"| {role} | `{e.file}` | {e.parameters:,} | {ins} | {outs} |")
+    i = m.input
+    lines += ["", "## Input", "",
+              f"{i.width}x{i.height} {i.color.upper()} {i.dtype} {i.layout}, resized with `{i.resize}` "
+              "(follower.video.preprocess). " + i.scaling + ".", ""]
+    if m.controller is not None:
+        c = m.controller
+        lines += ["## Controller C", "", ", ".join(f"{k} = {v}" for k, v in c.model_dump().items()), ""]
+    if m.metrics is not None:
+        mt = m.metrics
+        lines += ["## Test metrics", "",
+                  f"On the dataset's {mt.split} sessions ({mt.frames} frames), through ONNX Runtime, against the "
+                  "controller-C labels. Paper: the authors' real test set, trained on 50k frames.", "",
+                  "| variable | R² | RMSE | mean predictor R² | paper R² |", "|---|---|---|---|---|"]
+        for f in CONTROL_FIELDS:
+            lines.append(f"| {f} | {_fmt(mt.r2.get(f))} | {_fmt(mt.rmse.get(f))} | {_fmt(mt.baseline_r2.get(f))} | "
+                         f"{_fmt(PAPER_R2.get(f))} |")
+        if mt.pose_r2:
+            lines += ["", "M1 pose estimate R²: " + ", ".join(f"{k} {_fmt(v)}" for k, v in mt.pose_r2.items())]
+        lines.append("")
+    if m.provenance is not None:
+        p = m.provenance
+        lines += ["## Provenance", "", f"- dataset: `{p.dataset}` (sha256 `{p.dataset_sha256}`)",
+                  f"- exported {p.date} at commit `{p.commit}`"]
+        for role, t in p.training.items():
+            lines.append(
+                f"- {role}: seed {t.seed}, {t.train_size} training frames, {t.epochs} epochs "
+                f"(best {t.best_epoch}, restored; stopped by {t.stop_reason}), {t.training_seconds:.0f} s of training "
+                f"({t.precision}), commit `{t.commit}`, {t.date}")
+        lines.append("")
+    lines += ["## Training", "",
+              "Summed per-output MAE, Adam 1e-3, batch 64, LR x0.316 after 5 epochs without improvement, early "
+              "stopping after 10, at most 200 epochs, horizontal flip p=0.5 (negating y, theta, vy, ay, wz), L2 1e-4 "
+              "on convolution kernels; the best validation epoch is restored. See docs/learning.md.", ""]
+    return "\n".join(lines)

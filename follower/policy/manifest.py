@@ -1,0 +1,411 @@
+"""`policy.toml`: what a policy folder holds, and the check that its ONNX files are what it says.
+
+A policy folder (policies/<name>/) holds one ONNX file per model role, this manifest and a model card.
+Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]):
+
+    name = "a1"
+    approach = "A1"
+    description = "M1 pose estimator + controller C"
+
+    [input]
+    width = 108
+    height = 60
+    color = "rgb"
+    resize = "area"
+    layout = "NHWC"
+    dtype = "uint8"
+    scaling = "image: uint8 RGB NHWC, converted inside the graph to float32 NCHW and divided by 255 ..."
+
+    [models.m1]
+    file = "m1.onnx"
+    sha256 = "3f5c..."
+    parameters = 1334404
+
+    [models.m1.inputs.image]
+    shape = ["N", 60, 108, 3]
+    dtype = "uint8"
+
+    [models.m1.outputs.pose]
+    shape = ["N", 4]
+    dtype = "float32"
+    fields = ["x", "y", "z", "theta"]
+
+    [controller]                    # A1 only: follower.config.ControllerParams
+    distance = 1.5
+    ...
+
+    [provenance]
+    dataset = "data/synth.h5"
+    dataset_sha256 = "..."
+    commit = "..."                  # at export
+    date = "2026-12-13T03:00:00+00:00"
+
+    [provenance.training.m1]        # one table per trained model
+    seed = 0
+    train_size = 50000
+    epochs = 41
+    ...
+
+    [metrics]                       # optional: test-set R² (and RMSE) per control variable
+    split = "test"
+    frames = 11035
+    r2 = { ax = 0.6, ay = 0.55, vz = 0.8, wz = 0.9 }
+
+Shape entries are integers or a name for a dynamic dimension ("N", the batch). `load_manifest(folder)`
+validates the file (unknown keys are refused), the roles the approach needs (A1 {m1}, A2 {m2},
+A3 {m1, m3}), the role contracts (input and output names, shapes, dtypes the runtime feeds), and every
+ONNX file: present, sha256 equal, and its graph's inputs and outputs equal to what the manifest declares
+(read with ONNX Runtime). Any mismatch raises PolicyError naming the file and the mismatch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+
+from follower.config import ControllerParams
+from follower.core.types import CONTROL_FIELDS, IMAGE_SHAPE, POSE_FIELDS
+from follower.policy.base import PolicyError
+
+MANIFEST = "policy.toml"
+
+# The models each built-in approach needs (a plugin approach declares its own roles).
+ROLES: dict[str, tuple[str, ...]] = {"A1": ("m1",), "A2": ("m2",), "A3": ("m1", "m3")}
+
+_IMAGE = (("N", *IMAGE_SHAPE), "uint8")
+# Role contracts: what the runtime feeds (name -> (shape, dtype)) and reads (name -> (shape, dtype, fields)).
+ROLE_IO: dict[str, dict] = {
+    "m1": {"inputs": {"image": _IMAGE}, "outputs": {"pose": (("N", 4), "float32", POSE_FIELDS)}},
+    "m2": {
+        "inputs": {"image": _IMAGE, "odom": (("N", 2), "float32")},
+        "outputs": {"control": (("N", 4), "float32", CONTROL_FIELDS)},
+    },
+    "m3": {
+        "inputs": {"pose": (("N", 4), "float32"), "odom": (("N", 2), "float32")},
+        "outputs": {"control": (("N", 4), "float32", CONTROL_FIELDS)},
+    },
+}
+
+_ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32", "tensor(double)": "float64",
+              "tensor(int64)": "int64", "tensor(float16)": "float16"}
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Dim = int | str
+
+
+class TensorSpec(_Model):
+    shape: list[Dim] = Field(min_length=1)
+    dtype: Literal["uint8", "float32", "float64", "int64", "float16"]
+    fields: list[str] | None = None  # names of the last axis' entries (outputs)
+
+
+class InputSpec(_Model):
+    """The image a policy expects, as the daemon must prepare it (follower.video.preprocess)."""
+
+    width: int = Field(IMAGE_SHAPE[1], gt=0)
+    height: int = Field(IMAGE_SHAPE[0], gt=0)
+    color: Literal["rgb", "bgr"] = "rgb"
+    resize: Literal["area", "linear"] = "area"
+    layout: Literal["NHWC", "NCHW"] = "NHWC"
+    dtype: Literal["uint8", "float32"] = "uint8"
+    scaling: str = Field(min_length=1, description="what the graph does to its raw inputs, in words")
+
+
+class ModelEntry(_Model):
+    file: str = Field(min_length=1)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    parameters: int | None = Field(None, ge=0)
+    inputs: dict[str, TensorSpec] = Field(min_length=1)
+    outputs: dict[str, TensorSpec] = Field(min_length=1)
+
+
+class TrainingProvenance(_Model):
+    """How one model was trained (follower.learn.train's run.json)."""
+
+    seed: int
+    train_size: int = Field(ge=0)
+    epochs: int = Field(ge=0)
+    training_seconds: float = Field(ge=0)
+    commit: str
+    date: str
+    best_epoch: int | None = None
+    best_val_loss: float | None = None
+    val_size: int | None = None
+    val_mode: str | None = None
+    stop_reason: str | None = None
+    precision: str | None = None
+    dataset: str | None = None
+    dataset_sha256: str | None = None
+
+
+class Provenance(_Model):
+    dataset: str
+    dataset_sha256: str
+    commit: str  # of the export
+    date: str  # of the export
+    training: dict[str, TrainingProvenance] = Field(default_factory=dict)
+
+
+class Metrics(_Model):
+    split: str = "test"
+    frames: int | None = Field(None, ge=0)
+    r2: dict[str, float] = Field(default_factory=dict)  # per control variable (ax, ay, vz, wz)
+    rmse: dict[str, float] = Field(default_factory=dict)
+    pose_r2: dict[str, float] = Field(default_factory=dict)  # M1's pose estimate, where there is one
+    baseline_r2: dict[str, float] = Field(default_factory=dict)  # the mean predictor (train-set mean)
+
+
+class Manifest(_Model):
+    name: str = Field(min_length=1)
+    approach: str = Field(min_length=1, description="A1, A2, A3 or a plugin's kind")
+    description: str = ""
+    input: InputSpec
+    models: dict[str, ModelEntry] = Field(min_length=1)
+    controller: ControllerParams | None = None
+    provenance: Provenance | None = None
+    metrics: Metrics | None = None
+
+    _folder: Path | None = PrivateAttr(default=None)
+
+    @model_validator(mode="after")
+    def _roles(self) -> "Manifest":
+        needed = ROLES.get(self.approach)
+        if needed is not None:
+            if set(self.models) != set(needed):
+                raise ValueError(
+                    f"approach {self.approach} needs models {list(needed)}, the manifest has {sorted(self.models)}"
+                )
+            if (self.approach == "A1") != (self.controller is not None):
+                raise ValueError("[controller] is required for A1 and only for A1")
+        return self
+
+    @property
+    def folder(self) -> Path | None:
+        """The folder `load_manifest` read this manifest from."""
+        return self._folder
+
+    def path(self, role: str) -> Path:
+        """The ONNX file of `role`, inside the manifest's folder."""
+        if self._folder is None:
+            raise PolicyError(f"manifest {self.name!r} was not loaded from a folder")
+        return self._folder / self.models[role].file
+
+
+# --- loading and checking ---------------------------------------------------------------------------
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _describe(error: dict) -> str:
+    key = ".".join(str(p) for p in error["loc"])
+    msg = error["msg"].removeprefix("Value error, ")
+    if error["type"] == "extra_forbidden":
+        return f"unknown key {key!r}"
+    if error["type"] == "missing":
+        return f"missing key {key!r}"
+    if not key or isinstance(error.get("input"), dict):
+        return msg
+    return f"{key} = {error.get('input')!r}: {msg}"
+
+
+def parse_manifest(data: dict, source: str = MANIFEST) -> Manifest:
+    try:
+        return Manifest.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors()
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise PolicyError(f"{source}: {_describe(errors[0])}{more}") from None
+
+
+def _fmt_shape(shape) -> str:
+    return "[" + ", ".join(str(d) for d in shape) + "]"
+
+
+def _dims_match(declared: list, actual: list) -> bool:
+    if len(declared) != len(actual):
+        return False
+    for d, a in zip(declared, actual):
+        if isinstance(d, str):
+            if isinstance(a, int):  # the graph fixes a dimension the manifest says is dynamic
+                return False
+        elif d != a:
+            return False
+    return True
+
+
+def _check_contract(source: str, role: str, entry: ModelEntry, input_spec: InputSpec) -> None:
+    """The manifest's declared IO against what the runtime feeds a built-in role."""
+    contract = ROLE_IO.get(role)
+    if contract is None:
+        return
+    for kind in ("inputs", "outputs"):
+        declared = getattr(entry, kind)
+        expected = contract[kind]
+        if set(declared) != set(expected):
+            raise PolicyError(f"{source}: models.{role}.{kind} are {sorted(declared)}, role {role} needs {sorted(expected)}")
+        for name, want in expected.items():
+            spec = declared[name]
+            if not _dims_match(list(want[0]), spec.shape) or any(
+                isinstance(w, str) != isinstance(s, str) for w, s in zip(want[0], spec.shape)
+            ):
+                raise PolicyError(f"{source}: models.{role}.{kind}.{name} has shape {_fmt_shape(spec.shape)}, "
+                                  f"role {role} needs {_fmt_shape(want[0])}")
+            if spec.dtype != want[1]:
+                raise PolicyError(f"{source}: models.{role}.{kind}.{name} has dtype {spec.dtype}, role {role} needs {want[1]}")
+            if kind == "outputs" and spec.fields is not None and tuple(spec.fields) != tuple(want[2]):
+                raise PolicyError(f"{source}: models.{role}.outputs.{name}.fields = {spec.fields}, expected {list(want[2])}")
+    if "image" in entry.inputs:
+        shape = entry.inputs["image"].shape
+        expected = ["N", input_spec.height, input_spec.width, 3] if input_spec.layout == "NHWC" else \
+            ["N", 3, input_spec.height, input_spec.width]
+        if not _dims_match(expected, shape) or input_spec.dtype != entry.inputs["image"].dtype:
+            raise PolicyError(f"{source}: models.{role}.inputs.image {_fmt_shape(shape)} {entry.inputs['image'].dtype} "
+                              f"disagrees with [input] ({input_spec.height}x{input_spec.width} "
+                              f"{input_spec.layout} {input_spec.dtype})")
+
+
+def check_onnx(path: Path, entry: ModelEntry, *, session=None) -> None:
+    """The ONNX graph's inputs and outputs against the manifest entry (names, shapes, dtypes)."""
+    if session is None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.log_severity_level = 3
+        options.intra_op_num_threads = 1
+        try:
+            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise PolicyError(f"{path}: not a loadable ONNX model: {exc}") from None
+    for kind, values in (("inputs", session.get_inputs()), ("outputs", session.get_outputs())):
+        declared = getattr(entry, kind)
+        actual = {v.name: v for v in values}
+        if list(actual) != list(declared) and set(actual) != set(declared):
+            raise PolicyError(f"{path}: the graph's {kind} are {list(actual)}, the manifest declares {list(declared)}")
+        for name, spec in declared.items():
+            value = actual[name]
+            shape = [d if isinstance(d, int) else (d or "?") for d in value.shape]
+            if not _dims_match(spec.shape, shape):
+                raise PolicyError(f"{path}: {kind[:-1]} {name!r} has shape {_fmt_shape(shape)} in the graph, "
+                                  f"the manifest declares {_fmt_shape(spec.shape)}")
+            dtype = _ORT_TYPES.get(value.type, value.type)
+            if dtype != spec.dtype:
+                raise PolicyError(f"{path}: {kind[:-1]} {name!r} has dtype {dtype} in the graph, "
+                                  f"the manifest declares {spec.dtype}")
+
+
+def load_manifest(folder: str | Path, *, check_files: bool = True) -> Manifest:
+    """Read and validate `folder/policy.toml` and (unless check_files=False) its ONNX files.
+
+    Raises PolicyError, naming the file and the mismatch, for: no manifest, bad TOML, unknown or missing
+    keys, the wrong roles for the approach, role contracts, a missing ONNX file, a sha256 mismatch, or a
+    graph whose input/output names, shapes or dtypes differ from the manifest.
+    """
+    folder = Path(folder)
+    source = folder / MANIFEST
+    try:
+        data = tomllib.loads(source.read_text())
+    except FileNotFoundError:
+        raise PolicyError(f"{source}: no such file (is {folder} a policy folder?)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PolicyError(f"{source}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PolicyError(f"{source}: not valid TOML: {exc}") from None
+    manifest = parse_manifest(data, str(source))
+    manifest._folder = folder
+    for role, entry in manifest.models.items():
+        _check_contract(str(source), role, entry, manifest.input)
+    if check_files:
+        for role, entry in manifest.models.items():
+            path = folder / entry.file
+            if not path.is_file():
+                raise PolicyError(f"{path}: no such file (models.{role}.file in {source})")
+            digest = sha256_file(path)
+            if digest != entry.sha256:
+                raise PolicyError(f"{path}: sha256 is {digest}, {source} says {entry.sha256} "
+                                  "(file changed after export?)")
+            check_onnx(path, entry)
+    return manifest
+
+
+# --- writing ----------------------------------------------------------------------------------------
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _key(k: str) -> str:
+    return k if _BARE_KEY.match(k) else json.dumps(k)
+
+
+def _value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _is_flat(d: dict) -> bool:
+    return all(not isinstance(v, dict) for v in d.values())
+
+
+def _emit(d: dict, prefix: list[str], lines: list[str]) -> None:
+    scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+    if prefix and (scalars or not tables):
+        lines.append("")
+        lines.append("[" + ".".join(_key(p) for p in prefix) + "]")
+    for k, v in scalars.items():
+        lines.append(f"{_key(k)} = {_value(v)}")
+    for k, v in tables.items():
+        if prefix and prefix[-1] == "metrics" or (v and _is_flat(v) and k in ("r2", "rmse", "pose_r2", "baseline_r2")):
+            lines.append(f"{_key(k)} = {_value(v)}")  # small dicts of numbers read best inline
+        else:
+            _emit(v, prefix + [k], lines)
+
+
+def to_toml(manifest: Manifest) -> str:
+    data = manifest.model_dump(mode="json", exclude_none=True)
+    lines: list[str] = []
+    _emit(data, [], lines)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def write_manifest(manifest: Manifest, folder: str | Path) -> Path:
+    """Write `folder/policy.toml` (and check that it reads back to the same manifest)."""
+    text = to_toml(manifest)
+    if parse_manifest(tomllib.loads(text)) != manifest:  # pragma: no cover - a bug in the writer
+        raise PolicyError(f"{folder}: the manifest writer lost information")
+    path = Path(folder) / MANIFEST
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,168 @@
+"""Export: ONNX parity with PyTorch on real frames, the policy folder, and manifests that lie are refused."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import tomllib
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+
+from follower.cli import main  # noqa: E402
+from follower.learn import export as E  # noqa: E402
+from follower.learn import train as T  # noqa: E402
+from follower.learn.dataset import Dataset  # noqa: E402
+from follower.learn.toydata import write_toy_dataset  # noqa: E402
+from follower.policy.base import PolicyError  # noqa: E402
+from follower.policy.manifest import check_onnx, load_manifest, parse_manifest, sha256_file, to_toml  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    data = write_toy_dataset(root / "toy.h5", sessions=3, frames=24, test=1)
+    out = {}
+    for kind in ("m1", "m3"):
+        cfg = T.TrainConfig(model=kind, data=str(data), out=str(root / kind), epochs_max=1, batch_size=16)
+        T.train(cfg, progress=False, echo=None)
+        out[kind] = root / kind
+    return root, data, out
+
+
+@pytest.fixture(scope="module")
+def a3(runs):
+    root, data, r = runs
+    lines = []
+    manifest = E.export_policy("A3", {"m1": r["m1"], "m3": r["m3"]}, root / "policies" / "a3", echo=lines.append)
+    return root / "policies" / "a3", manifest, lines
+
+
+def test_a3_folder_holds_both_models_a_manifest_and_a_card(a3, runs):
+    folder, manifest, lines = a3
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "m1.onnx", "m3.onnx", "policy.toml"]
+    assert manifest.approach == "A3" and set(manifest.models) == {"m1", "m3"} and manifest.controller is None
+    assert manifest.models["m1"].parameters == 1_334_404 and manifest.models["m3"].parameters == 35_204
+    assert manifest.input.resize == "area" and manifest.input.layout == "NHWC" and "255" in manifest.input.scaling
+    assert manifest.provenance.training["m1"].train_size > 0 and len(manifest.provenance.dataset_sha256) == 64
+    assert set(manifest.metrics.r2) == {"ax", "ay", "vz", "wz"} and manifest.metrics.frames == 24
+    assert set(manifest.metrics.pose_r2) == {"x", "y", "z", "theta"}
+    # the parity figures were printed and are within tolerance
+    diffs = [float(m.group(1)) for line in lines if (m := re.search(r"max \|diff\| = (\S+)", line))]
+    assert len(diffs) == 2 and max(diffs) < 1e-4
+    card = (folder / "README.md").read_text()
+    assert "R²" in card and "0.88" in card and manifest.provenance.dataset_sha256 in card
+    # the weights are inside the ONNX files (no external data beside them), opset >= 17
+    import onnx
+
+    model = onnx.load(str(folder / "m1.onnx"))
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    assert all(t.data_location != onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
+
+
+def test_onnx_matches_pytorch_on_real_frames_with_a_dynamic_batch(a3, runs):
+    folder, manifest, _ = a3
+    root, data, r = runs
+    model, _ = T.load_trained(r["m1"])
+    with Dataset(data) as ds:
+        image = ds.read(ds.sessions[0], "image")[:5]
+    session = ort.InferenceSession(str(folder / "m1.onnx"), providers=["CPUExecutionProvider"])
+    for n in (1, 5):
+        got = session.run(["pose"], {"image": image[:n]})[0]
+        with torch.no_grad():
+            ref = model(torch.from_numpy(image[:n])).numpy()
+        assert got.shape == (n, 4) and np.max(np.abs(got - ref)) < 1e-4
+
+
+def test_export_command_a1_writes_the_controller(runs, tmp_path, capsys):
+    root, data, r = runs
+    out = tmp_path / "a1"
+    assert main(["export", str(r["m1"]), "--out", str(out), "--name", "demo-a1", "--no-metrics"]) == 0
+    m = load_manifest(out)
+    assert m.name == "demo-a1" and m.approach == "A1" and m.controller.distance == 1.5 and m.metrics is None
+    assert "max |diff|" in capsys.readouterr().out
+    # refused: an approach without its models
+    assert main(["export", "--approach", "A3", "--m1", str(r["m1"]), "--out", str(tmp_path / "x")]) == 2
+    assert "missing ['m3']" in capsys.readouterr().err
+
+
+def _copy(folder, tmp_path):
+    dst = tmp_path / "p"
+    shutil.copytree(folder, dst)
+    return dst
+
+
+def _edit(folder, old, new):
+    path = folder / "policy.toml"
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+
+
+def test_missing_onnx_file_is_refused(a3, tmp_path):
+    p = _copy(a3[0], tmp_path)
+    (p / "m3.onnx").unlink()
+    with pytest.raises(PolicyError, match=r"m3\.onnx: no such file \(models\.m3\.file"):
+        load_manifest(p)
+
+
+def test_changed_onnx_file_is_refused_by_its_sha256(a3, tmp_path):
+    p = _copy(a3[0], tmp_path)
+    with open(p / "m1.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(PolicyError, match=r"m1\.onnx: sha256 is [0-9a-f]{64}, .*policy\.toml says"):
+        load_manifest(p)
+
+
+def test_wrong_input_shape_in_the_manifest_is_refused(a3, tmp_path):
+    p = _copy(a3[0], tmp_path)
+    _edit(p, 'shape = ["N", 60, 108, 3]', 'shape = ["N", 3, 60, 108]')
+    with pytest.raises(PolicyError, match=r"models\.m1\.inputs\.image has shape \[N, 3, 60, 108\], role m1 needs"):
+        load_manifest(p)
+
+
+def test_graph_that_differs_from_the_manifest_is_refused(a3, tmp_path):
+    p = _copy(a3[0], tmp_path)
+    # m1.onnx replaced by another graph (M3's), its sha256 updated: the graph's inputs give it away
+    shutil.copy(p / "m3.onnx", p / "m1.onnx")
+    m = load_manifest(a3[0])
+    _edit(p, m.models["m1"].sha256, sha256_file(p / "m1.onnx"))
+    with pytest.raises(PolicyError, match=r"m1\.onnx: the graph's inputs are \['pose', 'odom'\], the manifest declares \['image'\]"):
+        load_manifest(p)
+    # a declared shape the graph does not have
+    entry = m.models["m3"].model_copy(update={"inputs": {
+        "pose": m.models["m3"].inputs["pose"].model_copy(update={"shape": ["N", 5]}),
+        "odom": m.models["m3"].inputs["odom"]}})
+    with pytest.raises(PolicyError, match=r"input 'pose' has shape \[N, 4\] in the graph, the manifest declares \[N, 5\]"):
+        check_onnx(a3[0] / "m3.onnx", entry)
+    # a dtype the graph does not have
+    entry = m.models["m3"].model_copy(update={"inputs": {
+        "pose": m.models["m3"].inputs["pose"].model_copy(update={"dtype": "uint8"}),
+        "odom": m.models["m3"].inputs["odom"]}})
+    with pytest.raises(PolicyError, match=r"input 'pose' has dtype float32 in the graph, the manifest declares uint8"):
+        check_onnx(a3[0] / "m3.onnx", entry)
+
+
+def test_manifest_schema_refusals(a3, tmp_path):
+    data = tomllib.loads((a3[0] / "policy.toml").read_text())
+    with pytest.raises(PolicyError, match="unknown key 'colour'"):
+        parse_manifest({**data, "colour": "rgb"})
+    with pytest.raises(PolicyError, match=r"approach A3 needs models \['m1', 'm3'\]"):
+        parse_manifest({**data, "models": {"m1": data["models"]["m1"]}})
+    with pytest.raises(PolicyError, match=r"\[controller\] is required for A1"):
+        parse_manifest({**data, "approach": "A1", "models": {"m1": data["models"]["m1"]}})
+    with pytest.raises(PolicyError, match="no such file"):
+        load_manifest(tmp_path)
+    # the writer round-trips
+    m = load_manifest(a3[0])
+    assert parse_manifest(tomllib.loads(to_toml(m))).model_dump() == m.model_dump()
+
+
+def test_the_policy_runtime_loads_the_exported_folder(a3):
+    registry = pytest.importorskip("follower.policy.registry")
+    policy = registry.load_policy(a3[0])
+    out = policy.step(np.full((60, 108, 3), 100, np.uint8), (0.1, -0.2))
+    assert out.control.shape == (4,) and np.all(np.isfinite(out.control)) and out.pose.shape == (4,)
