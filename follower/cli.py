@@ -13,10 +13,11 @@ import sys
 # Modules with a `register(subparsers)` function, in the order their commands are listed.
 COMMAND_MODULES = (
     "follower.commands.config",
+    "follower.commands.run",
     "follower.commands.demo",
     "follower.commands.console",
-    "follower.commands.sim",
     "follower.commands.data",
+    "follower.commands.sim",
     "follower.commands.learn",
 )
 

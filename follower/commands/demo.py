@@ -1,77 +1,202 @@
-"""`follower demo`: fly controller C in a scripted closed loop and print what it does.
+"""`follower demo`: the daemon flies the simulated world, switching approaches through its console.
 
-A scripted user walks, turns on the spot and turns away; the drone is a double integrator (its
-acceleration is the fenced command, rotated by its yaw) that sees the user's true head pose. This
-shows the controller and the fence working together; the daemon issue replaces it with the full
-simulated flight through the policy runtime.
+A scripted user stands, sidesteps, turns and steps about (follower.sim.flight.ScriptedUser). The daemon
+starts passive; a scripted operator, talking to the daemon's own ZMQ console like `follower console`
+does, engages A1, switches to A2 and then A3, and finally holds. Runs on a virtual clock by default
+(as fast as the CPU allows, identical physics); `--realtime` runs on the wall clock.
+
+Writes to --out: summary.json, flight.mcap (the flight log) and camera.mp4 (the camera view with the
+commands overlaid).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 
+SEGMENTS = ("a1", "a2", "a3")
+
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="fly the simulated demo and print a summary")
-    p.add_argument("--duration", type=float, default=30.0, help="seconds of simulated flight")
-    p.add_argument("--rate", type=float, default=30.0, help="control rate, Hz")
+    p = sub.add_parser("demo", help="fly the simulated demo: A1, then A2, then A3, through the console")
+    p.add_argument("--duration", type=float, default=72.0, help="seconds of flight (split among A1, A2, A3)")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="folder for summary.json, flight.mcap, camera.mp4")
+    p.add_argument("--policies", type=Path, default=Path("policies"), help="folder holding a1/, a2/, a3/")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of a virtual one")
+    p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
     p.set_defaults(handler=run)
 
 
-def user_head(t: float) -> tuple[np.ndarray, float]:
-    """World head position and head yaw of the scripted user at time t."""
-    # Walk a slow ellipse, pause to turn on the spot, look around.
-    phase = 0.25 * t
-    position = np.array([0.6 * math.cos(phase), 0.9 * math.sin(phase), 1.70])
-    walking_yaw = phase + math.pi / 2
-    yaw = walking_yaw + 0.8 * math.sin(0.4 * t) + (math.pi / 2 if 12.0 < t % 24.0 < 16.0 else 0.0)
-    return position, yaw
+class Operator:
+    """The scripted operator: real console requests over ZMQ, sent at given flight times."""
+
+    def __init__(self, endpoint: str, clock, script: list[tuple[float, dict]]):
+        import zmq.asyncio
+
+        self.context = zmq.asyncio.Context()
+        self.endpoint = endpoint
+        self.clock = clock
+        self.script = script
+        self.replies: list[tuple[float, dict, dict]] = []
+
+    async def run(self, start: float) -> None:
+        import zmq
+
+        sock = self.context.socket(zmq.REQ)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(self.endpoint)
+        try:
+            for at, request in self.script:
+                from follower.daemon.clock import VirtualClock
+
+                pause = 0.0 if isinstance(self.clock, VirtualClock) else 0.005  # no busy loop on the wall clock
+                while self.clock.now() < start + at:
+                    await asyncio.sleep(pause)
+                await sock.send_json(request)
+                reply = await asyncio.wait_for(sock.recv_json(), timeout=5.0)
+                self.replies.append((self.clock.now() - start, request, reply))
+        finally:
+            sock.close()
+            self.context.term()
 
 
-def relative_pose(head: np.ndarray, head_yaw: float, drone: np.ndarray, drone_yaw: float) -> np.ndarray:
-    """Head pose (x, y, z, theta) in the drone's yaw frame."""
-    from follower.core.types import wrap_angle
+class Recorder:
+    """Per tick: the true errors of the flight, by approach, and the overlaid camera frames."""
 
-    d = head - drone
-    c, s = math.cos(drone_yaw), math.sin(drone_yaw)
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2], float(wrap_angle(head_yaw - drone_yaw - math.pi))])
+    def __init__(self, flight, video: bool):
+        self.flight = flight
+        self.video = video
+        self.frames: list[np.ndarray] = []
+        self.errors: dict[str, list[tuple[float, float, float]]] = {}
+
+    def __call__(self, record, frame) -> None:
+        if record.state == "engaged":
+            x, y, _, theta = self.flight.truth()
+            self.errors.setdefault(record.policy, []).append(
+                (abs(math.hypot(x, y) - 1.5), abs(math.atan2(y, x)), abs(theta))
+            )
+        if self.video and frame is not None:
+            self.frames.append(overlay(frame, record))
+
+    def summary(self, stats, period: float) -> dict:
+        approaches = {}
+        for name, rows in self.errors.items():
+            e = np.array(rows)
+            approaches[name] = {
+                "distance_error_median": float(np.median(e[:, 0])),
+                "angle_error_median": float(np.median(e[:, 1])),
+                "facing_error_median": float(np.median(e[:, 2])),
+                "seconds": len(rows) * period,
+            }
+        return {"ticks": stats.ticks, "deadline_misses": stats.deadline_misses,
+                "late_inferences": stats.late_inferences, "approaches": approaches}
+
+
+def overlay(image: np.ndarray, record) -> np.ndarray:
+    """The 108x60 camera frame at 4x, with the approach, state and command drawn on it."""
+    import cv2
+
+    big = cv2.resize(image[:, :, ::-1], (432, 240), interpolation=cv2.INTER_NEAREST)
+    colour = (80, 220, 80) if record.state == "engaged" else (60, 160, 255)
+    cv2.putText(big, f"{record.policy.upper()}  {record.state}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+    if record.pose is not None:  # the estimated head position
+        from follower.sim.state import project
+
+        uv = project(np.array(record.pose[:3]))
+        if uv is not None:
+            cv2.circle(big, (int(uv[0] * 4), int(uv[1] * 4)), 10, (255, 255, 0), 1, cv2.LINE_AA)
+    if record.command is not None:
+        ax, ay, vz, wz = record.command
+        centre = (216, 200)
+        # Forward acceleration up, leftward acceleration left, as seen from behind the drone.
+        tip = (int(centre[0] - 40 * ay), int(centre[1] - 40 * ax))
+        cv2.arrowedLine(big, centre, tip, (0, 255, 255), 2, cv2.LINE_AA, tipLength=0.3)
+        cv2.putText(big, f"vz {vz:+.2f}  wz {wz:+.2f}", (6, 232), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return big
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    import cv2
+
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (432, 240))
+    if not writer.isOpened():
+        raise OSError(f"{path}: cannot open an MP4 writer")
+    for f in frames:
+        writer.write(f)
+    writer.release()
 
 
 def run(args) -> int:
-    from follower.core.controller import control
-    from follower.core.fence import Fence, clamp
+    from follower.commands.run import simulated_world
+    from follower.config import parse_config
+    from follower.daemon.app import handle_request, run_daemon
+    from follower.daemon.clock import MonotonicClock, VirtualClock
+    from follower.daemon.console import ConsoleServer
+    from follower.daemon.flightlog import FlightLog
+    from follower.daemon.runtime import Daemon
+    from follower.policy.base import PolicyError
+    from follower.policy.onnx import ModelError
+    from follower.policy.registry import load_policies
 
-    fence = Fence()
-    dt = 1.0 / args.rate
-    position = np.array([-1.5, 0.0, 1.2])
-    velocity = np.zeros(3)
-    yaw = 0.0
-    steps = int(args.duration * args.rate)
-    distance_errors, angle_errors = [], []
-    print(f"{'t':>5} {'dist':>5} {'theta':>6} {'ax':>6} {'ay':>6} {'vz':>6} {'wz':>6}")
-    for k in range(steps):
-        t = k * dt
-        head, head_yaw = user_head(t)
-        pose = relative_pose(head, head_yaw, position, yaw)
-        c, s = math.cos(yaw), math.sin(yaw)
-        v_body = np.array([c * velocity[0] + s * velocity[1], -s * velocity[0] + c * velocity[1]])
-        u = clamp(control(pose, v_body), position, velocity, yaw, fence)
-        a_world = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
-        velocity[:2] += a_world * dt
-        velocity[2] = u[2]
-        position += velocity * dt
-        yaw = yaw + u[3] * dt
-        distance_errors.append(abs(math.hypot(pose[0], pose[1]) - 1.5))
-        angle_errors.append(abs(math.atan2(pose[1], pose[0])))
-        if k % int(args.rate) == 0:
-            print(f"{t:5.1f} {math.hypot(pose[0], pose[1]):5.2f} {pose[3]:6.2f} " + " ".join(f"{x:6.2f}" for x in u))
-    summary = {
-        "ticks": steps,
-        "distance_error_median": float(np.median(distance_errors)),
-        "angle_error_median": float(np.median(angle_errors)),
-    }
-    print(json.dumps(summary))
+    if args.duration < 6.0:
+        print("error: --duration must be at least 6 s (three approaches)", file=sys.stderr)
+        return 2
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        policies = load_policies(args.policies, list(SEGMENTS))
+    except (PolicyError, ModelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: {args.out}: {exc.strerror}", file=sys.stderr)
+        return 2
+
+    config = parse_config({
+        "policies": {"dir": str(args.policies), "load": list(SEGMENTS), "active": "a1"},
+        "console": {"command": "tcp://127.0.0.1:*", "status": "tcp://127.0.0.1:*"},
+        "log": {"dir": str(args.out)},
+    })
+    clock = MonotonicClock() if args.realtime else VirtualClock(0.0)
+    flight, camera, link = simulated_world(args.seed, clock)
+    recorder = Recorder(flight, video=not args.no_video)
+    flight_log = FlightLog(args.out / "flight.mcap", frames=True)
+    daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log)
+    daemon.on_tick = lambda record: recorder(record, daemon.last_frame.image if daemon.last_frame else None)
+    segment = args.duration / len(SEGMENTS)
+    script = [(1.0, {"cmd": "engage"})]
+    script += [(i * segment, {"cmd": "use", "policy": name}) for i, name in enumerate(SEGMENTS) if i]
+    script += [(args.duration - 0.5, {"cmd": "hold"})]
+
+    async def main():
+        console = ConsoleServer(config.console, lambda req: handle_request(daemon, req))
+        operator = Operator(console.command_endpoint, clock, script)
+        start = clock.now()
+        try:
+            flying = asyncio.ensure_future(run_daemon(daemon, config, duration=args.duration, console=console,
+                                                      handle_signals=False))
+            await operator.run(start)
+            return await flying, operator
+        finally:
+            console.close()
+
+    stats, operator = asyncio.run(main())
+    summary = recorder.summary(stats, daemon.period)
+    summary["operator"] = [{"t": round(t, 3), "request": req, "reply": rep.get("message", rep)} for t, req, rep in operator.replies]
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if recorder.frames:
+        write_video(args.out / "camera.mp4", recorder.frames, config.daemon.rate_hz)
+
+    print(f"{'approach':>8} {'seconds':>8} {'dist err':>9} {'angle err':>10} {'facing err':>11}   (medians; m, rad)")
+    for name, a in summary["approaches"].items():
+        print(f"{name:>8} {a['seconds']:8.1f} {a['distance_error_median']:9.3f} {a['angle_error_median']:10.3f} "
+              f"{a['facing_error_median']:11.3f}")
+    print(f"ticks {stats.ticks}, deadline misses {stats.deadline_misses}, late inferences {stats.late_inferences}")
+    print(f"wrote {args.out / 'summary.json'}, {args.out / 'flight.mcap'}" + ("" if args.no_video else f", {args.out / 'camera.mp4'}"))
     return 0
+

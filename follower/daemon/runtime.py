@@ -93,9 +93,12 @@ class Daemon:
         self.deadline = config.daemon.inference_deadline_ms / 1000.0
         self.stats = Stats()
         self.last: TickRecord | None = None
+        self.last_frame = None  # the Frame the last tick used
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._busy: Future | None = None
         self._stop = asyncio.Event()
+        # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
+        self._wall_offset = time.time() - clock.now()
         self._apply_controller(self.controller)
 
     # ---- operator interface (the console calls these) ----
@@ -259,14 +262,16 @@ class Daemon:
 
     def _account(self, record: TickRecord, decision: Decision, frame) -> None:
         self.stats.ticks += 1
+        self.last_frame = frame
         self.stats.per_policy_ticks[record.policy] = self.stats.per_policy_ticks.get(record.policy, 0) + 1
         self.last = record
+        log_time_ns = int((record.time + self._wall_offset) * 1e9)
         for tr in decision.transitions:
             log.info("%s -> %s: %s", tr.source.value, tr.target.value, tr.reason)
             if self.flight_log is not None:
-                self.flight_log.transition(tr)
+                self.flight_log.transition(tr, log_time_ns)
         if self.flight_log is not None:
-            self.flight_log.tick(record.as_dict(), frame.image if frame is not None else None)
+            self.flight_log.tick(record.as_dict(), frame.image if frame is not None else None, log_time_ns)
         if self.notifier is not None and record.late_ms < 1000.0 * self.period:
             self.notifier.watchdog()  # only a tick that ran on time proves the loop is healthy
         if self.on_tick is not None:

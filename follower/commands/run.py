@@ -1,0 +1,81 @@
+"""`follower run --config FILE`: the control daemon (what systemd starts).
+
+Starts PASSIVE: it sends nothing that moves the vehicle until an operator engages it through the
+console (`follower console engage`). SIGTERM or SIGINT: hover if flying, flush the log, exit 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run the control daemon (starts passive; engage from the console)")
+    p.add_argument("--config", required=True, help="TOML configuration (see configs/)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (tests)")
+    p.add_argument("--seed", type=int, default=0, help="simulated world seed (video and link kind 'sim')")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.set_defaults(handler=run)
+
+
+def fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def simulated_world(seed: int, clock):
+    """A SimFlight with a scripted user, and the camera and link that fly it."""
+    import numpy as np
+
+    from follower.links.sim import SimLink
+    from follower.sim.flight import SimFlight
+    from follower.sim.person import sample_look
+    from follower.sim.render import Renderer
+    from follower.video.sim import SimCamera
+
+    look = sample_look(np.random.default_rng(seed), headwear="none")
+    flight = SimFlight(Renderer(), look, seed=seed)
+    return flight, SimCamera(flight, clock), SimLink(flight, clock)
+
+
+def run(args) -> int:
+    from follower.config import ConfigError, load_config
+    from follower.daemon.app import run_daemon
+    from follower.daemon.clock import MonotonicClock
+    from follower.daemon.flightlog import FlightLog, flight_path
+    from follower.daemon.notify import Notifier
+    from follower.daemon.runtime import Daemon
+    from follower.policy.base import PolicyError
+    from follower.policy.onnx import ModelError
+    from follower.policy.registry import load_policies
+
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        return fail(str(exc))
+    if config.video.kind != "sim" or config.link.kind != "sim":
+        return fail(
+            f"{args.config}: video kind {config.video.kind!r} with link kind {config.link.kind!r} is not available "
+            "in this build yet; only the simulated pair (kind = \"sim\" for both) is"
+        )
+    try:
+        policies = load_policies(config.policies.dir, config.policies.load)
+    except (PolicyError, ModelError) as exc:
+        return fail(str(exc))
+
+    clock = MonotonicClock()
+    _, camera, link = simulated_world(args.seed, clock)
+    path = flight_path(config.log.dir)
+    flight_log = FlightLog(path, frames=config.log.frames)
+    notifier = Notifier.from_env()
+    daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log, notifier=notifier)
+    logging.getLogger("follower").info("flight log %s", path)
+    try:
+        stats = asyncio.run(run_daemon(daemon, config, notifier=notifier, duration=args.duration))
+    except OSError as exc:  # e.g. the console's port is taken
+        return fail(f"cannot start: {exc}")
+    logging.getLogger("follower").info("stopped after %d ticks, %d deadline misses", stats.ticks, stats.deadline_misses)
+    return 0
