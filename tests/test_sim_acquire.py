@@ -168,3 +168,16 @@ def test_interrupted_acquire_leaves_no_file(tmp_path, sig, workers):
     _, err = proc.communicate(timeout=20)
     assert proc.returncode == 130, err.decode()[-500:]
     assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_card_writes_figures_and_a_mean_predictor_scores_at_most_zero(tiny, tmp_path):
+    from follower.sim.card import make_card, r2
+
+    written = make_card(tiny, tmp_path)
+    assert [p.name for p in written] == ["dataset_hist.png", "dataset_examples.png", "dataset_stats.json"]
+    stats = json.loads((tmp_path / "img" / "dataset_stats.json").read_text())
+    assert stats["frames"] == 3 * TINY.frames and stats["sessions"] == 3
+    assert all(v <= 1e-9 for v in stats["mean_predictor_r2_test"].values())
+    y = np.random.default_rng(0).normal(size=(50, 4))
+    assert np.allclose(r2(y, np.broadcast_to(y.mean(axis=0), y.shape)), 0.0)
+    assert np.allclose(r2(y, y), 1.0)

@@ -167,7 +167,7 @@ def code_digest() -> str:
 
     h = hashlib.sha256()
     here = Path(__file__).parent
-    for name in ("state.py", "person.py", "drone.py", "world.py", "artifacts.py", "render.py", "acquire.py"):
+    for name in ("state.py", "person.py", "drone.py", "world.py", "artifacts.py", "scene.py", "render.py", "acquire.py"):
         f = here / name
         h.update(name.encode() + b"\0" + (f.read_bytes() if f.exists() else b"") + b"\0")
     return h.hexdigest()

@@ -40,11 +40,13 @@ def annotate(image: np.ndarray, pose, control, caption: str = "", scale: int = S
     cx, cy = w // 2, h // 2
     green, orange, magenta = (60, 255, 60), (255, 160, 0), (255, 60, 255)
     cv2.arrowedLine(img, (cx, cy), (int(cx - ay * k), int(cy - ax * k)), green, 2, cv2.LINE_AA, tipLength=0.25)
-    cv2.arrowedLine(img, (w - 8, cy), (w - 8, int(cy - vz * k)), orange, 2, cv2.LINE_AA, tipLength=0.25)
-    cv2.arrowedLine(img, (cx, 8), (int(cx - wz * k), 8), magenta, 2, cv2.LINE_AA, tipLength=0.25)
+    e = 3 * scale  # arrows for vz and wz run along the right and top edges
+    cv2.arrowedLine(img, (w - e, cy), (w - e, int(cy - vz * k)), orange, 2, cv2.LINE_AA, tipLength=0.25)
+    cv2.arrowedLine(img, (cx, e), (int(cx - wz * k), e), magenta, 2, cv2.LINE_AA, tipLength=0.25)
     if caption:
-        cv2.putText(img, caption, (3, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 2, cv2.LINE_AA)
-        cv2.putText(img, caption, (3, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        fs = 0.12 * scale
+        cv2.putText(img, caption, (3, h - 5), cv2.FONT_HERSHEY_SIMPLEX, fs, (0, 0, 0), 2, cv2.LINE_AA)
+        cv2.putText(img, caption, (3, h - 5), cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
@@ -58,11 +60,11 @@ def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
     return sheet
 
 
-def _tile(ds: Dataset, session: str, index: int, caption: str) -> np.ndarray:
+def _tile(ds: Dataset, session: str, index: int, caption: str, scale: int = SCALE) -> np.ndarray:
     image = ds.read(session, "image", index)
     pose = ds.read(session, "pose", index)
     control = ds.read(session, "control", index)
-    return annotate(image, pose, control, caption)
+    return annotate(image, pose, control, caption, scale)
 
 
 def contact_sheet(path, *, frames: int = 24, columns: int = 6, seed: int = 0) -> np.ndarray:
@@ -85,7 +87,7 @@ def _distance(ds: Dataset, s: str, k: int) -> float:
 
 def save_png(path, rgb: np.ndarray) -> Path:
     path = Path(path)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise DatasetError(f"{path}: cannot write the image")
     return path
 
@@ -153,6 +155,11 @@ def statistics(ds: Dataset, L: dict | None = None) -> dict:
         train_mean = ctrl[~is_test].mean(axis=0)
         y = ctrl[is_test]
         stats["mean_predictor_r2_test"] = dict(zip(CONTROL_FIELDS, r2(y, np.broadcast_to(train_mean, y.shape)).tolist()))
+        # What odometry alone explains (C depends on the velocity too): a linear fit, train -> test.
+        # Whatever a model scores above this must come from the image.
+        X = np.c_[L["odom"], np.ones(len(pose))].astype(np.float64)
+        w, *_ = np.linalg.lstsq(X[~is_test], ctrl[~is_test].astype(np.float64), rcond=None)
+        stats["odometry_linear_r2_test"] = dict(zip(CONTROL_FIELDS, r2(y, X[is_test] @ w).tolist()))
     return stats
 
 
@@ -237,7 +244,7 @@ def examples(ds: Dataset, L: dict, path, seed: int = 0) -> Path:
         if i is None:
             continue
         s = L["session"][i]
-        tiles.append(_tile(ds, s, i - starts[s], caption))
+        tiles.append(_tile(ds, s, i - starts[s], caption, scale=2))  # scale 2 keeps the committed PNG small
     if not tiles:
         raise DatasetError(f"{ds.path}: no frames to show")
     return save_png(path, grid(tiles, 6))
