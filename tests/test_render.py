@@ -286,3 +286,22 @@ def test_bad_requests_are_refused():
         r.close()
     with pytest.raises(RuntimeError, match="closed"):
         r.render(Snapshot(camera=cam, people=()))
+
+
+def test_scene_geometry_helpers():
+    """Orientation helpers the scene relies on: yaw composition, capsules, wall items facing the room."""
+    from follower.sim.scene import WALL_ITEM_QUAT, capsule, quat_mul, quat_yaw
+
+    def rotate(q, v):
+        w, x, y, z = q
+        r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return r @ np.asarray(v, float)
+
+    assert np.allclose(quat_mul(quat_yaw(0.3), quat_yaw(0.5)), quat_yaw(0.8))
+    assert np.allclose(rotate(WALL_ITEM_QUAT, (0, 0, 1)), (1, 0, 0))  # plane normal -> into the room
+    assert np.allclose(rotate(WALL_ITEM_QUAT, (0, 1, 0)), (0, 0, 1))  # plane's y -> up
+    pos, quat, size = capsule((0, 0, 0), (0, 0.4, 0.3), 0.05)
+    assert np.allclose(pos, (0, 0.2, 0.15)) and np.isclose(size[1], 0.25)
+    assert np.allclose(rotate(quat, (0, 0, 1)), np.array([0, 0.4, 0.3]) / 0.5)
