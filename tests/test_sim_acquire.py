@@ -181,3 +181,14 @@ def test_card_writes_figures_and_a_mean_predictor_scores_at_most_zero(tiny, tmp_
     y = np.random.default_rng(0).normal(size=(50, 4))
     assert np.allclose(r2(y, np.broadcast_to(y.mean(axis=0), y.shape)), 0.0)
     assert np.allclose(r2(y, y), 1.0)
+
+
+def test_a_worker_whose_renderer_cannot_start_fails_the_run_instead_of_hanging(tmp_path):
+    from follower.sim.acquire import WorkerError
+
+    out = tmp_path / "never.h5"
+    t0 = time.monotonic()
+    with pytest.raises(WorkerError, match="renderer failed to start"):
+        acquire(out, AcquireConfig(users=2, minutes=0.01, supersample=0), workers=2, show_progress=False)
+    assert time.monotonic() - t0 < 30
+    assert sorted(os.listdir(tmp_path)) == []

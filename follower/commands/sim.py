@@ -67,7 +67,7 @@ def _on_sigterm(signum, frame):
 
 def _acquire(args) -> int:
     from follower.learn.dataset import DatasetError
-    from follower.sim.acquire import AcquireConfig, acquire
+    from follower.sim.acquire import AcquireConfig, WorkerError, acquire
 
     if args.users < 1 or args.minutes <= 0 or args.workers < 1 or args.supersample < 1:
         return _fail("--users, --minutes, --workers and --supersample must be positive")
@@ -89,6 +89,9 @@ def _acquire(args) -> int:
         path = acquire(args.out, config, workers=args.workers, show_progress=not args.no_progress)
     except DatasetError as exc:
         return _fail(str(exc))
+    except WorkerError as exc:
+        print(f"error: {args.out}: not written: {exc}", file=sys.stderr)
+        return 1
     elapsed = time.monotonic() - t0
     frames = config.users * config.frames
     print(f"{path}: {config.users} sessions, {frames} frames in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s)")

@@ -18,6 +18,7 @@ import multiprocessing as mp
 import queue
 import signal
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -186,15 +187,25 @@ def default_test_sessions(config: AcquireConfig) -> list[str]:
 _W: dict = {}
 
 
+class WorkerError(RuntimeError):
+    """A worker process failed (renderer start-up, a crash, a stall)."""
+
+
 def _worker_init(config: AcquireConfig, progress_q, renderer_factory) -> None:
     # The parent handles Ctrl-C and terminates the pool; workers must not die half-way on their own.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _W["config"] = config
     _W["q"] = progress_q
-    _W["renderer"] = renderer_factory(config.supersample)
+    try:
+        _W["renderer"] = renderer_factory(config.supersample)
+    except Exception as exc:  # noqa: BLE001 - reported with the first task, not by a respawn loop
+        # An initializer that raises makes Pool respawn workers forever; fail the task instead.
+        _W["error"] = f"renderer failed to start in a worker: {type(exc).__name__}: {exc}"
 
 
 def _worker_session(index: int) -> Session:
+    if "error" in _W:
+        raise WorkerError(_W["error"])
     q = _W["q"]
     return record_session(index, _W["config"], _W["renderer"], progress=q.put)
 
@@ -204,6 +215,7 @@ def iter_sessions(
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
     renderer_factory: Callable = default_renderer,
+    stall_timeout: float = 120.0,
 ) -> Iterator[Session]:
     """Sessions 0..users-1 in order, made by `workers` processes (1: in this process)."""
     if workers <= 1:
@@ -218,6 +230,8 @@ def iter_sessions(
     q = ctx.Queue()
     stop = threading.Event()
 
+    last = [time.monotonic()]
+
     def pump() -> None:
         while not stop.is_set():
             try:
@@ -226,6 +240,7 @@ def iter_sessions(
                 continue
             except (EOFError, OSError):
                 return
+            last[0] = time.monotonic()
             if progress is not None:
                 progress(k)
 
@@ -234,7 +249,17 @@ def iter_sessions(
     pool = ctx.Pool(min(workers, config.users), initializer=_worker_init, initargs=(config, q, renderer_factory))
     try:
         # chunksize 1 and ordered: sessions come back in order however long each took.
-        yield from pool.imap(_worker_session, range(config.users), chunksize=1)
+        results = pool.imap(_worker_session, range(config.users), chunksize=1)
+        for _ in range(config.users):
+            while True:
+                try:
+                    yield results.next(timeout=1.0)
+                    break
+                except mp.TimeoutError:
+                    # Workers report every 30 frames; a killed worker's task is lost by Pool and
+                    # would otherwise be waited for forever.
+                    if time.monotonic() - last[0] > stall_timeout:
+                        raise WorkerError(f"no progress from the workers for {stall_timeout:.0f} s (one died?)") from None
         pool.close()
         pool.join()
     finally:
