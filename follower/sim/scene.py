@@ -334,7 +334,8 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     if look.headwear == "cap":
         # The crown must enclose the hair's top (centre 0.018 + semi 0.126 = 0.144 above the centre).
         head["cap"] = ((-0.008, 0, 0.06), unit, (a + 0.012, b + 0.014, 0.092))
-        head["visor"] = ((a + 0.035, 0, 0.052), quat_from_z((-0.15, 0, 1)), (0.06, 0.07, 0.007))
+        # The visor dips towards its front edge, so that from the front its dark top shows.
+        head["visor"] = ((a + 0.035, 0, 0.048), quat_from_z((0.3, 0, 1)), (0.06, 0.072, 0.008))
     else:
         head["cap"] = hidden
         head["visor"] = hidden
