@@ -183,12 +183,14 @@ def test_card_writes_figures_and_a_mean_predictor_scores_at_most_zero(tiny, tmp_
     assert np.allclose(r2(y, y), 1.0)
 
 
-def test_a_worker_whose_renderer_cannot_start_fails_the_run_instead_of_hanging(tmp_path):
+def test_a_worker_whose_renderer_cannot_start_fails_the_run_instead_of_hanging(tmp_path, monkeypatch):
     from follower.sim.acquire import WorkerError
 
     out = tmp_path / "never.h5"
+    # Fresh worker processes inherit this and cannot load MuJoCo (this process has loaded it already).
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
     t0 = time.monotonic()
-    with pytest.raises(WorkerError, match="renderer failed to start"):
-        acquire(out, AcquireConfig(users=2, minutes=0.01, supersample=0), workers=2, show_progress=False)
+    with pytest.raises(WorkerError, match="renderer failed to start.*MUJOCO_GL"):
+        acquire(out, AcquireConfig(users=2, minutes=0.01), workers=2, show_progress=False)
     assert time.monotonic() - t0 < 30
     assert sorted(os.listdir(tmp_path)) == []

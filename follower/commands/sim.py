@@ -69,8 +69,12 @@ def _acquire(args) -> int:
     from follower.learn.dataset import DatasetError
     from follower.sim.acquire import AcquireConfig, WorkerError, acquire
 
+    from follower.sim.acquire import MAX_MINUTES
+
     if args.users < 1 or args.minutes <= 0 or args.workers < 1 or args.supersample < 1:
         return _fail("--users, --minutes, --workers and --supersample must be positive")
+    if args.minutes > MAX_MINUTES:
+        return _fail(f"--minutes must be at most {MAX_MINUTES:g} per session (record more users instead)")
     problem = writable_output(args.out)
     if problem:
         return _fail(problem)

@@ -38,6 +38,8 @@ GENERATOR = "follower.sim.acquire"
 GENERATOR_VERSION = 1
 FPS = 30.0
 MAX_PEOPLE = 4
+# Per-frame annotations are stored as HDF5 attributes, which hold at most 64 kB each: 30 min of uint8.
+MAX_MINUTES = 30.0
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,13 @@ class AcquireConfig:
     seed: int = 0
     test_sessions: int = 3
     supersample: int = 2
+
+    def __post_init__(self):
+        if self.users < 1 or not (0 < self.minutes <= MAX_MINUTES) or self.supersample < 1:
+            raise ValueError(
+                f"users and supersample must be >= 1 and minutes in (0, {MAX_MINUTES}], got users={self.users}, "
+                f"minutes={self.minutes}, supersample={self.supersample}"
+            )
 
     @property
     def frames(self) -> int:
