@@ -164,7 +164,10 @@ def statistics(ds: Dataset, L: dict | None = None) -> dict:
 
 
 def histograms(L: dict, path) -> Path:
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:  # pragma: no cover - depends on the install
+        raise DatasetError(f"{path}: drawing histograms needs matplotlib: pip install 'follower[train]'") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
