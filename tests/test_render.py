@@ -305,3 +305,31 @@ def test_scene_geometry_helpers():
     pos, quat, size = capsule((0, 0, 0), (0, 0.4, 0.3), 0.05)
     assert np.allclose(pos, (0, 0.2, 0.15)) and np.isclose(size[1], 0.25)
     assert np.allclose(rotate(quat, (0, 0, 1)), np.array([0, 0.4, 0.3]) / 0.5)
+
+
+def test_culling_people_out_of_view_changes_no_pixel(renderer):
+    """People wholly outside the view are not drawn at all; that must never change a pixel."""
+    rng = np.random.default_rng(15)
+    looks = [LOOK, TALL_CAP, SHORT_BAND]
+    renderer.new_session(looks, np.random.default_rng(16))
+    culled = 0
+    try:
+        for _ in range(40):
+            cam = CameraState(x=float(rng.uniform(-2, 2)), y=float(rng.uniform(-2, 2)), z=float(rng.uniform(0.8, 2.2)),
+                              yaw=float(rng.uniform(-math.pi, math.pi)))
+            people = tuple(
+                (look, PersonState(x=cam.x + float(rng.uniform(-2.5, 2.5)), y=cam.y + float(rng.uniform(-2.5, 2.5)),
+                                   body_yaw=float(rng.uniform(-3, 3)), head_yaw=float(rng.uniform(-3, 3)),
+                                   crouch=float(rng.uniform(0, 1)) * (rng.random() < 0.3)))
+                for look in looks
+            )
+            snap = Snapshot(camera=cam, people=people)
+            culled += sum(not renderer._may_be_seen(look, st, cam) for look, st in people)
+            renderer.cull = True
+            a = renderer.render(snap)
+            renderer.cull = False
+            b = renderer.render(snap)
+            assert np.array_equal(a, b)
+    finally:
+        renderer.cull = True
+    assert culled > 20  # the check above covered many culled people

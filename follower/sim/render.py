@@ -52,7 +52,14 @@ from follower.sim.scene import (  # noqa: E402
     wall_frame,
     wall_texture,
 )
-from follower.sim.state import CROUCH_DROP, PersonLook, Snapshot, head_centre  # noqa: E402
+from follower.sim.state import (  # noqa: E402
+    CAMERA_HFOV_DEG,
+    CROUCH_DROP,
+    PersonLook,
+    Snapshot,
+    head_centre,
+    vertical_fov_deg,
+)
 from follower.video.preprocess import preprocess  # noqa: E402
 
 DARK_FACTOR = 0.04  # light left during a dark spell
@@ -143,8 +150,13 @@ class Renderer:
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "front")
         self._viewport = mujoco.MjrRect(0, 0, self._rw, self._rh)
+        # Sines and cosines of the half fields of view (horizontal, vertical) for `_may_be_seen`.
+        half_h = math.radians(CAMERA_HFOV_DEG) / 2.0
+        half_v = math.radians(vertical_fov_deg(self._rw, self._rh)) / 2.0
+        self._frustum = (math.sin(half_h), math.cos(half_h), math.sin(half_v), math.cos(half_v))
         self._rgb = np.empty((self._rh, self._rw, 3), dtype=np.uint8)
 
+        self.cull = True  # skip people wholly outside the view (same pixels; off only to check that)
         self._slot_look: list[PersonLook | None] = [None] * self.max_people
         self._look_slot: dict[PersonLook, int] = {}
         self._styles: list[dict] = []
@@ -319,8 +331,9 @@ class Renderer:
         people = snapshot.people
         if len(people) > self.max_people:
             raise ValueError(f"snapshot has {len(people)} people but the renderer's pool has {self.max_people}")
+        cam = snapshot.camera
         slots = self._assign_slots([look for look, _ in people])
-        placed = dict(zip(slots, people))
+        placed = {slot: p for slot, p in zip(slots, people) if not self.cull or self._may_be_seen(p[0], p[1], cam)}
         for slot, (mb, mh) in enumerate(self._people):
             if slot in placed:
                 look, state = placed[slot]
@@ -338,7 +351,6 @@ class Renderer:
                 d.mocap_pos[mb] = (0.0, 0.0, HIDDEN_Z)
                 d.mocap_pos[mh] = (0.0, 0.0, HIDDEN_Z)
                 m.geom_group[self._slot_geoms[slot][0]] = HIDDEN_GROUP
-        cam = snapshot.camera
         d.mocap_pos[self._drone] = (cam.x, cam.y, cam.z)
         d.mocap_quat[self._drone] = quat_yaw(cam.yaw)
         self._set_lights(snapshot.lighting)
@@ -352,6 +364,21 @@ class Renderer:
             if (self.height, self.width) == IMAGE_SHAPE[:2]:
                 return preprocess(frame, color="rgb")
             return cv2.resize(np.ascontiguousarray(frame), (self.width, self.height), interpolation=cv2.INTER_AREA)
+
+    def _may_be_seen(self, look: PersonLook, state, cam) -> bool:
+        """False only when the person's bounding sphere lies wholly outside the view frustum: people
+        behind the camera or beside its view then cost nothing (the pixels are the same either way)."""
+        half_h = 0.5 * (look.height + 0.1)
+        reach = 0.5 * look.width + 0.2  # arms, hands, shoes, visor, long hair, shadow
+        radius = math.hypot(half_h, reach) + 0.05
+        drop = CROUCH_DROP * float(np.clip(state.crouch, 0.0, 1.0))
+        dx, dy, dz = state.x - cam.x, state.y - cam.y, half_h - drop - cam.z
+        c, s_ = math.cos(cam.yaw), math.sin(cam.yaw)
+        fwd, left = c * dx + s_ * dy, -s_ * dx + c * dy
+        sh, ch, sv, cv = self._frustum
+        return (fwd > -radius
+                and fwd * sh - left * ch > -radius and fwd * sh + left * ch > -radius
+                and fwd * sv - dz * cv > -radius and fwd * sv + dz * cv > -radius)
 
     def _assign_slots(self, looks) -> list[int]:
         """A pool slot per person: their session slot if they have one, else a slot nobody claims."""
