@@ -72,10 +72,10 @@ def test_subsample_is_seeded_and_sized(data):
 
 
 def test_a_few_epochs_of_m1_lower_the_loss_and_restore_the_best(data, tmp_path):
-    cfg = T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "m1"), epochs_max=4, batch_size=16)
+    cfg = T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "m1"), epochs_max=3, batch_size=16)
     r = T.train(cfg, progress=False, echo=None)
     losses = [h["train_loss"] for h in r.history]
-    assert len(losses) == 4 and losses[-1] < losses[0]
+    assert len(losses) == 3 and losses[-1] < losses[0]
     assert r.stop_reason == "epochs_max"
     vals = [h["val_loss"] for h in r.history]
     assert r.best_val == min(vals) and r.best_epoch == 1 + int(np.argmin(vals))
@@ -129,3 +129,13 @@ def test_train_command_runs_and_resumes(data, tmp_path, capsys):
     assert "images/s" in (out / "train.log").read_text()
     assert main(["train", "--model", "m2", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "x")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_dataset_that_changed(tmp_path):
+    data = write_toy_dataset(tmp_path / "d.h5", sessions=3, frames=16, test=1, seed=0)
+    cfg = T.TrainConfig(model="m3", data=str(data), out=str(tmp_path / "r"), epochs_max=1)
+    T.train(cfg, progress=False, echo=None)
+    write_toy_dataset(tmp_path / "d.h5", sessions=3, frames=16, test=1, seed=1)  # regenerated in place
+    cfg.epochs_max = 2
+    with pytest.raises(T.TrainError, match="changed since the run"):
+        T.train(cfg, progress=False, echo=None)

@@ -132,27 +132,43 @@ def flip(batch: dict[str, torch.Tensor], mask: torch.Tensor) -> dict[str, torch.
     return out
 
 
+def load_many(ds: Dataset, indexes: list[Index], keys: tuple[str, ...]) -> list[dict[str, torch.Tensor]]:
+    """For each index, the rows of the arrays `keys` concatenated over sessions, as tensors (images stay
+    uint8). Each session is read once, whole (h5py's row selection costs ~7 ms a row on these files; a
+    whole 5k-frame session 0.4 s), unless only a handful of its rows are wanted."""
+    parts: list[dict[str, list[np.ndarray]]] = [{k: [] for k in keys} for _ in indexes]
+    wanted: dict[str, list[tuple[int, np.ndarray]]] = {}
+    for i, index in enumerate(indexes):
+        for session, rows in index:
+            if len(rows):
+                wanted.setdefault(session, []).append((i, np.asarray(rows)))
+    for session, selections in wanted.items():
+        total = sum(len(r) for _, r in selections)
+        for k in keys:
+            if total <= 32:
+                for i, rows in selections:
+                    order = np.argsort(rows)
+                    a = ds.read(session, k, np.sort(rows))  # h5py wants increasing indices
+                    parts[i][k].append(a[np.argsort(order)])
+            else:
+                whole = ds.read(session, k)
+                for i, rows in selections:
+                    parts[i][k].append(whole[rows])
+    out = []
+    for p in parts:
+        d = {}
+        for k in keys:
+            if not p[k]:
+                raise DatasetError(f"{ds.path}: the selection is empty")
+            a = np.concatenate(p[k])
+            d[k] = torch.from_numpy(np.ascontiguousarray(a if k == "image" else a.astype(np.float32)))
+        out.append(d)
+    return out
+
+
 def load_arrays(ds: Dataset, index: Index, keys: tuple[str, ...]) -> dict[str, torch.Tensor]:
     """The rows `index` of the arrays `keys`, concatenated over sessions, as tensors (images stay uint8)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for session, rows in index:
-        if len(rows) == 0:
-            continue
-        rows = np.asarray(rows)
-        n = ds.session_length(session)
-        for k in keys:
-            if len(rows) * 4 < n and np.all(np.diff(rows) > 0):
-                a = ds.read(session, k, rows)  # few rows: read only those
-            else:
-                a = ds.read(session, k)[rows]
-            parts[k].append(a)
-    out = {}
-    for k in keys:
-        if not parts[k]:
-            raise DatasetError(f"{ds.path}: the selection is empty")
-        a = np.concatenate(parts[k])
-        out[k] = torch.from_numpy(np.ascontiguousarray(a if k == "image" else a.astype(np.float32)))
-    return out
+    return load_many(ds, [index], keys)[0]
 
 
 def subsample(index: Index, size: int | None, seed: int) -> Index:
@@ -307,8 +323,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         keys = tuple(INPUTS[kind]) + (TARGET[kind],)
         keys = tuple(dict.fromkeys(keys))
         t0 = time.perf_counter()
-        train_arrays = load_arrays(ds, train_index, keys)
-        val_arrays = load_arrays(ds, sp.val, keys)
+        train_arrays, val_arrays = load_many(ds, [train_index, sp.val], keys)
         load_s = time.perf_counter() - t0
     n_train, n_val = len(train_arrays[TARGET[kind]]), len(val_arrays[TARGET[kind]])
 
@@ -339,6 +354,10 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
             f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s")
     else:
+        digest = file_sha256(cfg.data)
+        if digest != state["dataset_sha256"]:
+            raise TrainError(f"{cfg.data} changed since the run in {out} started (sha256 {digest[:12]}, was "
+                             f"{state['dataset_sha256'][:12]}); use another --out")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
