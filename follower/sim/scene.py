@@ -45,8 +45,8 @@ BODY_PARTS = {
     "hand_r": "sphere",
     "leg_l": "capsule",
     "leg_r": "capsule",
-    "shoe_l": "ellipsoid",
-    "shoe_r": "ellipsoid",
+    "shoe_l": "box",
+    "shoe_r": "box",
     "neck": "capsule",
     "shadow": "cylinder",
 }
@@ -56,15 +56,15 @@ HEAD_PARTS = {
     "hair_long": "ellipsoid",
     "bun": "sphere",
     "beard": "ellipsoid",
-    "glasses": "capsule",
+    "glasses": "box",
     "ear_l": "ellipsoid",
     "ear_r": "ellipsoid",
-    "eye_l": "sphere",
-    "eye_r": "sphere",
-    "brow_l": "capsule",
-    "brow_r": "capsule",
-    "nose": "ellipsoid",
-    "mouth": "capsule",
+    "eye_l": "box",  # features of a pixel or two are boxes: 12 triangles instead of a few hundred
+    "eye_r": "box",
+    "brow_l": "box",
+    "brow_r": "box",
+    "nose": "box",
+    "mouth": "box",
     "cap": "ellipsoid",
     "visor": "ellipsoid",
     "band": "ellipsoid",
@@ -111,6 +111,12 @@ def capsule(p0, p1, radius):
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     half = max(np.linalg.norm(p1 - p0) / 2.0, 1e-4)
     return (p0 + p1) / 2.0, quat_from_z(p1 - p0), np.array([radius, half, 0.0])
+
+
+def bar(p0, p1, half_thickness):
+    """(pos, quat, size) of a box from p0 to p1, `half_thickness` across."""
+    pos, quat, size = capsule(p0, p1, half_thickness)
+    return pos, quat, np.array([half_thickness, half_thickness, size[1] + half_thickness])
 
 
 def scene_xml(max_people: int, width: int, height: int) -> str:
@@ -316,19 +322,19 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
 
     eye_y, eye_z = 0.032, 0.022
     ex = on_surface(eye_y, eye_z) - 0.006
-    head["eye_l"] = ((ex, eye_y, eye_z), unit, (0.014, 0, 0))
-    head["eye_r"] = ((ex, -eye_y, eye_z), unit, (0.014, 0, 0))
+    head["eye_l"] = ((ex + 0.002, eye_y, eye_z), unit, (0.011, 0.012, 0.01))
+    head["eye_r"] = ((ex + 0.002, -eye_y, eye_z), unit, (0.011, 0.012, 0.01))
     bx = on_surface(eye_y, eye_z + 0.025) - 0.002
-    head["brow_l"] = capsule((bx, eye_y + 0.015, eye_z + 0.026), (bx, eye_y - 0.017, eye_z + 0.03), 0.006)
-    head["brow_r"] = capsule((bx, -(eye_y + 0.015), eye_z + 0.026), (bx, -(eye_y - 0.017), eye_z + 0.03), 0.006)
+    head["brow_l"] = bar((bx, eye_y + 0.015, eye_z + 0.026), (bx, eye_y - 0.017, eye_z + 0.03), 0.006)
+    head["brow_r"] = bar((bx, -(eye_y + 0.015), eye_z + 0.026), (bx, -(eye_y - 0.017), eye_z + 0.03), 0.006)
     nx = on_surface(0.0, -0.01)
     head["nose"] = ((nx + 0.002, 0, -0.01), quat_from_z((0.3, 0, 1)), (0.014, 0.016, 0.03))
     mz = -0.058
     mx = on_surface(0.0, mz) - 0.004
-    head["mouth"] = capsule((mx, 0.022, mz), (mx, -0.022, mz), 0.008)
+    head["mouth"] = bar((mx, 0.022, mz), (mx, -0.022, mz), 0.008)
     if style["glasses"]:
         gx = ex + 0.014
-        head["glasses"] = capsule((gx - 0.004, eye_y + 0.03, eye_z + 0.004), (gx - 0.004, -(eye_y + 0.03), eye_z + 0.004), 0.007)
+        head["glasses"] = bar((gx - 0.004, eye_y + 0.03, eye_z + 0.004), (gx - 0.004, -(eye_y + 0.03), eye_z + 0.004), 0.007)
     else:
         head["glasses"] = hidden
     if look.headwear == "cap":
