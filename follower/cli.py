@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "follower.commands.data",
     "follower.commands.sim",
     "follower.commands.learn",
+    "follower.commands.experiments",
 )
 
 

@@ -1,0 +1,1 @@
+"""The paper's experiments: R² per control variable, the training-size sweep, closed-loop flights."""
