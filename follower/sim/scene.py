@@ -412,7 +412,9 @@ def floor_texture(rng, kind: str) -> np.ndarray:
         grain = cv2.resize(rng.normal(0, 0.05, (n, 8)).astype(np.float32), (n, n), interpolation=cv2.INTER_LINEAR)
         img *= (1.0 + grain)[..., None]
     elif kind == "tiles":
-        base = np.array(rng.uniform(0.35, 0.7, 3)) if rng.random() < 0.5 else np.full(3, rng.uniform(0.4, 0.72))
+        grey = rng.uniform(0.4, 0.72)
+        tint = rng.uniform(0.35, 0.7, 3) if rng.random() < 0.5 else np.full(3, grey)
+        base = 0.6 * grey + 0.4 * tint  # tiles are greys and muted colours
         img = np.tile(base, (n, n, 1)).astype(np.float32)
         step = n // 4
         img[::step] *= 0.65
