@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
 
-render = pytest.importorskip("follower.sim.render")  # sets MUJOCO_GL=egl before importing mujoco
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless, before mujoco is imported
+pytest.importorskip("mujoco")  # the `sim` extra; a broken renderer must still fail, not skip
 
 from follower.sim.render import Renderer  # noqa: E402
 from follower.sim.state import (  # noqa: E402
@@ -262,7 +264,6 @@ np.save(sys.argv[1], r.render(snap))
 
 def test_same_pixels_in_another_process(renderer, tmp_path):
     """Acquisition workers are separate processes: a seed must give the same bytes in any of them."""
-    import os
     import subprocess
     import sys
 
