@@ -285,6 +285,9 @@ def test_bad_requests_are_refused():
             r.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.5, 0), facing(TALL_CAP, 1, 1, -1.5, 0))))
     finally:
         r.close()
+    with pytest.raises(ValueError, match="headwear"):
+        Renderer(max_people=1).new_session([PersonLook(**{**LOOK.__dict__, "headwear": "helmet"})],
+                                           np.random.default_rng(0))
     with pytest.raises(RuntimeError, match="closed"):
         r.render(Snapshot(camera=cam, people=()))
 

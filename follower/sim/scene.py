@@ -33,6 +33,7 @@ N_BOXES = 3
 SHADOW_Z = 0.003  # m above the floor
 SHADOW_ALPHA = 0.35
 TEX_SIZE = 128
+HEADWEAR = ("none", "cap", "headband")
 
 # Person geoms: name -> MuJoCo geom type. Placement and size come from `person_layout`.
 BODY_PARTS = {
@@ -269,6 +270,8 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     Body geoms are in the body frame (origin on the floor under the head, x forward); head geoms are
     in the head frame (origin at the head's centre).
     """
+    if look.headwear not in HEADWEAR:
+        raise ValueError(f"headwear must be one of {HEADWEAR}, got {look.headwear!r}")
     H = look.height
     half_w = look.width / 2.0
     depth = style["depth"]
