@@ -160,7 +160,39 @@ def statistics(ds: Dataset, L: dict | None = None) -> dict:
         X = np.c_[L["odom"], np.ones(len(pose))].astype(np.float64)
         w, *_ = np.linalg.lstsq(X[~is_test], ctrl[~is_test].astype(np.float64), rcond=None)
         stats["odometry_linear_r2_test"] = dict(zip(CONTROL_FIELDS, r2(y, X[is_test] @ w).tolist()))
+        # A ridge regression on coarse grey pixels plus odometry: the image helps even a linear model,
+        # and how far below the paper's CNN it stays shows how much reading the image takes.
+        F = np.concatenate([_coarse_pixels(ds, s) for s in ds.sessions])
+        X = np.c_[F, L["odom"], np.ones(len(pose))]
+        Y = ctrl.astype(np.float64)
+
+        def fit(rows, lam):
+            A = X[rows]
+            return np.linalg.solve(A.T @ A + lam * np.eye(A.shape[1]), A.T @ Y[rows])
+
+        # The ridge strength is chosen on two held-out training sessions, never on the test sessions.
+        train_names = [s for s in ds.sessions if s not in test]
+        held = np.isin(L["session"], train_names[-2:]) if len(train_names) > 2 else np.zeros(len(pose), bool)
+        lam = 300.0
+        if held.any():
+            fit_rows = ~is_test & ~held
+            scores = {c: float(np.mean(r2(Y[held], X[held] @ fit(fit_rows, c)))) for c in (30.0, 300.0, 3000.0, 30000.0)}
+            lam = max(scores, key=scores.get)
+        w = fit(~is_test, lam)
+        stats["pixels_linear_ridge"] = lam
+        stats["pixels_linear_r2_test"] = dict(zip(CONTROL_FIELDS, r2(y, X[is_test] @ w).tolist()))
     return stats
+
+
+def _coarse_pixels(ds: Dataset, session: str, block: int = 4, chunk: int = 1024) -> np.ndarray:
+    """Grey 15x27 thumbnails (block means), flattened and centred, read a chunk at a time."""
+    n = ds.session_length(session)
+    out = []
+    for a in range(0, n, chunk):
+        img = ds.read(session, "image", slice(a, min(n, a + chunk))).astype(np.float32).mean(axis=3) / 255.0
+        m, h, w = img.shape
+        out.append(img.reshape(m, h // block, block, w // block, block).mean(axis=(2, 4)).reshape(m, -1) - 0.5)
+    return np.concatenate(out).astype(np.float64)
 
 
 def histograms(L: dict, path) -> Path:
