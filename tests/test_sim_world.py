@@ -1,0 +1,67 @@
+"""The session world without pixels: lighting schedule and the acquisition controller C_acq."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from follower.sim.acquire import session_seed
+from follower.sim.state import head_centre, project
+from follower.sim.world import ACQ_FENCE, LightingSchedule, World
+
+DT = 1.0 / 30.0
+
+
+def test_lights_toggle_move_and_go_dark_sometimes_but_never_all_off():
+    ls = LightingSchedule(np.random.default_rng(0))
+    codes, spots = [], []
+    for _ in range(int(600 / DT)):
+        ls.step(DT)
+        codes.append(ls.code)
+        spots.append(np.array(ls.lighting.spot_pos))
+    codes = np.array(codes)
+    lit = codes & 15
+    assert np.all(lit > 0)  # at least one lamp on
+    for bit, lo, hi in ((1, 0.6, 0.95), (2, 0.6, 0.95), (4, 0.4, 0.8), (8, 0.4, 0.8)):
+        assert lo < np.mean(codes & bit > 0) < hi
+    dark = codes & 16 > 0
+    assert 0.01 < dark.mean() < 0.12
+    assert np.count_nonzero(dark[1:] & ~dark[:-1]) >= 5  # several separate spells
+    moved = np.linalg.norm(np.diff(np.array(spots), axis=0), axis=2).sum(axis=0)
+    assert np.all(moved > 10.0)  # metres travelled by each spot
+
+
+def test_acquisition_keeps_the_user_in_view_at_a_varying_distance_inside_the_fence():
+    world = World(session_seed(5, 1), n_bystanders=0)
+    dist, set_dist, inside, pos = [], [], [], []
+    for _ in range(int(120 / DT)):
+        p = world.pose()
+        dist.append(math.hypot(p[0], p[1]))
+        set_dist.append(world.acq.distance)
+        inside.append(project(p[:3]) is not None and 0 <= project(p[:3])[0] < 108 and 0 <= project(p[:3])[1] < 60)
+        pos.append(world.drone.state.position.copy())
+        world.step(world.acq_control(DT), DT)
+    dist, set_dist, pos = np.array(dist), np.array(set_dist), np.array(pos)
+    assert np.mean(inside) > 0.85
+    assert set_dist.min() >= 1.0 and set_dist.max() <= 2.0 and np.ptp(set_dist) > 0.4
+    assert 0.9 < np.median(dist) < 1.9 and np.percentile(dist, 5) > 0.5
+    assert np.corrcoef(dist, set_dist)[0, 1] > 0.3  # it flies the distance it means to
+    for i, (lo, hi) in enumerate((ACQ_FENCE.x, ACQ_FENCE.y, ACQ_FENCE.z)):
+        assert lo - 0.3 <= pos[:, i].min() and pos[:, i].max() <= hi + 0.3
+    # Height: the drone follows the head, so its height tracks head height (crouches included).
+    head_z = head_centre(world.look, world.person.state)[2]
+    assert abs(pos[-1, 2] - head_z) < 0.8
+
+
+def test_world_is_deterministic_per_session_seed():
+    def run(ss):
+        w = World(ss)
+        out = []
+        for _ in range(300):
+            out.append(w.pose())
+            w.step(w.acq_control(DT), DT)
+        return np.array(out)
+
+    assert np.array_equal(run(session_seed(1, 0)), run(session_seed(1, 0)))
+    assert not np.array_equal(run(session_seed(1, 0)), run(session_seed(1, 1)))
