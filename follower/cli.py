@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "follower.commands.config",
     "follower.commands.run",
     "follower.commands.demo",
+    "follower.commands.replay",
     "follower.commands.console",
     "follower.commands.data",
     "follower.commands.sim",

@@ -119,3 +119,21 @@ def test_send_to_a_missing_socket_fails_quietly_once(caplog, tmp_path):
 )
 def test_watchdog_interval(env, expected):
     assert watchdog_interval(env, pid=4242) == expected
+
+
+def test_a_receiver_that_stops_reading_never_blocks_the_sender(tmp_path):
+    """systemd busy or gone: the queue fills, sends fail fast instead of blocking the tick."""
+    import time as _time
+
+    path = tmp_path / "full.sock"
+    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    receiver.bind(str(path))
+    try:
+        n = Notifier(str(path))
+        t0 = _time.perf_counter()
+        results = [n.watchdog() for _ in range(5000)]  # far more than a datagram queue holds
+        assert _time.perf_counter() - t0 < 5.0
+        assert results[0] is True and results[-1] is False
+        n.close()
+    finally:
+        receiver.close()

@@ -158,6 +158,9 @@ def run(args) -> int:
         return 2
 
     config = parse_config({
+        # On the virtual clock simulated time stands still while the CPU works, so the inference
+        # deadline would only measure how loaded this machine is; on the wall clock it applies.
+        "daemon": {"inference_deadline_ms": 25 if args.realtime else 1000},
         "policies": {"dir": str(args.policies), "load": list(SEGMENTS), "active": "a1"},
         "console": {"command": "tcp://127.0.0.1:*", "status": "tcp://127.0.0.1:*"},
         "log": {"dir": str(args.out)},

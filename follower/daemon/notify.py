@@ -79,7 +79,9 @@ class Notifier:
             lines.append(f"{key.upper()}={text}")
         try:
             if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # Non-blocking: if the receiver stops reading, a full queue must drop our message,
+                # not block the tick that sends it (a blocked tick would also starve SIGTERM).
+                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
             self._sock.sendto("\n".join(lines).encode(), _address(self.address))
             return True
         except OSError as exc:

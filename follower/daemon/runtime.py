@@ -49,6 +49,7 @@ class TickRecord:
     command: list[float] | None  # what was sent (fenced), None when nothing was sent
     inference_ms: float | None
     late_ms: float  # how late the tick started after its deadline
+    sent_time: float  # when the command (or nothing) went out, on the daemon's clock
 
     def as_dict(self) -> dict:
         return self.__dict__.copy()
@@ -99,6 +100,7 @@ class Daemon:
         self._stop = asyncio.Event()
         # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
         self._wall_offset = time.time() - clock.now()
+        self._next_watchdog = -math.inf
         self._apply_controller(self.controller)
 
     # ---- operator interface (the console calls these) ----
@@ -226,6 +228,7 @@ class Daemon:
             command=command,
             inference_ms=inference_ms,
             late_ms=1000.0 * late,
+            sent_time=self.clock.now(),
         )
         self._account(record, decision, frame)
         return record
@@ -272,8 +275,11 @@ class Daemon:
                 self.flight_log.transition(tr, log_time_ns)
         if self.flight_log is not None:
             self.flight_log.tick(record.as_dict(), frame.image if frame is not None else None, log_time_ns)
-        if self.notifier is not None and record.late_ms < 1000.0 * self.period:
-            self.notifier.watchdog()  # only a tick that ran on time proves the loop is healthy
+        if self.notifier is not None and record.late_ms < 1000.0 * self.period and record.time >= self._next_watchdog:
+            # Only a tick that ran on time proves the loop is healthy; ping at systemd's recommended
+            # half interval (or 1 Hz without a watchdog) rather than on every tick.
+            self.notifier.watchdog()
+            self._next_watchdog = record.time + (self.notifier.watchdog_period or 1.0)
         if self.on_tick is not None:
             self.on_tick(record)
 
