@@ -50,7 +50,7 @@ def test_schema_shapes_and_attributes(tiny):
             assert np.allclose(np.diff(s.t), 1 / 30)
             assert 1.60 <= s.attrs["user_height"] <= 1.97
             assert s.attrs["headwear"] in ("none", "cap", "headband")
-            for key in ("frame_lights", "frame_artifact", "frame_people", "frame_crowd"):
+            for key in ("frame_lights", "frame_artifact", "frame_people", "frame_crowd", "frame_crouch", "frame_activity"):
                 assert s.attrs[key].shape == (TINY.frames,)
             assert s.image.std() > 10  # a picture, not a blank
 

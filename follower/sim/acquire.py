@@ -30,7 +30,7 @@ from follower.core.controller import control
 from follower.core.types import IMAGE_SHAPE
 from follower.learn.dataset import Session, write_dataset
 from follower.sim.artifacts import KINDS, Artifacts
-from follower.sim.person import HEADWEAR
+from follower.sim.person import HEADWEAR, TARGET
 from follower.sim.state import project, projected_radius_px, relative_pose
 from follower.sim.world import World
 
@@ -38,6 +38,7 @@ GENERATOR = "follower.sim.acquire"
 GENERATOR_VERSION = 1
 FPS = 30.0
 MAX_PEOPLE = 4
+ACTIVITIES = list(TARGET.weights)  # the user's activities, in the order frame_activity indexes them
 # Per-frame annotations are stored as HDF5 attributes, which hold at most 64 kB each: 30 min of uint8.
 MAX_MINUTES = 30.0
 
@@ -108,6 +109,8 @@ def record_session(
     frame_artifact = np.empty(n, dtype=np.uint8)
     frame_people = np.empty(n, dtype=np.uint8)  # people drawn
     frame_crowd = np.empty(n, dtype=np.uint8)  # bystanders whose head is in view
+    frame_crouch = np.empty(n, dtype=np.uint8)  # the user's crouch, percent
+    frame_activity = np.empty(n, dtype=np.uint8)  # index into ACTIVITIES
     distance = np.empty(n, dtype=np.float32)
     done = 0
     for k in range(n):
@@ -122,6 +125,8 @@ def record_session(
         frame_lights[k] = world.lights.code
         frame_artifact[k] = kind
         frame_people[k] = len(snap.people)
+        frame_crouch[k] = round(100 * snap.people[0][1].crouch)
+        frame_activity[k] = ACTIVITIES.index(world.person.activity)
         frame_crowd[k] = sum(
             _head_visible(relative_pose(look, st, snap.camera)[:3]) for look, st in snap.people[1:]
         )
@@ -158,6 +163,9 @@ def record_session(
         "frame_artifact": frame_artifact,
         "frame_people": frame_people,
         "frame_crowd": frame_crowd,
+        "frame_crouch": frame_crouch,
+        "frame_activity": frame_activity,
+        "activity_names": json.dumps(ACTIVITIES),
     }
     return Session(
         name=session_name(index),

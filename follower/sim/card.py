@@ -96,14 +96,19 @@ def save_png(path, rgb: np.ndarray) -> Path:
 
 
 def _load_labels(ds: Dataset) -> dict:
-    out: dict = {"session": [], "pose": [], "control": [], "velocity": [], "odom": [], "lights": [], "artifact": [], "crowd": []}
+    out: dict = {
+        "session": [], "pose": [], "control": [], "velocity": [], "odom": [],
+        "lights": [], "artifact": [], "crowd": [], "crouch": [],
+    }
     for s in ds.sessions:
         n = ds.session_length(s)
         a = ds._file[s].attrs
         out["session"].append(np.full(n, s, dtype=object))
         for key in ("pose", "control", "velocity", "odom"):
             out[key].append(ds.read(s, key))
-        for key, attr in (("lights", "frame_lights"), ("artifact", "frame_artifact"), ("crowd", "frame_crowd")):
+        for key, attr in (
+            ("lights", "frame_lights"), ("artifact", "frame_artifact"), ("crowd", "frame_crowd"), ("crouch", "frame_crouch"),
+        ):
             out[key].append(np.asarray(a[attr]) if attr in a else np.zeros(n, dtype=np.uint8))
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -260,7 +265,7 @@ def examples(ds: Dataset, L: dict, path, seed: int = 0) -> Path:
         ("near <1.1 m", ok & (dist < 1.1) & ~dark),
         ("1.5 m", ok & (np.abs(dist - 1.5) < 0.05) & ~dark),
         ("far >1.9 m", ok & (dist > 1.9) & ~dark),
-        ("crouching", ok & (pose[:, 2] < -0.35) & ~dark),
+        ("crouching", ok & (L["crouch"] > 50) & ~dark),
         ("bystander", ok & (L["crowd"] == 1) & ~dark),
         ("2+ bystanders", ok & (L["crowd"] >= 2) & ~dark),
         ("jpeg", L["artifact"] == 1),
