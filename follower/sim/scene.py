@@ -255,7 +255,8 @@ def scene_xml(max_people: int, width: int, height: int) -> str:
   <statistic extent="10" center="0 0 1.5"/>
   <visual>
     <global offwidth="{width}" offheight="{height}" fovy="{fovy:.9g}"/>
-    <quality shadowsize="0" numslices="16" numstacks="8" numquads="4" offsamples="0"/>
+    <!-- Coarser than MEASURED.md (16/8/4): the frame is vertex-bound, and at 108x60 no facet shows. -->
+    <quality shadowsize="0" numslices="12" numstacks="6" numquads="1" offsamples="0"/>
     <headlight active="1" ambient="0.3 0.3 0.3" diffuse="0 0 0" specular="0 0 0"/>
     <map znear="0.004" zfar="3"/>
   </visual>
