@@ -60,40 +60,46 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--accuracy", action="store_true", help="also compare fp32 and bf16 validation loss")
-    p.add_argument("--epochs", type=int, default=12, help="epochs of the accuracy check")
+    p.add_argument("--epochs", type=int, default=8, help="epochs of the accuracy check")
+    p.add_argument("--frames", type=int, default=240, help="frames per toy session (3 sessions, 1 for test)")
+    p.add_argument("--skip-speed", action="store_true", help="only the accuracy check")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, batch {args.batch}, model {args.model}, "
           f"median of {args.steps} steps after {args.warmup} warm-up")
+    if args.skip_speed:
+        accuracy(args.epochs, args.frames)
+        return
     results = {}
     for precision in ("fp32", "bf16"):
         for channels_last in (False, True):
             ips = measure(args.model, precision, channels_last, args.steps, args.warmup, args.batch)
             layout = "channels_last" if channels_last else "contiguous"
             results[(precision, channels_last)] = ips
-            print(f"  {precision:5s} {layout:14s} {ips:7.1f} images/s")
+            print(f"  {precision:5s} {layout:14s} {ips:7.1f} images/s", flush=True)
     chosen = (T.PRECISION, T.CHANNELS_LAST)
     layout = "channels_last" if T.CHANNELS_LAST else "contiguous"
     print(f"chosen: {T.PRECISION} {layout} ({results[chosen]:.1f} images/s)")
     if args.accuracy:
-        accuracy(args.epochs)
+        accuracy(args.epochs, args.frames)
 
 
-def accuracy(epochs: int) -> None:
+def accuracy(epochs: int, frames: int) -> None:
     import tempfile
     from pathlib import Path
 
     from follower.learn.toydata import write_toy_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
-        data = write_toy_dataset(Path(tmp) / "toy.h5", sessions=5, frames=360, test=1, seed=1)
-        print(f"accuracy check: M1, toy dataset, {epochs} epochs, seed 0, validation = summed MAE of (x, y, z, theta)")
+        data = write_toy_dataset(Path(tmp) / "toy.h5", sessions=3, frames=frames, test=1, seed=1)
+        print(f"accuracy check: M1, toy dataset of 3 x {frames} frames, {epochs} epochs, seed 0, "
+              "validation = summed MAE of (x, y, z, theta) in fp32 vs bf16", flush=True)
         for precision in ("fp32", "bf16"):
             cfg = T.TrainConfig(model="m1", data=str(data), out=str(Path(tmp) / precision), epochs_max=epochs,
                                 val_frames=300, precision=precision)
             r = T.train(cfg, progress=False, echo=None)
             curve = " ".join(f"{h['val_loss']:.3f}" for h in r.history)
-            print(f"  {precision:5s} best val {r.best_val:.4f} (epoch {r.best_epoch}), {r.train_seconds:.0f} s; val per epoch: {curve}")
+            print(f"  {precision:5s} best val {r.best_val:.4f} (epoch {r.best_epoch}), {r.train_seconds:.0f} s; val per epoch: {curve}", flush=True)
 
 
 if __name__ == "__main__":

@@ -212,13 +212,15 @@ def _metrics(approach, sessions, ds: Dataset, params, eval_max: int | None) -> M
     control, pose = evaluate_approach(approach, sessions, arrays, params)
     labels = arrays["control"].astype(np.float64)
     train_mean = load_arrays(ds, sp.train, ("control",))["control"].numpy().astype(np.float64).mean(axis=0)
-    result = Metrics(
+    def rounded(values, fields=CONTROL_FIELDS):
+        return {k: round(v, 4) for k, v in M.per_variable(values, fields).items()}
+
+    return Metrics(
         split="test", frames=len(labels),
-        r2=M.per_variable(M.r2(labels, control)), rmse=M.per_variable(M.rmse(labels, control)),
-        pose_r2=M.per_variable(M.r2(arrays["pose"], pose), POSE_FIELDS) if pose is not None else {},
-        baseline_r2=M.per_variable(M.r2(labels, train_mean)),
+        r2=rounded(M.r2(labels, control)), rmse=rounded(M.rmse(labels, control)),
+        pose_r2=rounded(M.r2(arrays["pose"], pose), POSE_FIELDS) if pose is not None else {},
+        baseline_r2=rounded(M.r2(labels, train_mean)),
     )
-    return result
 
 
 def _io_entry(kind: str, path: Path, parameters: int) -> ModelEntry:
@@ -331,8 +333,11 @@ def model_card(m: Manifest) -> str:
     lines = [f"# Policy `{m.name}` ({m.approach})", "", m.description, ""]
     lines += ["## Models", "", "| role | file | parameters | inputs | outputs |", "|---|---|---|---|---|"]
     for role, e in m.models.items():
-        ins = ", ".join(f"`{k}` {v.dtype} {v.shape}" for k, v in e.inputs.items())
-        outs = ", ".join(f"`{k}` {v.dtype} {v.shape} ({', '.join(v.fields or [])})" for k, v in e.outputs.items())
+        def shape(v):
+            return "(" + ", ".join(str(d) for d in v.shape) + ")"
+
+        ins = ", ".join(f"`{k}` {v.dtype} {shape(v)}" for k, v in e.inputs.items())
+        outs = ", ".join(f"`{k}` {v.dtype} {shape(v)} = {', '.join(v.fields or [])}" for k, v in e.outputs.items())
         lines.append(f"| {role} | `{e.file}` | {e.parameters:,} | {ins} | {outs} |")
     i = m.input
     lines += ["", "## Input", "",
