@@ -12,7 +12,38 @@ import tempfile
 import time
 from pathlib import Path
 
-from follower.sim.acquire import AcquireConfig, acquire
+import numpy as np
+
+from follower.sim.acquire import AcquireConfig, acquire, default_renderer, session_seed
+from follower.sim.artifacts import Artifacts
+from follower.sim.world import World
+
+
+def stages(frames: int = 600) -> str:
+    """Milliseconds per frame spent in the world (motion, drone, C_acq), the renderer and artifacts."""
+    r = default_renderer()
+    try:
+        w = World(session_seed(0, 0))
+        r.new_session(w.looks, np.random.default_rng(0))
+        art = Artifacts(np.random.default_rng(0))
+        t_world = t_render = t_art = 0.0
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            snap = w.snapshot()
+            t1 = time.perf_counter()
+            img = r.render(snap)
+            t2 = time.perf_counter()
+            art.apply(img)
+            t3 = time.perf_counter()
+            w.step(w.acq_control(1 / 30), 1 / 30)
+            t4 = time.perf_counter()
+            t_world += (t1 - t0) + (t4 - t3)
+            t_render += t2 - t1
+            t_art += t3 - t2
+    finally:
+        r.close()
+    k = 1000.0 / frames
+    return f"per frame, one process: world {t_world * k:.2f} ms, render {t_render * k:.2f} ms, artifacts {t_art * k:.3f} ms"
 
 
 def main() -> None:
@@ -23,7 +54,8 @@ def main() -> None:
     args = ap.parse_args()
     config = AcquireConfig(users=args.users, minutes=args.minutes, seed=0)
     frames = config.users * config.frames
-    print(f"{config.users} sessions x {config.frames} frames on {os.cpu_count()} CPUs")
+    print(f"{config.users} sessions x {config.frames} frames on {os.cpu_count()} CPUs (load {os.getloadavg()[0]:.1f})")
+    print(stages())
     with tempfile.TemporaryDirectory() as tmp:
         for w in args.workers:
             out = Path(tmp) / f"w{w}.h5"
