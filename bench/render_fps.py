@@ -61,7 +61,7 @@ def run(args, settings_out=None) -> float:
             f"{renderer.width * renderer.supersample}x{renderer.height * renderer.supersample} "
             f"(supersample {renderer.supersample}, INTER_AREA), people {args.people}, "
             f"MUJOCO_GL={os.environ['MUJOCO_GL']}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'default')}, "
-            f"shadowsize={q.shadowsize}, numslices={q.numslices}, numstacks={q.numstacks}, "
+            f"shadowsize={q.shadowsize}, numslices={q.numslices}, numstacks={q.numstacks}, numquads={q.numquads}, "
             f"offsamples={q.offsamples}, geoms={renderer.model.ngeom}, lights={renderer.model.nlight}, "
             f"cpus={os.cpu_count()}"
         )
