@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from follower.commands.run import simulated_world
+from follower.daemon.simulated import simulated_world
 from follower.config import parse_config
 from follower.daemon.clock import MonotonicClock
 from follower.daemon.runtime import Daemon

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -77,10 +76,7 @@ class Recorder:
 
     def __call__(self, record, frame) -> None:
         if record.state == "engaged":
-            x, y, _, theta = self.flight.truth()
-            self.errors.setdefault(record.policy, []).append(
-                (abs(math.hypot(x, y) - 1.5), abs(math.atan2(y, x)), abs(theta))
-            )
+            self.errors.setdefault(record.policy, []).append(self.flight.errors())
         if self.video and frame is not None:
             self.frames.append(overlay(frame, record))
 
@@ -133,7 +129,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
 
 def run(args) -> int:
-    from follower.commands.run import simulated_world
+    from follower.daemon.simulated import simulated_world
     from follower.config import parse_config
     from follower.daemon.app import handle_request, run_daemon
     from follower.daemon.clock import MonotonicClock, VirtualClock

@@ -16,6 +16,12 @@ def register(sub) -> None:
                     help="test: the file's test sessions; all: every session (data recorded separately)")
     r2.add_argument("--out", type=Path, required=True, help="folder for r2.md, r2.json, r2.png")
     r2.set_defaults(handler=_r2)
+    cl = esub.add_parser("closed-loop", help="fly each policy through the daemon in the simulated world")
+    cl.add_argument("--policies", nargs="+", required=True, help="policy folders")
+    cl.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    cl.add_argument("--seconds", type=float, default=48.0, help="per flight (two cycles of the scripted user)")
+    cl.add_argument("--out", type=Path, required=True, help="folder for closed_loop.md/.json, trajectories.png")
+    cl.set_defaults(handler=_closed_loop)
 
 
 def _r2(args) -> int:
@@ -32,4 +38,19 @@ def _r2(args) -> int:
     write(ev, args.out)
     print(table(ev), end="")
     print(f"wrote {args.out / 'r2.md'}, {args.out / 'r2.json'}, {args.out / 'r2.png'}")
+    return 0
+
+
+def _closed_loop(args) -> int:
+    from follower.experiments.closed_loop import run, table
+    from follower.policy.base import PolicyError
+    from follower.policy.onnx import ModelError
+
+    try:
+        results = run(args.policies, args.seeds, args.seconds, args.out)
+    except (PolicyError, ModelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(table(results), end="")
+    print(f"wrote {args.out / 'closed_loop.md'}, {args.out / 'closed_loop.json'}, {args.out / 'trajectories.png'}")
     return 0

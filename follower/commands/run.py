@@ -25,21 +25,6 @@ def fail(message: str) -> int:
     return 2
 
 
-def simulated_world(seed: int, clock):
-    """A SimFlight with a scripted user, and the camera and link that fly it."""
-    import numpy as np
-
-    from follower.links.sim import SimLink
-    from follower.sim.flight import SimFlight
-    from follower.sim.person import sample_look
-    from follower.sim.render import Renderer
-    from follower.video.sim import SimCamera
-
-    look = sample_look(np.random.default_rng(seed), headwear="none")
-    flight = SimFlight(Renderer(), look, seed=seed)
-    return flight, SimCamera(flight, clock), SimLink(flight, clock)
-
-
 def run(args) -> int:
     from follower.config import ConfigError, load_config
     from follower.daemon.app import run_daemon
@@ -47,6 +32,7 @@ def run(args) -> int:
     from follower.daemon.flightlog import FlightLog, flight_path
     from follower.daemon.notify import Notifier
     from follower.daemon.runtime import Daemon
+    from follower.daemon.simulated import simulated_world
     from follower.policy.base import PolicyError
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies

@@ -141,5 +141,11 @@ class SimFlight:
         """The true head pose (x, y, z, theta) relative to the drone now."""
         return relative_pose(self.look, self.user.state(self.drone.state.t), self.drone.camera())
 
+    def errors(self, distance: float = 1.5) -> tuple[float, float, float]:
+        """How far the drone is from where it should be: (|horizontal distance - distance|, |azimuth
+        of the head| (not facing it), |theta| (not in front of the face)), in m, rad, rad."""
+        x, y, _, theta = self.truth()
+        return abs(math.hypot(x, y) - distance), abs(math.atan2(y, x)), abs(theta)
+
     def head_world(self) -> np.ndarray:
         return head_centre(self.look, self.user.state(self.drone.state.t))
