@@ -135,7 +135,7 @@ class Renderer:
         self._lamp_geoms = [self._gid(f"lamp{i}_panel") for i in range(2)]
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
 
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # one frame or session change at a time, from any thread
         self._gl = _gl_context_class()(self._rw, self._rh)
         with self._current():
             self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_50)
@@ -170,6 +170,10 @@ class Renderer:
         appears in a snapshot, whatever their index there; looks not given here take a free slot.
         Pixels after this depend only on this rng's draws and the snapshots rendered.
         """
+        with self._lock:
+            self._new_session(looks, rng)
+
+    def _new_session(self, looks, rng: np.random.Generator) -> None:
         looks = list(looks)
         if len(looks) > self.max_people:
             raise ValueError(f"{len(looks)} looks but the renderer's pool has {self.max_people} people")
@@ -327,6 +331,10 @@ class Renderer:
     # ------------------------------------------------------------------------------------------ render
     def render(self, snapshot: Snapshot) -> np.ndarray:
         """The (height, width, 3) RGB uint8 image the front camera sees."""
+        with self._lock:
+            return self._render(snapshot)
+
+    def _render(self, snapshot: Snapshot) -> np.ndarray:
         m, d = self.model, self.data
         people = snapshot.people
         if len(people) > self.max_people:
