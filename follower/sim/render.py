@@ -64,6 +64,7 @@ from follower.video.preprocess import preprocess  # noqa: E402
 
 DARK_FACTOR = 0.04  # light left during a dark spell
 SCREEN_DARK_FACTOR = 0.25  # screens keep glowing a little in the dark
+JACKETS = ((0.12, 0.14, 0.22), (0.08, 0.08, 0.08), (0.35, 0.35, 0.36), (0.35, 0.25, 0.18), (0.3, 0.32, 0.2), (0.7, 0.62, 0.5))
 
 
 def _gl_context_class():
@@ -187,6 +188,7 @@ class Renderer:
                 "beard": bool(rng.random() < 0.15),
                 "glasses": bool(rng.random() < 0.25),
                 "sleeves": bool(rng.random() < 0.7),
+                "jacket": rgb_jitter(rng, JACKETS[int(rng.integers(len(JACKETS)))], 0.04) if rng.random() < 0.3 else None,
                 "shoes": tuple(float(v) for v in rng.uniform(0.05, 0.35, 3)),
             }
             for _ in range(self.max_people)
@@ -213,9 +215,10 @@ class Renderer:
         ids, groups = self._slot_geoms[slot]
         groups[:] = [HIDDEN_GROUP if layout[name][0][2] == HIDDEN_Z else 0
                      for layout, names in ((body, body_geoms), (head, head_geoms)) for name in names]
-        sleeve = look.shirt if style["sleeves"] else look.skin
+        top = style["jacket"] or look.shirt
+        sleeve = top if style["sleeves"] or style["jacket"] else look.skin
         colours = {
-            "torso": look.shirt, "shoulders": look.shirt, "pelvis": look.trousers,
+            "torso": top, "shoulders": top, "chest": look.shirt, "pelvis": look.trousers,
             "arm_l": sleeve, "arm_r": sleeve, "hand_l": look.skin, "hand_r": look.skin,
             "leg_l": look.trousers, "leg_r": look.trousers, "shoe_l": style["shoes"], "shoe_r": style["shoes"],
             "neck": look.skin, "shadow": (0.0, 0.0, 0.0),

@@ -38,6 +38,7 @@ HEADWEAR = ("none", "cap", "headband")
 # Person geoms: name -> MuJoCo geom type. Placement and size come from `person_layout`.
 BODY_PARTS = {
     "torso": "ellipsoid",
+    "chest": "ellipsoid",
     "shoulders": "capsule",
     "pelvis": "ellipsoid",
     "arm_l": "capsule",
@@ -285,7 +286,13 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     body = {}
     torso_top = shoulder_z - 0.02
     torso_bot = hip_z + 0.05
-    body["torso"] = ((0, 0, (torso_top + torso_bot) / 2), unit, (depth, half_w - 0.03, (torso_top - torso_bot) / 2 + 0.05))
+    torso_half = (torso_top - torso_bot) / 2 + 0.05
+    body["torso"] = ((0, 0, (torso_top + torso_bot) / 2), unit, (depth, half_w - 0.03, torso_half))
+    if style["jacket"] is not None:  # the shirt shows between the open jacket's fronts
+        body["chest"] = ((0.6 * depth, 0, (torso_top + torso_bot) / 2 + 0.03), unit,
+                         (0.45 * depth, 0.3 * (half_w - 0.03), 0.85 * torso_half))
+    else:
+        body["chest"] = ((0, 0, HIDDEN_Z), unit, (0.01, 0.01, 0.01))
     body["shoulders"] = capsule((0, half_w - 0.06, shoulder_z - 0.05), (0, -(half_w - 0.06), shoulder_z - 0.05), 0.06 * style["girth"])
     body["pelvis"] = ((0, 0, hip_z + 0.03), unit, (depth * 0.9, half_w * 0.78, 0.1))
     hand_z = 0.39 * H
