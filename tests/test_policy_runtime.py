@@ -1,0 +1,120 @@
+"""The policy runtime: entry-point discovery, loading the shipped policies, and what each approach computes."""
+
+import shutil
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from follower.core.controller import control
+from follower.core.types import IMAGE_SHAPE
+from follower.policy.base import PolicyError
+from follower.policy.registry import kinds, load_policies, load_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICIES = ROOT / "policies"
+
+
+@pytest.fixture
+def plugin_on_path(tmp_path, monkeypatch):
+    """A third-party package, installed the way pip would: a module and its .dist-info with an entry point."""
+
+    def install(name: str, target: str, source: str):
+        (tmp_path / f"{name}.py").write_text(textwrap.dedent(source))
+        info = tmp_path / f"{name}-0.1.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.1\n")
+        (info / "entry_points.txt").write_text(f"[follower.policies]\n{target}\n")
+        monkeypatch.syspath_prepend(str(tmp_path))
+        return tmp_path
+
+    yield install
+    for mod in [m for m in sys.modules if m.startswith("thirdparty")]:
+        del sys.modules[mod]
+
+
+def test_builtin_kinds_are_registered_as_entry_points():
+    from importlib.metadata import entry_points
+
+    names = {ep.name for ep in entry_points(group="follower.policies")}
+    assert {"a1", "a2", "a3"} <= names
+    assert {"a1", "a2", "a3"} <= set(kinds())
+
+
+def test_a_third_party_kind_is_discovered_and_loads(plugin_on_path, tmp_path):
+    plugin_on_path("thirdparty_mirror", "mirror = thirdparty_mirror:Mirror", """
+        import numpy as np
+        from follower.policy.approaches import A2
+
+        class Mirror(A2):
+            '''A2 run on the mirrored image, its output mirrored back.'''
+            approach = "MIRROR"
+
+            def infer(self, images, odom):
+                out = super().infer(images[:, :, ::-1].copy(), odom * np.array([1, -1], np.float32))
+                out.control[:] *= np.array([1, -1, 1, -1])
+                return out
+    """)
+    assert "mirror" in kinds()
+    folder = tmp_path / "mirror"
+    shutil.copytree(POLICIES / "a2", folder)
+    toml = folder / "policy.toml"
+    toml.write_text(toml.read_text().replace('approach = "A2"', 'approach = "MIRROR"'))
+    policy = load_policy(folder)
+    assert type(policy).__name__ == "Mirror"
+    out = policy.step(np.full(IMAGE_SHAPE, 100, np.uint8), (0.1, 0.2))
+    assert out.control.shape == (4,) and np.all(np.isfinite(out.control))
+
+
+def test_a_broken_plugin_is_reported_not_crashed(plugin_on_path):
+    plugin_on_path("thirdparty_broken", "broken = thirdparty_broken:Nope", "raise ImportError('missing dependency')\n")
+    with pytest.raises(PolicyError, match="broken.*cannot be imported"):
+        kinds()
+
+
+def test_unknown_approach_is_refused(tmp_path):
+    folder = tmp_path / "x"
+    shutil.copytree(POLICIES / "a2", folder)
+    toml = folder / "policy.toml"
+    toml.write_text(toml.read_text().replace('approach = "A2"', 'approach = "A9"'))
+    with pytest.raises(PolicyError, match="A9"):
+        load_policy(folder)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_policies(POLICIES, ["a1", "a2", "a3"])
+
+
+def _frames(n=8, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 256, (n, *IMAGE_SHAPE), dtype=np.uint8), rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+
+
+def test_each_approach_computes_what_the_paper_says(shipped):
+    images, odom = _frames()
+    m1_pose = shipped["a1"].models["m1"].run(image=images)["pose"]
+    a1 = shipped["a1"].infer(images, odom)
+    np.testing.assert_allclose(a1.pose, m1_pose, rtol=1e-6)
+    params = shipped["a1"].manifest.controller.model_dump()
+    np.testing.assert_allclose(a1.control, control(m1_pose.astype(float), odom.astype(float), **params), rtol=1e-6)
+    a2 = shipped["a2"].infer(images, odom)
+    np.testing.assert_allclose(a2.control, shipped["a2"].models["m2"].run(image=images, odom=odom)["control"], rtol=1e-6)
+    assert a2.pose is None
+    a3 = shipped["a3"].infer(images, odom)
+    m3 = shipped["a3"].models["m3"].run(pose=shipped["a3"].models["m1"].run(image=images)["pose"], odom=odom)["control"]
+    np.testing.assert_allclose(a3.control, m3, rtol=1e-6)
+
+
+def test_step_equals_batch_and_checks_its_input(shipped):
+    images, odom = _frames(3)
+    for policy in shipped.values():
+        batch = policy.infer(images, odom).control
+        for i in range(3):
+            np.testing.assert_allclose(policy.step(images[i], odom[i]).control, batch[i], rtol=1e-5, atol=1e-6)
+        with pytest.raises(ValueError, match="uint8"):
+            policy.step(images[0].astype(np.float32), odom[0])
+        with pytest.raises(ValueError):
+            policy.step(images[0][:, :100], odom[0])
