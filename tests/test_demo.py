@@ -125,3 +125,17 @@ def test_r2_refuses_a_file_without_test_sessions_unless_split_all(tmp_path, caps
     assert main(["experiments", "r2", "--data", str(tmp_path / "none.h5"), "--policies", str(POLICIES / "a1"),
                  "--out", str(tmp_path / "o")]) == 2
     assert "none.h5" in capsys.readouterr().err
+
+
+def test_demo_holds_the_user_as_well_as_the_closed_loop_experiment_says(demo, tmp_path):
+    """Each approach's demo segment keeps its median errors within what the closed-loop experiment
+    measures for the same policy flying the same scripted user (its 90th percentile)."""
+    from follower.experiments.closed_loop import run
+
+    results = run([POLICIES / n for n in ("a1", "a2", "a3")], seeds=[0], seconds=24.0, out=tmp_path, progress=False)
+    summary = json.loads((demo / "summary.json").read_text())
+    for name in ("a1", "a2", "a3"):
+        flown, expected = summary["approaches"][name], results["approaches"][name]
+        assert flown["distance_error_median"] <= expected["distance_error_p90"], name
+        assert flown["angle_error_median"] <= expected["angle_error_p90"], name
+    assert (tmp_path / "trajectories.png").stat().st_size > 10_000
