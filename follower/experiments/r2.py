@@ -35,16 +35,21 @@ class Evaluation:
     policies: dict[str, str] = field(default_factory=dict)  # approach -> policy folder
 
 
-def _rows(ds: Dataset, sessions: list[str]):
-    """Yield (session, image, odom, pose, control) in chunks, so a large test set never sits in memory twice."""
+def _rows(ds: Dataset, sessions: list[str], stride: int = 1):
+    """Yield (session, image, odom, pose, control) in chunks, so a large test set never sits in memory
+    twice; every `stride`-th frame only, when asked."""
+    chunk = 2048 * stride
     for s in sessions:
         n = ds.session_length(s)
-        for start in range(0, n, 2048):
-            rows = slice(start, min(n, start + 2048))
+        for start in range(0, n, chunk):
+            rows = slice(start, min(n, start + chunk), stride)
             yield s, ds.read(s, "image", rows), ds.read(s, "odom", rows), ds.read(s, "pose", rows), ds.read(s, "control", rows)
 
 
-def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str = "test", progress: bool = True) -> Evaluation:
+def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str = "test", max_frames: int | None = None,
+             progress: bool = True) -> Evaluation:
+    """Evaluate the policies in `policy_dirs` on the test sessions (or "all"); `max_frames` evaluates an
+    evenly spaced subset (a quick look; the model cards use every frame)."""
     from tqdm import tqdm
 
     from follower.policy.registry import load_policy
@@ -61,10 +66,11 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
             sp = split(ds)
             train_mean = _mean_label(ds, [s for s, _ in sp.train])
         total = sum(ds.session_length(s) for s in sessions)
+        stride = max(1, -(-total // max_frames)) if max_frames else 1
         labels, poses, preds = [], [], {p.manifest.approach: [] for p in policies}
         est = {p.manifest.approach: [] for p in policies}
-        bar = tqdm(total=total * len(policies), desc="evaluate", unit="frame", disable=not progress)
-        for _, image, odom, pose, control in _rows(ds, sessions):
+        bar = tqdm(total=-(-total // stride) * len(policies), desc="evaluate", unit="frame", disable=not progress)
+        for _, image, odom, pose, control in _rows(ds, sessions, stride):
             labels.append(control.astype(np.float64))
             poses.append(pose.astype(np.float64))
             for p in policies:

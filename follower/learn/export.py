@@ -8,9 +8,9 @@ Each model is exported with the input scaling inside the graph (uint8 NHWC image
 follower.learn.models), opset 18, a dynamic batch dimension "N", and its weights inside the file (the
 TorchScript exporter, falling back to the dynamo exporter with external_data=False). Export
 then checks ONNX Runtime against PyTorch (float32, eval mode) on real frames of the dataset, prints the
-largest absolute difference and fails above 1e-4; and, unless told not to, evaluates the approach on the
-dataset's test sessions through ONNX Runtime (R² and RMSE per control variable, M1's pose R², and the
-mean predictor) for the manifest's [metrics] and the model card. The folder is written atomically
+largest absolute difference and fails above 1e-4; and, unless told not to, evaluates the exported folder
+on the dataset's test sessions exactly as the daemon would run it (follower.experiments.r2: R² and RMSE
+per control variable, M1's pose R², and the mean predictor) for the manifest's [metrics] and the card. The folder is written atomically
 (built beside it, then renamed into place) and read back with follower.policy.manifest.load_manifest.
 """
 
@@ -26,11 +26,9 @@ import numpy as np
 import torch
 
 from follower.config import ControllerParams
-from follower.core import controller
-from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
-from follower.learn import metrics as M
+from follower.core.types import CONTROL_FIELDS
 from follower.learn import models
-from follower.learn.dataset import Dataset, split
+from follower.learn.dataset import Dataset
 from follower.learn.train import INPUTS, TARGET, file_sha256, git_commit, load_arrays, load_trained
 from follower.policy.manifest import (
     ROLE_IO,
@@ -46,11 +44,11 @@ from follower.policy.manifest import (
     sha256_file,
     write_manifest,
 )
+from follower.experiments.r2 import PAPER_R2
 from follower.video.preprocess import RESIZE
 
 OPSET = 18
 TOLERANCE = 1e-4
-PAPER_R2 = {"ax": 0.59, "ay": 0.57, "vz": 0.82, "wz": 0.88}  # real test set, trained on 50k frames
 DESCRIPTIONS = {
     "A1": "mediated: M1 estimates the head pose from the image, controller C computes the control",
     "A2": "end-to-end: M2 maps the image and odometry straight to the control",
@@ -179,48 +177,18 @@ def _sample_frames(ds: Dataset, n: int) -> dict[str, torch.Tensor]:
     return {k: v[:n] for k, v in arrays.items()}
 
 
-def evaluate_approach(approach: str, sessions: dict, arrays: dict[str, np.ndarray], params: ControllerParams | None):
-    """Control (and pose) predicted by an approach through ONNX Runtime, as the daemon computes them."""
-    pose = None
-    if approach == "A1":
-        pose = _run(sessions["m1"], "m1", arrays)
-        control = controller.control(pose.astype(np.float64), arrays["odom"].astype(np.float64), **params.model_dump())
-    elif approach == "A2":
-        control = _run(sessions["m2"], "m2", arrays)
-    else:
-        pose = _run(sessions["m1"], "m1", arrays)
-        control = _run(sessions["m3"], "m3", {"pose": pose.astype(np.float32), "odom": arrays["odom"]})
-    return np.asarray(control, np.float64), pose
+def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None) -> Metrics:
+    """Test metrics of the policy in `folder`, loaded and run as the daemon runs it (follower
+    experiments r2 does the same evaluation)."""
+    from follower.experiments.r2 import evaluate
 
+    ev = evaluate(data, [folder], max_frames=eval_max, progress=False)
 
-def _metrics(approach, sessions, ds: Dataset, params, eval_max: int | None) -> Metrics | None:
-    sp = split(ds)
-    test = sp.test
-    if not test:
-        return None
-    n_test = sum(len(r) for _, r in test)
-    if eval_max is not None and n_test > eval_max:
-        rng = np.random.default_rng(0)
-        keep = np.sort(rng.choice(n_test, size=eval_max, replace=False))
-        flat, out, start = np.zeros(n_test, bool), [], 0
-        flat[keep] = True
-        for s, rows in test:
-            out.append((s, rows[flat[start : start + len(rows)]]))
-            start += len(rows)
-        test = [(s, r) for s, r in out if len(r)]
-    arrays = {k: v.numpy() for k, v in load_arrays(ds, test, ("image", "pose", "odom", "control")).items()}
-    control, pose = evaluate_approach(approach, sessions, arrays, params)
-    labels = arrays["control"].astype(np.float64)
-    train_mean = load_arrays(ds, sp.train, ("control",))["control"].numpy().astype(np.float64).mean(axis=0)
-    def rounded(values, fields=CONTROL_FIELDS):
-        return {k: round(v, 4) for k, v in M.per_variable(values, fields).items()}
+    def rounded(values: dict) -> dict:
+        return {k: round(v, 4) for k, v in values.items()}
 
-    return Metrics(
-        split="test", frames=len(labels),
-        r2=rounded(M.r2(labels, control)), rmse=rounded(M.rmse(labels, control)),
-        pose_r2=rounded(M.r2(arrays["pose"], pose), POSE_FIELDS) if pose is not None else {},
-        baseline_r2=rounded(M.r2(labels, train_mean)),
-    )
+    return Metrics(split="test", frames=ev.frames, r2=rounded(ev.r2[approach]), rmse=rounded(ev.rmse[approach]),
+                   pose_r2=rounded(ev.pose_r2.get(approach, {})), baseline_r2=rounded(ev.r2["mean"]))
 
 
 def _io_entry(kind: str, path: Path, parameters: int) -> ModelEntry:
@@ -283,7 +251,7 @@ def export_policy(
     try:
         with Dataset(data) as ds:
             frames = _sample_frames(ds, parity_frames)
-            entries, sessions = {}, {}
+            entries = {}
             for role, (model, record) in trained.items():
                 path = export_onnx(model, role, tmp / f"{role}.onnx")
                 diff = parity(model, role, path, frames)
@@ -291,9 +259,8 @@ def export_policy(
                 if not diff <= tolerance:
                     raise ExportError(f"{path.name}: ONNX Runtime differs from PyTorch by {diff:.3g} > {tolerance:g}")
                 entries[role] = _io_entry(role, path, models.count_parameters(model))
-                sessions[role] = _session(path)
-            params = ControllerParams() if approach == "A1" else None
-            result = _metrics(approach, sessions, ds, params, eval_max) if metrics else None
+            has_test = bool(ds.test_sessions())
+        params = ControllerParams() if approach == "A1" else None
         now = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
         manifest = Manifest(
             name=name, approach=approach, description=description or DESCRIPTIONS[approach],
@@ -302,9 +269,12 @@ def export_policy(
             models=entries, controller=params,
             provenance=Provenance(dataset=str(data), dataset_sha256=data_sha, commit=git_commit(), date=now,
                                   training={r: _training_provenance(rec) for r, (_, rec) in trained.items()}),
-            metrics=result,
         )
         write_manifest(manifest, tmp)
+        result = _metrics(tmp, data, approach, eval_max) if metrics and has_test else None
+        if result is not None:
+            manifest = manifest.model_copy(update={"metrics": result})
+            write_manifest(manifest, tmp)
         (tmp / "README.md").write_text(model_card(manifest))
         load_manifest(tmp)  # what the runtime will do
         if out.exists():
