@@ -7,7 +7,6 @@ at start with one line that names the key, rather than flying with a default the
 from __future__ import annotations
 
 import ipaddress
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal, Union
 from urllib.parse import urlparse
@@ -16,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from follower.core import controller as C
 from follower.core.fence import Fence
+from follower.tomlfile import read_toml
 
 
 class ConfigError(Exception):
@@ -176,13 +176,4 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
 
 def load_config(path: str | Path) -> Config:
     """Load and validate a TOML configuration; raises ConfigError with one readable line."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return parse_config(data, str(path))
+    return parse_config(read_toml(path, ConfigError), str(path))

@@ -73,6 +73,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from follower.config import ControllerParams
 from follower.core.types import CONTROL_FIELDS, IMAGE_SHAPE, POSE_FIELDS
 from follower.policy.base import PolicyError
+from follower.tomlfile import read_toml
 
 MANIFEST = "policy.toml"
 
@@ -319,14 +320,7 @@ def load_manifest(folder: str | Path, *, check_files: bool = True) -> Manifest:
     """
     folder = Path(folder)
     source = folder / MANIFEST
-    try:
-        data = tomllib.loads(source.read_text())
-    except FileNotFoundError:
-        raise PolicyError(f"{source}: no such file (is {folder} a policy folder?)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PolicyError(f"{source}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise PolicyError(f"{source}: not valid TOML: {exc}") from None
+    data = read_toml(source, PolicyError, missing=f"no such file (is {folder} a policy folder?)")
     manifest = parse_manifest(data, str(source))
     manifest._folder = folder
     for role, entry in manifest.models.items():
