@@ -130,6 +130,8 @@ def statistics(ds: Dataset, L: dict | None = None) -> dict:
     is_test = np.array([s in test for s in L["session"]])
     stats: dict = {
         "file": str(ds.path),
+        "code_sha256": str(ds.attrs.get("code_sha256", "")),
+        "seed": int(ds.attrs.get("seed", -1)),
         "sessions": len(ds.sessions),
         "frames": int(len(pose)),
         "test_sessions": sorted(test),
