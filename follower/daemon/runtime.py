@@ -19,12 +19,15 @@ import numpy as np
 
 from follower.config import Config, ControllerParams
 from follower.core import fence as fence_mod
-from follower.core.supervisor import Decision, Output, Supervisor, TickInputs, judge_frame
+from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
 from follower.daemon.interfaces import FrameSource, Link
 from follower.policy.approaches import A1
 from follower.policy.base import Outputs, Policy
 
 log = logging.getLogger("follower.daemon")
+
+# States in which the policy runs (in HOLD too, so that its faults are seen before it flies again).
+FLYING = (State.ENGAGED, State.HOLD)
 
 
 @dataclass
@@ -190,7 +193,7 @@ class Daemon:
         outputs, inference_ms, late_output = None, None, False
         inputs_usable = frame is not None and verdict is not None and not (verdict.black or verdict.corrupt)
         inputs_usable = inputs_usable and odo is not None and odo.is_finite
-        if inputs_usable and self.supervisor.state.value in ("engaged", "hold"):
+        if inputs_usable and self.supervisor.state in FLYING:
             outputs, inference_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
         finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
 
@@ -285,7 +288,7 @@ class Daemon:
 
     def shutdown(self) -> None:
         """Hover if we were flying, flush the log, stop the inference thread."""
-        if self.supervisor.state.value in ("engaged", "hold"):
+        if self.supervisor.state in FLYING:
             self.link.hover(self.clock.now())
         self._executor.shutdown(wait=True, cancel_futures=True)
         if self.flight_log is not None:
