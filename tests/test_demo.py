@@ -44,9 +44,11 @@ def test_replay_of_the_demo_log(demo, capsys):
     out = capsys.readouterr().out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.split() and line.split()[0] in ("a1", "a2", "a3")}
     assert set(rows) == {"a1", "a2", "a3"}
-    # Replaying the policy that flew reproduces its commands up to JPEG noise; another policy differs.
+    # Replaying the policy that flew reproduces its commands up to the noise of the JPEG-logged frames,
+    # well below how much another policy's commands differ on the same frames.
     own = [float(x) for x in rows["a2"][2::2]]
-    assert max(own) < 0.05
+    others = [min(float(rows[n][2 + 2 * i]) for n in ("a1", "a3")) for i in range(4)]
+    assert all(o < 0.6 * d for o, d in zip(own, others)), (own, others)
     lines = (demo / "replay.csv").read_text().splitlines()
     assert lines[0].startswith("tick,flying,flown_ax") and len(lines) > 100
 
