@@ -51,10 +51,10 @@ class Operator:
         sock.setsockopt(zmq.LINGER, 0)
         sock.connect(self.endpoint)
         try:
-            for at, request in self.script:
-                from follower.daemon.clock import VirtualClock
+            from follower.daemon.clock import VirtualClock
 
-                pause = 0.0 if isinstance(self.clock, VirtualClock) else 0.005  # no busy loop on the wall clock
+            pause = 0.0 if isinstance(self.clock, VirtualClock) else 0.005  # no busy loop on the wall clock
+            for at, request in self.script:
                 while self.clock.now() < start + at:
                     await asyncio.sleep(pause)
                 await sock.send_json(request)
@@ -81,15 +81,9 @@ class Recorder:
             self.frames.append(overlay(frame, record))
 
     def summary(self, stats, period: float) -> dict:
-        approaches = {}
-        for name, rows in self.errors.items():
-            e = np.array(rows)
-            approaches[name] = {
-                "distance_error_median": float(np.median(e[:, 0])),
-                "angle_error_median": float(np.median(e[:, 1])),
-                "facing_error_median": float(np.median(e[:, 2])),
-                "seconds": len(rows) * period,
-            }
+        from follower.experiments.closed_loop import error_summary
+
+        approaches = {name: error_summary(rows, period) for name, rows in self.errors.items()}
         return {"ticks": stats.ticks, "deadline_misses": stats.deadline_misses,
                 "late_inferences": stats.late_inferences, "approaches": approaches}
 

@@ -69,8 +69,9 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None)
     return track
 
 
-def summarise(tracks: list[Track], period: float) -> dict:
-    e = np.array([row for tr in tracks for row in tr.errors]) if any(tr.errors for tr in tracks) else np.zeros((0, 3))
+def error_summary(rows, period: float) -> dict:
+    """Medians (and p90) of per-tick (distance, angle, facing) errors; `seconds` of engaged flight."""
+    e = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
     if not len(e):
         return {"seconds": 0.0}
     return {
@@ -81,6 +82,10 @@ def summarise(tracks: list[Track], period: float) -> dict:
         "angle_error_p90": float(np.percentile(e[:, 1], 90)),
         "facing_error_median": float(np.median(e[:, 2])),
     }
+
+
+def summarise(tracks: list[Track], period: float) -> dict:
+    return error_summary([row for tr in tracks for row in tr.errors], period)
 
 
 def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Path, progress: bool = True) -> dict:
