@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test system-deps clean-venv
+.PHONY: demo test system-deps peers clean-venv
 
 # Python environment: the package in editable mode with every extra. Redone when pyproject changes.
 $(STAMP): pyproject.toml
@@ -17,11 +17,15 @@ $(STAMP): pyproject.toml
 system-deps:
 	@bash scripts/system-deps.sh
 
+# Independent protocol peers for the tests (MAVSDK-Python, pyparrot), each in its own venv under .peers/.
+peers:
+	@bash scripts/peers.sh
+
 demo: $(STAMP) system-deps
 	$(VENV)/bin/follower demo
 
-test: $(STAMP) system-deps
+test: $(STAMP) system-deps peers
 	$(VENV)/bin/python -m pytest -q
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) .peers

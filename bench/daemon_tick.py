@@ -16,11 +16,11 @@ import time
 
 import numpy as np
 
-from follower.daemon.simulated import simulated_world
 from follower.config import parse_config
 from follower.daemon.clock import MonotonicClock
 from follower.daemon.runtime import Daemon
 from follower.policy.registry import load_policies
+from follower.sim.devices import simulated_world
 
 
 def main():

@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 
-from follower.daemon.simulated import simulated_world
 from follower.daemon.clock import VirtualClock
 from follower.policy.base import Outputs
+from follower.sim.devices import simulated_world
 from follower.sim.oracle import TruePosePolicy
 
 

@@ -36,8 +36,7 @@ async def fly(daemon, clock, seconds, script=()):
 
     async def operator():
         for at, action in script:
-            while clock.now() < start + at:
-                await asyncio.sleep(0)
+            await clock.wait_until(start + at)
             action()
 
     task = asyncio.ensure_future(operator())
@@ -115,14 +114,20 @@ def test_frozen_camera_holds_then_resumes_after_holdoff(renderer):
     class FrozenCamera:
         """The same simulated camera, but its stream can stall (as a frozen RTSP server does)."""
 
+        def run(self):
+            return camera.run()
+
         def latest(self):
             if frozen["on"]:
                 return frozen["frame"]
             frozen["frame"] = real_latest()
             return frozen["frame"]
 
+        def health(self, now):
+            return camera.health(now)
+
         def close(self):
-            pass
+            camera.close()
 
     daemon.camera = FrozenCamera()
     script = [(0.2, lambda: daemon.request("engage")), (2.0, lambda: frozen.update(on=True)),

@@ -543,3 +543,42 @@ def test_judge_frame_is_cheap():
     f = _frame()
     per_call = min(timeit.repeat(lambda: judge_frame(f, 8.0), number=200, repeat=5)) / 200
     assert per_call < 1e-4, f"{per_call * 1e6:.0f} us"
+
+
+# -- the vehicle link -----------------------------------------------------------------------------
+
+
+def test_a_pilots_mode_change_ends_our_control_for_good():
+    sup = engaged(10.0)
+    d = sup.step(10.1, good(10.1, vehicle_refuses="mode LOITER: the pilot switched away from GUIDED_NOGPS"))
+    assert d.state is State.PASSIVE and d.output is Output.NOTHING
+    assert "LOITER" in d.reason and d.transitions[-1].target is State.PASSIVE
+    # The vehicle accepts commands again (the pilot switched back): the daemon stays passive on its own.
+    d, _ = run(sup, 10.2, 13.0)
+    assert d.state is State.PASSIVE
+    assert sup.request(13.0, "engage").ok  # an operator may take it again
+
+
+def test_engage_is_refused_while_the_vehicle_refuses_commands():
+    sup = Supervisor(CFG)
+    run(sup, 0.0, 1.0, vehicle_refuses="disarmed")
+    reply = sup.request(1.0, "engage")
+    assert not reply.ok and "disarmed" in reply.message
+
+
+def test_a_lost_link_holds_and_resumes_after_the_holdoff():
+    sup = engaged(10.0)
+    d = sup.step(10.1, good(10.1, link_lost="vehicle link lost: no heartbeat for 1.6 s",
+                            vehicle_refuses="stale"))
+    assert d.state is State.HOLD and Fault.LINK_LOST.value in d.faults  # not PASSIVE: nothing new is known
+    d, _ = run(sup, 10.2, 10.2 + CFG.holdoff_ms / 1000.0 + 0.1)
+    assert d.state is State.ENGAGED
+
+
+def test_a_refusal_during_landing_does_not_end_the_landing():
+    sup = engaged(10.0)
+    assert sup.request(10.0, "land").ok
+    d = sup.step(10.1, good(10.1, vehicle_refuses="mode LAND"))
+    assert d.state is State.LANDING
+    d = sup.step(12.0, good(12.0, vehicle_refuses="mode LAND", landed=True))
+    assert d.state is State.PASSIVE and d.reason == "landed"

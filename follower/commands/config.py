@@ -27,7 +27,19 @@ def _load(path: str):
 
 
 def _check(args) -> int:
-    _load(args.file)
+    from follower.core.plugins import PluginError
+    from follower.links import link_class
+    from follower.video import camera_class
+
+    config = _load(args.file)
+    try:  # the adapters must be installed: a kind that only a missing plugin knows fails here, not in flight
+        if config.link.kind != "sim":
+            link_class(config.link.kind)
+        if config.video.kind != "sim":
+            camera_class(config.video.kind)
+    except PluginError as exc:
+        print(f"error: {args.file}: {exc}", file=sys.stderr)
+        return 2
     print(f"{args.file}: ok")
     return 0
 

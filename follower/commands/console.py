@@ -1,6 +1,7 @@
 """`follower console ...`: talk to a running daemon's console (see follower.daemon.console).
 
     follower console status | policies | use NAME | engage | hold | land | release
+    follower console takeoff | guided | arm | disarm | emergency     (the vehicle itself; operator only)
     follower console set PARAM VALUE
     follower console watch [--count N]
     follower console keys --out DIR [--client NAME]
@@ -28,6 +29,14 @@ ACTIONS = {
     "release": "from hold: stop sending commands (passive)",
     "set": "set a runtime parameter",
 }
+# Actions on the vehicle itself (follower.core.io.VEHICLE_ACTIONS), sent as {"cmd": "vehicle", "action": ...}.
+VEHICLE = {
+    "takeoff": "arm and take off to hover (the vehicle's own take-off)",
+    "guided": "put the vehicle in the mode that accepts our commands (GUIDED_NOGPS, OFFBOARD)",
+    "arm": "arm the motors",
+    "disarm": "disarm the motors (refused in the air)",
+    "emergency": "cut the motors now (Bebop); MAVLink vehicles: use the RC kill switch",
+}
 
 
 def register(sub) -> None:
@@ -41,7 +50,7 @@ def register(sub) -> None:
     common.add_argument("--keys", metavar="DIR", help="CURVE key folder from `follower console keys`")
     common.add_argument("--client", default="client", metavar="NAME", help="client key name in --keys (default client)")
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    for name, help_text in ACTIONS.items():
+    for name, help_text in {**ACTIONS, **VEHICLE}.items():
         a = csub.add_parser(name, help=help_text, parents=[common])
         if name == "use":
             a.add_argument("policy", metavar="NAME")
@@ -105,7 +114,9 @@ def _request(args) -> int:
     except _Refused as exc:
         return _fail(str(exc))
     request = {"cmd": args.action}
-    if args.action == "use":
+    if args.action in VEHICLE:
+        request = {"cmd": "vehicle", "action": args.action}
+    elif args.action == "use":
         request["policy"] = args.policy
     elif args.action == "set":
         request.update(param=args.param, value=_value(args.value))

@@ -51,12 +51,8 @@ class Operator:
         sock.setsockopt(zmq.LINGER, 0)
         sock.connect(self.endpoint)
         try:
-            from follower.daemon.clock import VirtualClock
-
-            pause = 0.0 if isinstance(self.clock, VirtualClock) else 0.005  # no busy loop on the wall clock
             for at, request in self.script:
-                while self.clock.now() < start + at:
-                    await asyncio.sleep(pause)
+                await self.clock.wait_until(start + at)
                 await sock.send_json(request)
                 reply = await asyncio.wait_for(sock.recv_json(), timeout=5.0)
                 self.replies.append((self.clock.now() - start, request, reply))
@@ -123,7 +119,6 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
 
 def run(args) -> int:
-    from follower.daemon.simulated import simulated_world
     from follower.config import parse_config
     from follower.daemon.app import handle_request, run_daemon
     from follower.daemon.clock import MonotonicClock, VirtualClock
@@ -133,6 +128,7 @@ def run(args) -> int:
     from follower.policy.base import PolicyError
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
+    from follower.sim.devices import simulated_world
 
     if args.duration < 6.0:
         print("error: --duration must be at least 6 s (three approaches)", file=sys.stderr)

@@ -32,7 +32,7 @@ def run(args) -> int:
     from follower.daemon.flightlog import FlightLog, flight_path
     from follower.daemon.notify import Notifier
     from follower.daemon.runtime import Daemon
-    from follower.daemon.simulated import simulated_world
+    from follower.core.plugins import PluginError
     from follower.policy.base import PolicyError
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
@@ -42,18 +42,19 @@ def run(args) -> int:
         config = load_config(args.config)
     except ConfigError as exc:
         return fail(str(exc))
-    if config.video.kind != "sim" or config.link.kind != "sim":
-        return fail(
-            f"{args.config}: video kind {config.video.kind!r} with link kind {config.link.kind!r} is not available "
-            "in this build yet; only the simulated pair (kind = \"sim\" for both) is"
-        )
+    if (config.video.kind == "sim") != (config.link.kind == "sim"):
+        return fail(f"{args.config}: the simulated camera and the simulated link fly one simulated world: "
+                    f"video kind {config.video.kind!r} with link kind {config.link.kind!r} cannot be mixed")
     try:
         policies = load_policies(config.policies.dir, config.policies.load)
     except (PolicyError, ModelError) as exc:
         return fail(str(exc))
 
     clock = MonotonicClock()
-    _, camera, link = simulated_world(args.seed, clock)
+    try:
+        camera, link = open_devices(config, clock, args.seed)
+    except (PluginError, ValueError, OSError) as exc:
+        return fail(f"{args.config}: {exc}")
     path = flight_path(config.log.dir)
     flight_log = FlightLog(path, frames=config.log.frames)
     notifier = Notifier.from_env()
@@ -65,3 +66,16 @@ def run(args) -> int:
         return fail(f"cannot start: {exc}")
     logging.getLogger("follower").info("stopped after %d ticks, %d deadline misses", stats.ticks, stats.deadline_misses)
     return 0
+
+
+def open_devices(config, clock, seed: int):
+    """The camera and the link a config names: the in-process simulated pair, or real adapters."""
+    if config.link.kind == "sim":
+        from follower.sim.devices import simulated_world
+
+        _, camera, link = simulated_world(seed, clock)
+        return camera, link
+    from follower.links import open_link
+    from follower.video import open_camera
+
+    return open_camera(config.video, clock), open_link(config.link, clock)

@@ -34,6 +34,8 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from follower.core.types import world_to_yaw, yaw_to_world
+
 Interval = tuple[float, float]
 
 
@@ -135,16 +137,12 @@ def clamp(u, position, velocity, yaw, fence: Fence | None = None) -> np.ndarray:
     if outside_margin(position, fence):
         return HOVER.copy()
 
-    c, s = math.cos(yaw), math.sin(yaw)
-    # Body (yaw frame) -> world.
-    a_world = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+    a_world = yaw_to_world(u[:2], yaw)
     for i, (lo, hi) in enumerate((fence.x, fence.y)):
         a_lo, a_hi = acceleration_bounds(position[i], velocity[i], lo, hi, fence)
         a_world[i] = min(max(a_world[i], a_lo), a_hi)
     a_world = np.clip(a_world, -fence.a_max, fence.a_max)
-    # World -> body.
-    ax = c * a_world[0] + s * a_world[1]
-    ay = -s * a_world[0] + c * a_world[1]
+    ax, ay = world_to_yaw(a_world, yaw)
 
     z_lo, z_hi = fence.z
     vz_min = max((z_lo - position[2]) / fence.eta_z, -fence.vz_max)

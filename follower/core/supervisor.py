@@ -21,12 +21,18 @@ Operator requests (`request`): engage, hold, land, release.
            last thing sent is a hover.
 
 Faults (checked every tick): frame or odometry missing, older than its limit, non-finite or from
-the future; black or corrupt frame; non-finite or late policy output; outside the fence margin.
+the future; black or corrupt frame; non-finite or late policy output; outside the fence margin; the
+vehicle link lost; the vehicle not accepting our commands (not in our mode, disarmed, on the ground).
 Any fault in ENGAGED forces HOLD with the fault as the reason. A fault that has stayed gone for the
 hold-off returns HOLD to ENGAGED on its own. Serious faults (outside the fence margin, a policy that
 gave non-finite output `nan_latch_count` times within `nan_window_s`) latch: the supervisor stays
 in HOLD until an operator engages again. Faults do not move PASSIVE (it sends nothing anyway) nor
 LANDING (a landing is not aborted by a stale frame).
+
+The vehicle not accepting our commands while ENGAGED or HOLD (a pilot switched the flight mode away
+from ours, or the vehicle disarmed) ends our control: back to PASSIVE with the vehicle's reason, at
+once. The daemon never asks for the mode back; an operator engages again once the vehicle accepts
+commands (after putting it back in our mode themselves).
 
 Every state change is a Transition with its reason; `step()` returns those made since the previous
 step, including the ones made by `request()`, so the caller logs them in one place.
@@ -71,6 +77,8 @@ class Fault(StrEnum):
     OUTPUT_NONFINITE = "output_nonfinite"
     OUTPUT_LATE = "output_late"
     OUTSIDE_MARGIN = "outside_margin"
+    LINK_LOST = "link_lost"
+    VEHICLE_REFUSES = "vehicle_refuses"
 
 
 # Faults that need an operator engage after they clear (the fence's margin means something already
@@ -95,6 +103,8 @@ class TickInputs:
     output_late: bool = False
     outside_margin: bool = False
     landed: bool = False  # the link reports the vehicle on the ground (ends LANDING)
+    link_lost: str | None = None  # why the vehicle link is not connected; None when it is
+    vehicle_refuses: str | None = None  # why the vehicle does not accept our commands; None when it does
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,6 +197,10 @@ class Supervisor:
             found.append((Fault.OUTPUT_LATE, "policy output missed its deadline"))
         if inputs.outside_margin:
             found.append((Fault.OUTSIDE_MARGIN, "outside the fence margin"))
+        if inputs.link_lost is not None:
+            found.append((Fault.LINK_LOST, inputs.link_lost))
+        if inputs.vehicle_refuses is not None:
+            found.append((Fault.VEHICLE_REFUSES, inputs.vehicle_refuses))
         return found
 
     def _repeated_nonfinite(self, now: float, nonfinite: bool) -> bool:
@@ -226,7 +240,12 @@ class Supervisor:
             if inputs.landed:
                 self._go(now, State.PASSIVE, "landed")
         elif self.state in (State.ENGAGED, State.HOLD):
-            if serious and not self.latched:
+            if inputs.vehicle_refuses is not None and inputs.link_lost is None:
+                # A pilot took the vehicle (or it disarmed): our control ends here, for good.
+                self._auto_resume = False
+                self.latched = False
+                self._go(now, State.PASSIVE, f"vehicle stopped accepting commands: {inputs.vehicle_refuses}")
+            elif serious and not self.latched:
                 self.latched = True
                 self._auto_resume = False
                 self._go(now, State.HOLD, f"{'; '.join(serious)}: needs an operator engage")

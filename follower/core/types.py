@@ -32,6 +32,26 @@ def wrap_angle(angle):
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def world_to_yaw(v_xy, yaw):
+    """Rotate horizontal world-frame vectors (..., 2) into the yaw frame of a drone with world yaw `yaw`.
+    Extra trailing components (e.g. z of a 3-vector) pass through unchanged."""
+    return _rotate(v_xy, -np.asarray(yaw, dtype=np.float64))
+
+
+def yaw_to_world(v_xy, yaw):
+    """Rotate yaw-frame vectors (..., 2) into the world frame (the inverse of world_to_yaw)."""
+    return _rotate(v_xy, np.asarray(yaw, dtype=np.float64))
+
+
+def _rotate(v, angle):
+    v = np.asarray(v, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    out = v.copy()
+    out[..., 0] = c * v[..., 0] - s * v[..., 1]
+    out[..., 1] = s * v[..., 0] + c * v[..., 1]
+    return out
+
+
 def _finite(values: tuple[float, ...]) -> bool:
     return all(math.isfinite(v) for v in values)
 

@@ -28,6 +28,8 @@ def handle_request(daemon: Daemon, request: dict) -> dict:
         ok, message = daemon.use(request["policy"])
     elif cmd == "set":
         ok, message = daemon.set_param(request["param"], request["value"])
+    elif cmd == "vehicle":
+        ok, message = daemon.vehicle(request["action"])
     else:  # engage, hold, land, release: the console has validated the name
         ok, message = daemon.request(cmd)
     return {"ok": ok, "message": message}

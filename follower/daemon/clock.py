@@ -1,12 +1,21 @@
 """Clocks for the tick: the monotonic clock in flight, a virtual one in tests and the fast demo.
 
-Both share one interface, `now()` in seconds and `await sleep_until(t)`, so the daemon never reads
-time any other way and a test can run a minute of flight in a fraction of a second, deterministically.
+Both share one interface, so the daemon and the simulated world never read time any other way and a
+test can run a minute of flight in a fraction of a second, deterministically:
+
+- `now()`: seconds.
+- `await sleep_until(t)`: for the tasks that pace the world (the tick, the simulated camera and
+  vehicle). On the virtual clock, time does not move while any of them is awake: a tick waiting for
+  its inference thread holds time still, so compute is free in virtual time.
+- `await wait_until(t)`: for observers (a scripted operator, a test): returns once time has reached t
+  and never holds time back, so an observer waiting on a socket cannot stall the world.
 """
 
 from __future__ import annotations
 
 import asyncio
+import heapq
+import itertools
 import time
 
 
@@ -16,15 +25,26 @@ class MonotonicClock:
 
     async def sleep_until(self, t: float) -> None:
         delay = t - time.monotonic()
-        if delay > 0:
-            await asyncio.sleep(delay)
+        await asyncio.sleep(max(0.0, delay))
+
+    wait_until = sleep_until
 
 
 class VirtualClock:
-    """Time moves only when the daemon sleeps: each sleep jumps straight to its deadline."""
+    """Discrete-event time: when every pacing task sleeps, time jumps to the earliest wake-up.
+
+    A task becomes a pacing task by calling sleep_until; it stops being one when it ends. Wake-ups at
+    the same time run in the order they were asked for.
+    """
 
     def __init__(self, start: float = 0.0):
         self._t = start
+        self._wakeups: list[tuple[float, int, asyncio.Future]] = []  # heap: (time, order, future)
+        self._order = itertools.count()
+        self._pacers: set[asyncio.Task] = set()
+        self._asleep: set[asyncio.Task] = set()
+        self._driver: asyncio.Task | None = None
+        self._changed: asyncio.Event | None = None
 
     def now(self) -> float:
         return self._t
@@ -33,5 +53,50 @@ class VirtualClock:
         self._t += dt
 
     async def sleep_until(self, t: float) -> None:
-        self._t = max(self._t, t)
-        await asyncio.sleep(0)  # let the other tasks (console, status) run
+        task = asyncio.current_task()
+        if task not in self._pacers:
+            self._pacers.add(task)
+            task.add_done_callback(self._leave)
+        self._asleep.add(task)
+        try:
+            await self._wake_at(t)
+        finally:
+            self._asleep.discard(task)
+
+    async def wait_until(self, t: float) -> None:
+        await self._wake_at(t)
+
+    def _wake_at(self, t: float) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        heapq.heappush(self._wakeups, (max(t, self._t), next(self._order), future))
+        if self._changed is None:
+            self._changed = asyncio.Event()
+        self._changed.set()
+        if self._driver is None or self._driver.done():
+            self._driver = loop.create_task(self._drive())
+        return future
+
+    def _leave(self, task: asyncio.Task) -> None:
+        self._pacers.discard(task)
+        self._asleep.discard(task)
+        if self._changed is not None:
+            self._changed.set()
+
+    def _all_asleep(self) -> bool:
+        return self._asleep >= self._pacers
+
+    async def _drive(self) -> None:
+        while self._wakeups:
+            # Let whatever is ready run first (a woken task, a reply on a socket), then check that no
+            # pacing task is still awake before time moves.
+            await asyncio.sleep(0)
+            if not self._all_asleep():
+                self._changed.clear()
+                await self._changed.wait()
+                continue
+            t, _, future = heapq.heappop(self._wakeups)
+            if future.done():  # its sleeper was cancelled
+                continue
+            self._t = max(self._t, t)
+            future.set_result(None)

@@ -11,6 +11,7 @@ Requests are one JSON object per message, validated with pydantic before the han
 
     {"cmd": "status"} | {"cmd": "policies"} | {"cmd": "use", "policy": "a2"} | {"cmd": "engage"}
     | {"cmd": "hold"} | {"cmd": "land"} | {"cmd": "release"} | {"cmd": "set", "param": P, "value": V}
+    | {"cmd": "vehicle", "action": "arm" | "disarm" | "takeoff" | "guided" | "emergency"}
 
 Anything else (not JSON, not an object, NaN, over MAX_REQUEST bytes, several frames, an unknown
 command, a missing or extra or mistyped argument) gets {"ok": false, "error": "..."} and the handler
@@ -41,6 +42,7 @@ import zmq
 import zmq.auth
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, TypeAdapter, ValidationError
 
+from follower.core.io import VEHICLE_ACTIONS
 from follower.daemon.jsonable import dumps
 
 log = logging.getLogger(__name__)
@@ -88,6 +90,13 @@ class ReleaseReq(_Req):
     cmd: Literal["release"]
 
 
+class VehicleReq(_Req):
+    """An operator's action on the vehicle itself (follower.core.io.VEHICLE_ACTIONS)."""
+
+    cmd: Literal["vehicle"]
+    action: Literal[VEHICLE_ACTIONS]
+
+
 class SetReq(_Req):
     cmd: Literal["set"]
     param: StrictStr = Field(pattern=r"^[a-z_][a-z0-9_.]{0,63}$")
@@ -96,10 +105,10 @@ class SetReq(_Req):
 
 
 Request = Annotated[
-    Union[StatusReq, PoliciesReq, UseReq, EngageReq, HoldReq, LandReq, ReleaseReq, SetReq],
+    Union[StatusReq, PoliciesReq, UseReq, EngageReq, HoldReq, LandReq, ReleaseReq, SetReq, VehicleReq],
     Field(discriminator="cmd"),
 ]
-COMMANDS = ("status", "policies", "use", "engage", "hold", "land", "release", "set")
+COMMANDS = ("status", "policies", "use", "engage", "hold", "land", "release", "set", "vehicle")
 _REQUEST = TypeAdapter(Request)
 
 

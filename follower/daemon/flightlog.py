@@ -61,6 +61,8 @@ TICK_SCHEMA = {
         "faults": {"type": "array", "items": {"type": "string"}},
         "reason": {"type": "string"},
         "inference_ms": {"type": ["number", "null"]},
+        "link": {"type": "string", "description": "vehicle link: connecting, connected, lost"},
+        "vehicle_mode": {"type": ["string", "null"], "description": "the vehicle's flight mode"},
     },
     "additionalProperties": True,
 }

@@ -19,9 +19,8 @@ import numpy as np
 
 from follower.config import Config, ControllerParams
 from follower.core import fence as fence_mod
+from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
-from follower.daemon.interfaces import FrameSource, Link
-from follower.policy.approaches import A1
 from follower.policy.base import Outputs, Policy
 
 log = logging.getLogger("follower.daemon")
@@ -51,6 +50,8 @@ class TickRecord:
     pose: list[float] | None  # the policy's estimated head pose (A1, A3)
     command: list[float] | None  # what was sent (fenced), None when nothing was sent
     inference_ms: float | None
+    link: str  # the vehicle link's connection (connecting, connected, lost)
+    vehicle_mode: str | None  # the vehicle's flight mode, as the link reports it
     late_ms: float  # how late the tick started after its deadline
     sent_time: float  # when the command (or nothing) went out, on the daemon's clock
 
@@ -92,7 +93,7 @@ class Daemon:
         self.on_tick = on_tick  # called with each TickRecord (the demo uses it)
         self.supervisor = Supervisor(config.supervisor)
         self.fence = config.fence
-        self.controller = config.controller
+        self.controller: ControllerParams | None = None  # None: each policy's manifest parameters
         self.period = 1.0 / config.daemon.rate_hz
         self.deadline = config.daemon.inference_deadline_ms / 1000.0
         self.stats = Stats()
@@ -104,7 +105,9 @@ class Daemon:
         # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
         self._wall_offset = time.time() - clock.now()
         self._next_watchdog = -math.inf
-        self._apply_controller(self.controller)
+        self.link_health: LinkHealth | None = None  # as of the last tick
+        if config.controller is not None:
+            self._apply_controller(config.controller)
 
     # ---- operator interface (the console calls these) ----
 
@@ -115,7 +118,20 @@ class Daemon:
         return True, f"using {name}"
 
     def request(self, command: str) -> tuple[bool, str]:
-        return tuple(self.supervisor.request(self.clock.now(), command))
+        now = self.clock.now()
+        if command == "land" and self.supervisor.state is State.PASSIVE:
+            # Not ours to fly, but an operator may still ask the vehicle to land itself.
+            self.link.land(now)
+            return True, "passive: asked the vehicle to land itself"
+        return tuple(self.supervisor.request(now, command))
+
+    def vehicle(self, action: str) -> tuple[bool, str]:
+        """An operator's action on the vehicle itself (arm, take-off, our mode, ...): never the daemon's own."""
+        if action not in VEHICLE_ACTIONS:
+            return False, f"unknown vehicle action {action!r}; one of {', '.join(VEHICLE_ACTIONS)}"
+        ok, message = self.link.vehicle(action, self.clock.now())
+        log.info("operator %s: %s", action, message)
+        return bool(ok), str(message)
 
     def set_param(self, param: str, value) -> tuple[bool, str]:
         """Change a controller C parameter live (`controller.<name>`), validated like the config."""
@@ -123,17 +139,23 @@ class Daemon:
         if section != "controller" or key not in ControllerParams.model_fields:
             return False, f"unknown parameter {param!r}; settable: controller.{{{','.join(ControllerParams.model_fields)}}}"
         try:
-            params = ControllerParams(**{**self.controller.model_dump(), key: value})
+            params = ControllerParams(**{**self._controller_now(), key: value})
         except Exception as exc:
             return False, f"{param} = {value!r}: {str(exc).splitlines()[-1].strip()}"
         self._apply_controller(params)
         return True, f"{param} = {getattr(params, key)}"
 
+    def _controller_now(self) -> dict:
+        """The controller C parameters in use: the operator's, else the first policy's own."""
+        if self.controller is not None:
+            return self.controller.model_dump()
+        own = [p.controller_params() for p in self.policies.values() if p.controller_params() is not None]
+        return own[0] if own else ControllerParams().model_dump()
+
     def _apply_controller(self, params: ControllerParams) -> None:
         self.controller = params
         for policy in self.policies.values():
-            if isinstance(policy, A1):
-                policy.controller_params = params.model_dump()
+            policy.configure_controller(params.model_dump())
 
     def status(self) -> dict:
         r = self.last
@@ -150,6 +172,8 @@ class Daemon:
             "pose": r.pose if r else None,
             "frame_age": r.frame_age if r else None,
             "odometry_age": r.odometry_age if r else None,
+            "link": self.link_health.as_dict() if self.link_health else None,
+            "video": self.camera.health(self.clock.now()).as_dict(),
         }
 
     def stop(self) -> None:
@@ -158,7 +182,9 @@ class Daemon:
     # ---- the tick ----
 
     async def run(self, duration: float | None = None) -> Stats:
-        """Tick until stop() (or for `duration` seconds of the daemon's clock)."""
+        """Run the camera's and the link's tasks, and tick until stop() (or for `duration` seconds of
+        the daemon's clock)."""
+        devices = [asyncio.ensure_future(self._device(d)) for d in (self.camera, self.link)]
         start = self.clock.now()
         k = 0
         try:
@@ -178,11 +204,27 @@ class Daemon:
                 k += 1
         finally:
             self.shutdown()
+            for d, task in zip((self.camera, self.link), devices):
+                d.close()
+                task.cancel()
+            await asyncio.gather(*devices, return_exceptions=True)
         return self.stats
+
+    @staticmethod
+    async def _device(device) -> None:
+        """A camera's or link's run() task. If it dies, its health goes stale and the supervisor
+        holds; the tick itself goes on."""
+        try:
+            await device.run()
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("%s stopped", type(device).__name__)
 
     async def tick(self, now: float, late: float = 0.0) -> TickRecord:
         frame = self.camera.latest()
         sample = self.link.latest()
+        health = self.link_health = self.link.health(now)
         odo = sample.odometry if sample else None
         policy = self.policies[self.active]
 
@@ -208,6 +250,7 @@ class Daemon:
                 output_late=late_output,
                 outside_margin=outside,
                 landed=bool(sample and sample.landed),
+                **link_faults(health),
             ),
         )
         command = self._act(decision, outputs, odo, now)
@@ -230,6 +273,8 @@ class Daemon:
             pose=outputs.pose.tolist() if outputs is not None and outputs.pose is not None else None,
             command=command,
             inference_ms=inference_ms,
+            link=health.connection.value,
+            vehicle_mode=health.mode,
             late_ms=1000.0 * late,
             sent_time=self.clock.now(),
         )
@@ -256,7 +301,10 @@ class Daemon:
         if decision.output is Output.NOTHING:
             return None
         if decision.output is Output.LAND:
-            self.link.land(now)
+            # Asked once, on entering LANDING; then the vehicle lands itself (repeating the request
+            # would fight a pilot who takes over during the landing).
+            if any(tr.target is State.LANDING for tr in decision.transitions):
+                self.link.land(now)
             return None
         if decision.output is Output.POLICY and outputs is not None:
             velocity = odo.velocity_world[:2] if odo.velocity_world is not None else None
@@ -294,3 +342,12 @@ class Daemon:
         if self.flight_log is not None:
             self.flight_log.close()
             self.flight_log = None
+
+
+def link_faults(health: LinkHealth) -> dict:
+    """The supervisor's view of the link: lost (not connected), or connected but refusing commands."""
+    if health.connection is not Connection.CONNECTED:
+        return {"link_lost": f"vehicle link {health.connection.value}" + (f": {health.reason}" if health.reason else "")}
+    if not health.accepts_commands:
+        return {"vehicle_refuses": health.reason or "the vehicle does not accept commands"}
+    return {}

@@ -18,7 +18,7 @@ import numpy as np
 from follower.config import parse_config
 from follower.daemon.clock import VirtualClock
 from follower.daemon.runtime import Daemon
-from follower.daemon.simulated import simulated_world
+from follower.sim.devices import simulated_world
 from follower.sim.oracle import TruePosePolicy
 
 REFERENCE = "C(true pose)"
@@ -57,8 +57,7 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None)
 
     async def main():
         async def engage():
-            while clock.now() < 0.5:
-                await asyncio.sleep(0)
+            await clock.wait_until(0.5)
             daemon.request("engage")
 
         task = asyncio.ensure_future(engage())

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from follower.core.controller import control
-from follower.core.types import IMAGE_SHAPE, wrap_angle
+from follower.core.types import IMAGE_SHAPE, world_to_yaw, wrap_angle
 from follower.learn.dataset import DatasetError, Session, write_dataset
 from follower.video.preprocess import RESIZE, preprocess
 
@@ -140,18 +140,10 @@ def quaternion_rotate(q, v) -> np.ndarray:
     return v + w * t + np.cross(u, t)
 
 
-def rotate_into_yaw_frame(v_xy, yaw) -> np.ndarray:
-    """World-frame horizontal vectors (..., 2) -> the frame rotated by `yaw` about z: R(-yaw) v."""
-    v_xy = np.asarray(v_xy, dtype=np.float64)
-    c, s = np.cos(yaw), np.sin(yaw)
-    x, y = v_xy[..., 0], v_xy[..., 1]
-    return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
-
-
 def relative_pose(head_position, head_yaw, drone_position, drone_yaw) -> np.ndarray:
     """Head pose (..., 4) = (x, y, z, theta) in the drone's yaw frame from world positions and yaws."""
     d = np.asarray(head_position, dtype=np.float64) - np.asarray(drone_position, dtype=np.float64)
-    xy = rotate_into_yaw_frame(d[..., :2], drone_yaw)
+    xy = world_to_yaw(d[..., :2], drone_yaw)
     theta = wrap_angle(np.asarray(head_yaw) - np.asarray(drone_yaw) - np.pi)
     return np.concatenate([xy, d[..., 2:3], np.asarray(theta)[..., None]], axis=-1)
 
@@ -403,7 +395,7 @@ def read_bag(path: str | Path, options: ImportOptions = ImportOptions(), *, prog
     if frame == "body":
         with np.errstate(invalid="ignore", divide="ignore"):  # zero quaternions -> NaN -> dropped below
             v_world = quaternion_rotate(mocap[:, 3:7], v_world)
-    velocity = rotate_into_yaw_frame(v_world[:, :2], yaw_drone)
+    velocity = world_to_yaw(v_world[:, :2], yaw_drone)
     odom_xy = odom[:, :2]
 
     finite = np.isfinite(pose).all(axis=1) & np.isfinite(velocity).all(axis=1) & np.isfinite(odom_xy).all(axis=1)

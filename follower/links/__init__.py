@@ -1,1 +1,29 @@
-"""Vehicle link adapters: MAVLink (ArduPilot, PX4), ARSDK3 (Bebop 2), simulated. Codecs are sans-IO."""
+"""Vehicle links: MAVLink (ArduPilot, PX4) and ARSDK3 (Bebop 2), each implementing follower.core.io.Link.
+
+`open_link(section, clock)` builds the adapter a config's [link] section names. The in-process
+simulated link (kind "sim") is part of the simulated world (follower.sim.devices) and is built with its
+camera by follower.sim.devices.simulated_world, not here.
+"""
+
+from __future__ import annotations
+
+from follower.core.plugins import resolve, table
+
+GROUP = "follower.links"
+BUILTIN = {
+    "mavlink": "follower.links.mavlink.link:MavlinkLink",
+    "bebop": "follower.links.bebop.link:BebopLink",
+}
+
+
+def kinds() -> dict[str, str]:
+    return table(BUILTIN, GROUP)
+
+
+def link_class(kind: str) -> type:
+    return resolve(kind, BUILTIN, GROUP, "link")
+
+
+def open_link(section, clock):
+    """The link adapter for a config's [link] section (not connected yet: the daemon runs its run())."""
+    return link_class(section.kind)(section, clock)

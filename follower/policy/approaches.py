@@ -16,13 +16,20 @@ class A1(Policy):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        # Controller C's parameters: the manifest's, changed live by the console's `set`.
+        # Controller C's parameters: the manifest's (what offline evaluation uses too), changed live by
+        # the daemon's config or the console's `set`.
         manifest_params = self.manifest.controller
-        self.controller_params: dict = manifest_params.model_dump() if manifest_params is not None else {}
+        self._controller: dict = manifest_params.model_dump() if manifest_params is not None else {}
+
+    def controller_params(self) -> dict:
+        return dict(self._controller)
+
+    def configure_controller(self, params: dict) -> None:
+        self._controller = dict(params)
 
     def infer(self, images, odom) -> Outputs:
         pose = self.models["m1"].run(image=images)["pose"].astype(np.float64)
-        return Outputs(control(pose, np.asarray(odom, dtype=np.float64), **self.controller_params), pose)
+        return Outputs(control(pose, np.asarray(odom, dtype=np.float64), **self._controller), pose)
 
 
 class A2(Policy):

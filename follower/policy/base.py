@@ -48,6 +48,14 @@ class Policy:
         models = {role: OnnxModel(folder / manifest.models[role].file) for role in cls.roles}
         return cls(manifest.name, folder, manifest, models)
 
+    def controller_params(self) -> dict | None:
+        """The parameters of the hand-designed controller C this policy runs, or None if it has none."""
+        return None
+
+    def configure_controller(self, params: dict) -> None:
+        """Use these controller C parameters from now on (the console's `set controller.*`). A policy
+        without controller C ignores them."""
+
     def infer(self, images: np.ndarray, odom: np.ndarray) -> Outputs:  # pragma: no cover - abstract
         raise NotImplementedError
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from follower.core.types import Control, wrap_angle
+from follower.core.types import Control, world_to_yaw, wrap_angle, yaw_to_world
 from follower.sim.state import CameraState
 
 G = 9.81
@@ -70,16 +70,6 @@ class DroneState:
         return replace(self, position=self.position.copy(), velocity=self.velocity.copy(), tilt=self.tilt.copy())
 
 
-def _to_yaw_frame(v_world_xy, yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([c * v_world_xy[0] + s * v_world_xy[1], -s * v_world_xy[0] + c * v_world_xy[1]])
-
-
-def _to_world(v_yaw_xy, yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([c * v_yaw_xy[0] - s * v_yaw_xy[1], s * v_yaw_xy[0] + c * v_yaw_xy[1]])
-
-
 class Drone:
     """Steps the vehicle with `step(control, dt)`; read `state`, `camera()`, `velocity_yaw()`, `odometry()`."""
 
@@ -109,7 +99,7 @@ class Drone:
 
     def velocity_yaw(self) -> np.ndarray:
         """True horizontal velocity (vx, vy) in the yaw frame: what labels use."""
-        return _to_yaw_frame(self.state.velocity[:2], self.state.yaw)
+        return world_to_yaw(self.state.velocity[:2], self.state.yaw)
 
     def odometry(self) -> np.ndarray:
         """The latest optical-flow reading (vx, vy) in the yaw frame, held between updates."""
@@ -145,9 +135,9 @@ class Drone:
         phi = math.exp(-dt / p.gust_time)
         self._gust = phi * self._gust + p.gust_std * math.sqrt(1.0 - phi * phi) * rng.standard_normal(2)
 
-        v_yaw = _to_yaw_frame(s.velocity[:2], s.yaw)
+        v_yaw = world_to_yaw(s.velocity[:2], s.yaw)
         a_yaw = G * np.tan(s.tilt) - p.drag * v_yaw + self._gust
-        a_world = _to_world(a_yaw, s.yaw)
+        a_world = yaw_to_world(a_yaw, s.yaw)
         v_xy_old = s.velocity[:2].copy()
         s.velocity[:2] = v_xy_old + a_world * dt
         # Climb rate and yaw rate: first-order, limited, with a little noise.

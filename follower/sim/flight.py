@@ -1,6 +1,6 @@
 """A simulated flight: a user, the drone and the room, advanced in time by whoever flies it.
 
-The daemon's simulated camera and link (follower.video.sim, follower.links.sim) and the closed-loop
+The daemon's simulated camera and link (follower.sim.devices), the simulated vehicles and the closed-loop
 experiments share one `SimFlight`. Time is whatever the caller's clock says: `advance_to(t)` steps
 the drone at a fixed physics rate with the last command it was sent, so a virtual clock runs a
 flight as fast as the CPU allows and a monotonic clock runs it in real time, with identical physics.

@@ -22,7 +22,14 @@ class TruePosePolicy(Policy):
     def __init__(self, flight, name: str = "truth"):
         super().__init__(name, Path("."), None, {})
         self.flight = flight
+        self._controller: dict = {}
+
+    def controller_params(self) -> dict:
+        return dict(self._controller)
+
+    def configure_controller(self, params: dict) -> None:
+        self._controller = dict(params)
 
     def infer(self, images, odom) -> Outputs:
         pose = np.repeat(self.flight.truth()[None], len(images), axis=0)
-        return Outputs(control(pose, np.asarray(odom, dtype=np.float64)), pose)
+        return Outputs(control(pose, np.asarray(odom, dtype=np.float64), **self._controller), pose)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from follower.core.types import IMAGE_SHAPE, wrap_angle
+from follower.core.types import IMAGE_SHAPE, world_to_yaw, wrap_angle
 
 RGB = tuple[float, float, float]  # each in [0, 1]
 
@@ -88,9 +88,9 @@ class Snapshot:
 def relative_pose(look: PersonLook, person: PersonState, camera: CameraState) -> np.ndarray:
     """Head pose label (x, y, z, theta) in the drone's yaw frame (DESIGN.md section 3)."""
     d = head_centre(look, person) - np.array([camera.x, camera.y, camera.z])
-    c, s = math.cos(camera.yaw), math.sin(camera.yaw)
     theta = float(wrap_angle(person.head_yaw - camera.yaw - math.pi))
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2], theta])
+    x, y = world_to_yaw(d[:2], camera.yaw)
+    return np.array([x, y, d[2], theta])
 
 
 def focal_length_px(width: int = IMAGE_SHAPE[1], hfov_deg: float = CAMERA_HFOV_DEG) -> float:

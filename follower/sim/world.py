@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from follower.core.fence import Fence, clamp
-from follower.core.types import wrap_angle
+from follower.core.types import world_to_yaw, wrap_angle
 from follower.sim.drone import Drone, DroneParams, DroneState
 from follower.sim.person import BYSTANDER, TARGET, PersonMotion, nearest_first, place_bystanders, sample_look
 from follower.sim.state import Lighting, PersonLook, Snapshot, head_centre, relative_pose
@@ -192,8 +192,7 @@ class AcquisitionController:
         n = float(np.hypot(*a))
         if n > p.a_max:
             a *= p.a_max / n
-        c, s = math.cos(drone.yaw), math.sin(drone.yaw)
-        a_yaw = np.array([c * a[0] + s * a[1], -s * a[0] + c * a[1]])
+        a_yaw = world_to_yaw(a, drone.yaw)
         vz = (head[2] + self.dz - pos[2]) / p.tau_z
         look = head[:2] + 0.3 * hv - pos[:2]
         azimuth = math.atan2(look[1], look[0]) + self.dyaw
