@@ -1,0 +1,414 @@
+"""The MAVLink vehicle link (follower.core.io.Link) for ArduPilot Copter and PX4, as a companion computer.
+
+run() owns the transport and, on the event loop, the periodic work: our HEARTBEAT at 1 Hz, requests
+for the telemetry we need (MAV_CMD_SET_MESSAGE_INTERVAL, repeated until it flows: ArduPilot streams
+nothing unasked, and forgets after a reboot), and the steps of operator actions. Received messages
+update what we know of the vehicle; odometry comes from LOCAL_POSITION_NED and ATTITUDE.
+
+Movement setpoints are only sent while the vehicle is in our mode, armed and airborne: a pilot who
+switches mode takes the vehicle from us at once, and we never ask for our mode back on our own.
+
+The dead-man runs in its own thread: when neither send() nor hover() has produced a setpoint for
+deadman_ms while the vehicle is in our mode and armed, it streams the autopilot's hover at 20 Hz until
+setpoints resume. A thread, so that it holds even while the event loop is blocked. One lock guards the
+vehicle state, the codec and the socket writes; the HEARTBEAT stays on the loop, so a daemon that hangs
+still lets the vehicle's own GCS failsafe notice.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import threading
+
+import numpy as np
+
+from follower.core.io import VEHICLE_ACTIONS, Connection, LinkHealth, OdometrySample
+from follower.links.mavlink import frames
+from follower.links.mavlink.autopilots import (
+    FLAVOURS,
+    Autopilot,
+    Sequence,
+    VehicleState,
+    command_long,
+    command_name,
+    result_name,
+)
+from follower.links.mavlink.codec import Codec, mavlink, mavutil
+from follower.links.mavlink.timesync import VehicleTime
+from follower.links.mavlink.transport import open_transport, parse_address
+
+log = logging.getLogger(__name__)
+
+PERIOD = 0.05  # s: the run task's step (action steps, stream requests, flushing)
+DEADMAN_PERIOD = 0.05  # s: the dead-man's check, and its hover rate while engaged
+HEARTBEAT_PERIOD = 1.0  # s
+STATE_HZ = 5.0  # EXTENDED_SYS_STATE
+REQUEST_RETRY = 1.0  # s between requests for a stream that does not flow
+HEARTBEAT_MAVLINK_VERSION = 3  # HEARTBEAT.mavlink_version: 3 for MAVLink 1.0 and later, by the standard
+
+
+class MavlinkLink:
+    def __init__(self, config, clock):
+        """`config` as follower.config.MavlinkLink (duck-typed); `clock.now()` in seconds.
+        A malformed address raises ValueError here."""
+        self.config = config
+        self.clock = clock
+        self.address = parse_address(config.address)
+        self._transport = open_transport(self.address, self._on_bytes, self._on_connect)
+        self._codec = Codec(config.system_id)
+        self._lock = threading.RLock()
+        self._vehicle = VehicleState()
+        self._autopilot: Autopilot | None = None
+        self._unfit: str | None = "no HEARTBEAT from the vehicle yet"  # why this vehicle may not be flown
+        self._heartbeat: float | None = None
+        self._last_receive: float | None = None
+        self._switched_away = False  # left our mode since we last saw it
+        self._latest: OdometrySample | None = None
+        self._time = VehicleTime()
+        self._sequence: Sequence | None = None
+        self._land_done = False  # a land we asked for completed; not repeated until we fly it again
+        self._last_setpoint = -math.inf
+        self._next_heartbeat = -math.inf
+        self._streams = {
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: config.telemetry_hz,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: config.telemetry_hz,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: STATE_HZ,
+        }
+        self._seen: dict[int, float] = {}
+        self._requested: dict[int, float] = {}
+        self._last_ack: dict | None = None
+        counters = ("suppressed", "hover_suppressed", "nonfinite", "deadman_hovers", "deadman_engaged")
+        self._counts = dict.fromkeys(counters, 0)
+        self._deadman_on = False
+        self._closing = threading.Event()
+        self._deadman_thread: threading.Thread | None = None
+
+    # -- the Link contract ---------------------------------------------------------------------
+
+    async def run(self) -> None:
+        if self._closing.is_set():
+            return
+        self._deadman_thread = threading.Thread(target=self._deadman, name="mavlink-deadman", daemon=True)
+        self._deadman_thread.start()
+        transport = asyncio.ensure_future(self._transport.run())
+        try:
+            while not self._closing.is_set():
+                if transport.done():
+                    transport.result()  # a socket that cannot be bound ends the link with its error
+                    break
+                self._periodic(self.clock.now())
+                await asyncio.sleep(PERIOD)
+        finally:
+            self.close()
+            transport.cancel()
+            await asyncio.gather(transport, return_exceptions=True)
+
+    def latest(self) -> OdometrySample | None:
+        return self._latest
+
+    def health(self, now: float) -> LinkHealth:
+        with self._lock:
+            v, sequence = self._vehicle, self._sequence
+            refusal = self._refusal(now)
+            return LinkHealth(
+                connection=self._connection(now),
+                last_receive=self._last_receive,
+                accepts_commands=refusal is None,
+                reason=refusal or "",
+                mode=v.mode,
+                armed=v.armed,
+                airborne=v.airborne,
+                detail={
+                    "autopilot": self._autopilot.label if self._autopilot else None,
+                    "vehicle_system": self._codec.vehicle[0] if self._codec.vehicle else None,
+                    "last_ack": self._last_ack,
+                    "action": {"state": sequence.state, "message": sequence.message} if sequence else None,
+                    "deadman": self._deadman_on,
+                    "streams": {mavlink.mavlink_map[i].msgname: i in self._seen for i in self._streams},
+                    "time_reboots": self._time.reboots,
+                    **self._counts,
+                    "codec": self._codec.counters(),
+                    "transport": self._transport.counters(),
+                },
+            )
+
+    def send(self, command, now: float) -> None:
+        with self._lock:
+            if self._refusal(now) is not None:
+                self._counts["suppressed"] += 1
+                return
+            u = np.asarray(command, dtype=np.float64).reshape(4)
+            if not np.all(np.isfinite(u)):
+                self._counts["nonfinite"] += 1
+                u = np.zeros(4)
+            self._send_setpoint(self._autopilot.setpoint(u, self._vehicle, now), now)
+
+    def hover(self, now: float) -> None:
+        with self._lock:
+            if not self._ours_and_armed() or (self._sequence and self._sequence.streaming):
+                self._counts["hover_suppressed"] += 1
+                return
+            self._send_setpoint(self._autopilot.hover(self._vehicle, now), now)
+
+    def land(self, now: float) -> None:
+        """Start landing unless it is under way, done, or the pilot has since taken the vehicle back."""
+        with self._lock:
+            if self._unfit or self._vehicle.mode == "LAND" or self._land_done:
+                return
+            if self._sequence and self._sequence.running:
+                if self._sequence.action == "land":
+                    return
+                self._sequence.cancel("land requested")
+            self._sequence = self._autopilot.land(self._vehicle, now)
+            log.info("land: %s", self._sequence.message)
+
+    def vehicle(self, action: str, now: float) -> tuple[bool, str]:
+        if action not in VEHICLE_ACTIONS:
+            return False, f"unknown action {action!r}: one of {', '.join(VEHICLE_ACTIONS)}"
+        if action == "emergency":
+            return False, "MAVLink has no emergency stop here: use the RC kill switch on the pilot's transmitter"
+        with self._lock:
+            if self._connection(now) is not Connection.CONNECTED:
+                return False, f"{action} refused: the vehicle is not connected"
+            if self._unfit:
+                return False, f"{action} refused: {self._unfit}"
+            if self._sequence and self._sequence.running:
+                return False, f"{action} refused: {self._sequence.message} is still under way"
+            v, ap = self._vehicle, self._autopilot
+            if action in ("arm", "disarm") and v.armed is (action == "arm"):
+                return True, f"already {action}ed"
+            if action == "arm":
+                started = ap.arm(v, now, True)
+            elif action == "disarm":
+                if not v.landed:
+                    return False, "disarm refused: the vehicle does not report being landed; land first"
+                started = ap.arm(v, now, False)
+            elif action == "takeoff":
+                if v.airborne:
+                    return False, "takeoff refused: already airborne"
+                started = ap.takeoff(v, now)
+            else:
+                if v.mode == ap.our_mode:
+                    return True, f"already in {ap.our_mode}"
+                started = ap.guided(v, now)
+            if isinstance(started, str):
+                return False, f"{action} refused: {started}"
+            self._sequence = started
+            return True, f"{action} started: " + ", then ".join(step.name for step in started.steps)
+
+    def close(self) -> None:
+        self._closing.set()
+        thread = self._deadman_thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=1.0)
+        self._transport.close()
+
+    # -- state ---------------------------------------------------------------------------------
+
+    def _connection(self, now: float) -> Connection:
+        if self._heartbeat is None:
+            return Connection.CONNECTING
+        if now - self._heartbeat > self.config.heartbeat_timeout_s:
+            return Connection.LOST
+        return Connection.CONNECTED
+
+    def _ours_and_armed(self) -> bool:
+        v = self._vehicle
+        return self._unfit is None and v.mode == self._autopilot.our_mode and v.armed is True
+
+    def _landing(self) -> bool:
+        """Whether we asked for the landing now under way (or done)."""
+        return self._land_done or bool(self._sequence and self._sequence.action == "land" and self._sequence.running)
+
+    def _refusal(self, now: float) -> str | None:
+        """Why our movement commands would not act now; None when they would."""
+        connection = self._connection(now)
+        if connection is Connection.CONNECTING:
+            return "no HEARTBEAT from the vehicle yet"
+        if connection is Connection.LOST:
+            return f"no HEARTBEAT for {now - self._heartbeat:.1f} s"
+        if self._unfit:
+            return self._unfit
+        v, ours = self._vehicle, self._autopilot.our_mode
+        if v.mode != ours:
+            if v.mode == "LAND" and self._landing():
+                return "mode LAND: landing, as asked"
+            if self._switched_away:
+                return f"mode {v.mode}: the pilot (or a failsafe) switched away from {ours}"
+            return f"mode {v.mode}: not {ours} (the operator's 'guided' enters it)"
+        if not v.armed:
+            return "disarmed"
+        if v.airborne is None:
+            return "landed state unknown (no EXTENDED_SYS_STATE yet)"
+        if not v.airborne:
+            return "landed"
+        if self._sequence and self._sequence.running:
+            return f"operator action under way: {self._sequence.message}"
+        return self._autopilot.missing(v)
+
+    # -- receiving -----------------------------------------------------------------------------
+
+    def _on_connect(self) -> None:
+        with self._lock:
+            self._seen.clear()
+            self._requested.clear()
+
+    def _on_bytes(self, data: bytes, datagram: bool) -> bool:
+        """Whether `data` held a valid message from the vehicle's autopilot."""
+        now = self.clock.now()
+        valid = False
+        with self._lock:
+            for message in self._codec.feed(data, datagram=datagram):
+                if message.get_srcComponent() != self._codec.vehicle[1]:
+                    continue  # another component of the vehicle (a gimbal, a camera): not the autopilot
+                valid = True
+                self._last_receive = now
+                self._seen[message.get_msgId()] = now
+                handler = self._HANDLERS.get(message.get_type())
+                if handler is not None:
+                    handler(self, message, now)
+        return valid
+
+    def _on_heartbeat(self, m, now: float) -> None:
+        self._heartbeat = now
+        self._vehicle.target = self._codec.vehicle
+        cls = FLAVOURS.get(m.autopilot)
+        if cls is None:
+            entry = mavlink.enums["MAV_AUTOPILOT"].get(m.autopilot)
+            self._autopilot = None
+            self._unfit = f"autopilot {entry.name if entry else m.autopilot} is not supported (ArduPilot or PX4 only)"
+            self._vehicle.mode = mavutil.mode_string_v10(m)
+        else:
+            if not isinstance(self._autopilot, cls):
+                self._autopilot = cls(self.config)
+            ap = self._autopilot
+            self._unfit = ap.unsupported(m)
+            if ap.name != self.config.autopilot:
+                said = self.config.autopilot
+                self._unfit = f"the vehicle is {ap.label} but the configuration says {said!r}: no commands"
+            mode = ap.mode_name(m)
+            if mode != ap.our_mode and self._vehicle.mode == ap.our_mode:
+                ap.leave_our_mode()
+                if not self._landing():
+                    self._switched_away = True
+                    log.warning("vehicle left %s for %s", ap.our_mode, mode)
+                    if self._sequence:
+                        self._sequence.cancel(f"the vehicle left {ap.our_mode} for {mode}")
+            elif mode == ap.our_mode:
+                self._switched_away = self._land_done = False
+            self._vehicle.mode = mode
+        self._vehicle.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def _on_attitude(self, m, now: float) -> None:
+        if math.isfinite(m.yaw):
+            self._vehicle.yaw = float(m.yaw)
+            self._time.to_clock(m.time_boot_ms, now)
+        else:
+            self._counts["nonfinite"] += 1
+
+    def _on_local_position(self, m, now: float) -> None:
+        position = np.array([m.x, m.y, m.z], dtype=np.float64)
+        velocity = np.array([m.vx, m.vy, m.vz], dtype=np.float64)
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
+            self._counts["nonfinite"] += 1
+            return
+        v = self._vehicle
+        v.position, v.velocity = position, velocity
+        measured = self._time.to_clock(m.time_boot_ms, now)
+        if v.yaw is not None:
+            odometry = frames.odometry_from_ned(position, velocity, v.yaw)
+            self._latest = OdometrySample(odometry, time=measured, received=now, landed=v.landed)
+
+    def _on_extended_sys_state(self, m, now: float) -> None:
+        self._vehicle.landed_state = m.landed_state
+
+    def _on_command_ack(self, m, now: float) -> None:
+        self._vehicle.acks[m.command] = (m.result, now)
+        if m.command != mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._last_ack = {"command": command_name(m.command), "result": result_name(m.result), "time": now}
+
+    def _on_param_value(self, m, now: float) -> None:
+        self._vehicle.params[m.param_id] = float(m.param_value)
+
+    _HANDLERS = {
+        "HEARTBEAT": _on_heartbeat,
+        "ATTITUDE": _on_attitude,
+        "LOCAL_POSITION_NED": _on_local_position,
+        "EXTENDED_SYS_STATE": _on_extended_sys_state,
+        "COMMAND_ACK": _on_command_ack,
+        "PARAM_VALUE": _on_param_value,
+    }
+
+    # -- sending -------------------------------------------------------------------------------
+
+    def _write(self, message) -> None:
+        self._transport.write(self._codec.encode(message))
+
+    def _send_setpoint(self, message, now: float) -> None:
+        if message is None:  # the autopilot cannot build one yet (e.g. no attitude known)
+            self._counts["suppressed"] += 1
+            return
+        self._write(message)
+        self._last_setpoint = now
+
+    def _periodic(self, now: float) -> None:
+        with self._lock:
+            if now >= self._next_heartbeat:
+                self._next_heartbeat = now + HEARTBEAT_PERIOD
+                self._write(mavlink.MAVLink_heartbeat_message(
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE,
+                    HEARTBEAT_MAVLINK_VERSION,
+                ))  # fmt: skip
+            if self._codec.vehicle is not None:
+                self._request_streams(now)
+            if self._sequence and self._sequence.running:
+                self._step_sequence(now)
+            self._transport.flush()
+
+    def _request_streams(self, now: float) -> None:
+        """Ask for each stream that has not come at its rate while other messages did (measured against
+        the latest message, so that a stalled loop or a silent link does not count as a stream gone
+        missing). The rate matters: PX4 streams LOCAL_POSITION_NED unasked, but slowly."""
+        for message_id, hz in self._streams.items():
+            seen = self._seen.get(message_id)
+            if seen is not None and self._last_receive - seen <= 3.0 / hz:
+                continue
+            if now - self._requested.get(message_id, -math.inf) < REQUEST_RETRY:
+                continue
+            self._requested[message_id] = now
+            self._write(command_long(self._vehicle, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, message_id, 1e6 / hz))
+
+    def _step_sequence(self, now: float) -> None:
+        sequence = self._sequence
+        before = sequence.message
+        commands, setpoints = sequence.poll(self._vehicle, now)
+        for message in commands:
+            self._write(message)
+        for message in setpoints:
+            self._send_setpoint(message, now)
+        if sequence.message != before:
+            log.info("%s", sequence.message)
+        if sequence.action == "land" and sequence.state == "done":
+            self._land_done = True
+
+    def _deadman(self) -> None:
+        deadman = self.config.deadman_ms / 1000.0
+        while not self._closing.wait(DEADMAN_PERIOD):
+            now = self.clock.now()
+            with self._lock:
+                quiet = now - self._last_setpoint >= deadman
+                streaming = self._sequence is not None and self._sequence.streaming
+                engaged = quiet and not streaming and self._ours_and_armed()
+                if engaged:
+                    message = self._autopilot.hover(self._vehicle, now)
+                    if message is not None:
+                        self._write(message)
+                        self._counts["deadman_hovers"] += 1
+                    if not self._deadman_on:
+                        self._counts["deadman_engaged"] += 1
+                        quiet_ms = 1000.0 * (now - self._last_setpoint)
+                        log.warning("dead-man: hovering (%s)", f"no setpoint for {quiet_ms:.0f} ms"
+                                    if math.isfinite(quiet_ms) else "no setpoint yet in our mode")
+                self._deadman_on = engaged

@@ -1,0 +1,818 @@
+"""The MAVLink link: its pure parts (setpoint encoding, action steps), its transports on real loopback
+sockets and pseudo-terminals, and the whole link against the simulated ArduPilot and PX4 vehicles."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink.quaternion import Quaternion
+
+from follower.config import MavlinkLink as MavlinkConfig
+from follower.links.mavlink import frames
+from follower.links.mavlink.autopilots import PX4, ArduPilotCopter, Sequence, VehicleState
+from follower.links.mavlink.codec import Codec, mavlink
+from follower.links.mavlink.transport import Address, open_transport, parse_address
+
+G = frames.GRAVITY
+LOCALHOST = "127.0.0.1"
+
+
+def config(**changes) -> MavlinkConfig:
+    return MavlinkConfig(kind="mavlink", **changes)
+
+
+def flying(**changes) -> VehicleState:
+    state = VehicleState(
+        target=(1, 1), mode="GUIDED_NOGPS", armed=True, landed_state=mavlink.MAV_LANDED_STATE_IN_AIR, yaw=0.3,
+        position=np.array([0.0, 0.0, -1.2]), velocity=np.zeros(3),
+    )  # fmt: skip
+    for key, value in changes.items():
+        setattr(state, key, value)
+    return state
+
+
+def attitude_of(message) -> tuple[float, float, float]:
+    roll, pitch, yaw = Quaternion(list(message.q)).euler
+    return float(roll), float(pitch), float(yaw)
+
+
+# -- ArduPilot: attitude targets -------------------------------------------------------------------
+
+
+def test_ardupilot_forward_and_left_tilt_signs():
+    ap = ArduPilotCopter(config())
+    m = ap.setpoint([G * math.tan(0.1), 0.0, 0.0, 0.0], flying(), 10.0)
+    assert m.get_type() == "SET_ATTITUDE_TARGET" and m.type_mask == 7
+    assert (m.target_system, m.target_component) == (1, 1)
+    assert attitude_of(m) == pytest.approx((0.0, -0.1, 0.3))  # nose down, heading held
+    assert m.thrust == pytest.approx(0.5)
+    m = ap.setpoint([0.0, G * math.tan(0.05), 0.0, 0.0], flying(), 10.1)
+    assert attitude_of(m)[:2] == pytest.approx((-0.05, 0.0))  # left in ours: negative FRD roll
+
+
+def test_ardupilot_tilt_is_limited():
+    ap = ArduPilotCopter(config(max_tilt_deg=10.0))
+    roll, pitch, _ = attitude_of(ap.setpoint([50.0, -50.0, 0.0, 0.0], flying(), 1.0))
+    assert (roll, pitch) == pytest.approx((math.radians(10.0), -math.radians(10.0)))
+
+
+@pytest.mark.parametrize(
+    "vz, thrust", [(0.0, 0.5), (1.0, 0.7), (2.5, 1.0), (9.0, 1.0), (-0.75, 0.25), (-1.5, 0.0), (-5.0, 0.0)]
+)
+def test_ardupilot_thrust_is_a_climb_rate(vz, thrust):
+    ap = ArduPilotCopter(config())
+    assert ap.setpoint([0.0, 0.0, vz, 0.0], flying(), 1.0).thrust == pytest.approx(thrust)
+
+
+def test_ardupilot_yaw_reference_integrates_the_rate_and_stays_near_the_measured_yaw():
+    ap = ArduPilotCopter(config(yaw_lead_deg=30.0))
+    vehicle = flying(yaw=0.3)
+    yaws = [attitude_of(ap.setpoint([0.0, 0.0, 0.0, 0.5], vehicle, 1.0 + 0.1 * k))[2] for k in range(6)]
+    # Counter-clockwise (ours) is a decreasing NED yaw: 0.05 rad per 0.1 s from the measured 0.3.
+    assert yaws == pytest.approx([0.3, 0.25, 0.2, 0.15, 0.1, 0.05])
+    for k in range(6, 40):  # the vehicle does not turn: the reference stops 30 degrees ahead of it
+        yaw = attitude_of(ap.setpoint([0.0, 0.0, 0.0, 0.5], vehicle, 1.0 + 0.1 * k))[2]
+    assert yaw == pytest.approx(0.3 - math.radians(30.0))
+    hover = ap.hover(vehicle, 5.0)
+    assert attitude_of(hover) == pytest.approx((0.0, 0.0, 0.3 - math.radians(30.0)))  # level, yaw held
+    assert hover.thrust == 0.5
+    ap.leave_our_mode()  # a new flight in our mode starts from the measured yaw again
+    assert attitude_of(ap.hover(vehicle, 6.0))[2] == pytest.approx(0.3)
+
+
+def test_ardupilot_needs_attitude_to_build_a_setpoint():
+    ap = ArduPilotCopter(config())
+    assert ap.setpoint([1.0, 0.0, 0.0, 0.0], flying(yaw=None), 1.0) is None
+    assert ap.missing(flying(yaw=None))
+
+
+# -- PX4: velocity targets ------------------------------------------------------------------------
+
+
+def test_px4_velocity_setpoint_is_v_plus_a_tau_in_ned():
+    px4 = PX4(config(autopilot="px4", velocity_tau_s=0.5))
+    # Facing north (NED yaw 0), flying north at 1 m/s; forward 1 m/s^2, climb 0.5 m/s, turn left 0.4 rad/s.
+    m = px4.setpoint([1.0, 0.0, 0.5, 0.4], flying(yaw=0.0, velocity=np.array([1.0, 0.0, 0.0])), 1.0)
+    assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert m.type_mask == 0x05C7 and m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+    assert (m.vx, m.vy, m.vz) == pytest.approx((1.5, 0.0, -0.5))
+    assert m.yaw_rate == pytest.approx(-0.4)
+    # Facing east, standing still, accelerating left (north).
+    m = px4.setpoint([0.0, 2.0, 0.0, 0.0], flying(yaw=math.pi / 2, velocity=np.zeros(3)), 1.1)
+    assert (m.vx, m.vy, m.vz) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
+
+
+def test_px4_hovers_without_odometry():
+    px4 = PX4(config(autopilot="px4"))
+    m = px4.setpoint([1.0, 1.0, 1.0, 1.0], flying(velocity=None), 1.0)
+    assert (m.vx, m.vy, m.vz, m.yaw_rate) == (0.0, 0.0, 0.0, 0.0)
+    assert px4.blind_hovers == 1
+
+
+# -- operator actions as steps --------------------------------------------------------------------
+
+
+def commands_of(messages) -> list[tuple]:
+    return [(m.command, m.confirmation, m.param1, m.param2) for m in messages]
+
+
+def test_ardupilot_takeoff_steps():
+    ap = ArduPilotCopter(config(takeoff_altitude_m=1.2, takeoff_climb_mps=0.5))
+    v = flying(mode="STABILIZE", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND, position=np.zeros(3))
+    seq = ap.takeoff(v, 0.0)
+    assert isinstance(seq, Sequence)
+    commands, setpoints = seq.poll(v, 0.0)
+    assert commands_of(commands) == [(mavlink.MAV_CMD_DO_SET_MODE, 0, 1.0, 20.0)] and setpoints == []
+    assert seq.poll(v, 0.2) == ([], [])  # waits for the mode before asking again
+    assert commands_of(seq.poll(v, 0.55)[0]) == [(mavlink.MAV_CMD_DO_SET_MODE, 1, 1.0, 20.0)]
+    v.mode = "GUIDED_NOGPS"
+    commands, _ = seq.poll(v, 0.6)
+    assert commands_of(commands) == [(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0, 0.0)]
+    v.armed = True
+    commands, setpoints = seq.poll(v, 0.7)
+    assert commands == [] and len(setpoints) == 1 and setpoints[0].thrust == pytest.approx(0.6)
+    assert seq.streaming and seq.running
+    v.position = np.array([0.0, 0.0, -1.25])
+    assert seq.poll(v, 3.0) == ([], []) and seq.state == "done"
+
+
+def test_a_refused_command_fails_the_action_with_the_vehicles_answer():
+    ap = ArduPilotCopter(config())
+    v = flying(mode="GUIDED_NOGPS", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+    seq = ap.arm(v, 0.0, True)
+    seq.poll(v, 0.0)
+    v.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (mavlink.MAV_RESULT_DENIED, 0.1)
+    seq.poll(v, 0.2)
+    assert seq.state == "failed" and "DENIED" in seq.message
+
+
+def test_ardupilot_takeoff_needs_a_position():
+    assert isinstance(ArduPilotCopter(config()).takeoff(flying(position=None), 0.0), str)
+
+
+def test_px4_guided_streams_setpoints_before_asking_for_offboard():
+    px4 = PX4(config(autopilot="px4"))
+    v = flying(mode="LOITER")
+    seq = px4.guided(v, 0.0)
+    sent = []
+    for k in range(30):  # 1.5 s at 20 Hz
+        commands, setpoints = seq.poll(v, 0.05 * k)
+        assert len(setpoints) == 1 and setpoints[0].type_mask == 0x05C7
+        sent += [(round(0.05 * k, 2), c.command, c.param1, c.param2, c.param3) for c in commands]
+    assert sent[0][0] >= 1.0  # only after about a second of setpoints
+    assert sent[0][1:] == (mavlink.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0)
+    v.mode = "OFFBOARD"
+    seq.poll(v, 1.6)
+    assert seq.state == "done"
+    assert isinstance(px4.guided(flying(landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND), 0.0), str)
+
+
+def test_px4_takeoff_sets_the_altitude_arms_and_takes_off():
+    px4 = PX4(config(autopilot="px4", takeoff_altitude_m=1.5))
+    v = flying(mode="POSCTL", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+    seq = px4.takeoff(v, 0.0)
+    (param,), _ = seq.poll(v, 0.0)
+    assert param.get_type() == "PARAM_SET" and param.param_id == "MIS_TAKEOFF_ALT" and param.param_value == 1.5
+    v.params["MIS_TAKEOFF_ALT"] = 1.5
+    (arm,), _ = seq.poll(v, 0.1)
+    assert arm.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    v.armed = True
+    (takeoff,), _ = seq.poll(v, 0.2)
+    assert takeoff.command == mavlink.MAV_CMD_NAV_TAKEOFF and math.isnan(takeoff.param7)
+    v.mode, v.landed_state = "LOITER", mavlink.MAV_LANDED_STATE_IN_AIR
+    seq.poll(v, 5.0)
+    assert seq.state == "done"
+
+
+# -- transports -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("udpin:127.0.0.1:14550", Address("udpin", host="127.0.0.1", port=14550)),
+        ("udp:0.0.0.0:14550", Address("udpin", host="0.0.0.0", port=14550)),
+        ("udpout:localhost:14551", Address("udpout", host="localhost", port=14551)),
+        ("tcp:127.0.0.1:5760", Address("tcp", host="127.0.0.1", port=5760)),
+        ("/dev/ttyACM0", Address("serial", device="/dev/ttyACM0", baud=115200)),
+        ("/dev/ttyUSB0,57600", Address("serial", device="/dev/ttyUSB0", baud=57600)),
+        ("serial:/dev/ttyAMA0:921600", Address("serial", device="/dev/ttyAMA0", baud=921600)),
+    ],
+)
+def test_addresses(text, expected):
+    assert parse_address(text) == expected
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("udpin:127.0.0.1", "HOST:PORT"),
+        ("udpin:127.0.0.1:0", "1-65535"),
+        ("udpin:127.0.0.1:99999", "1-65535"),
+        ("tcp::5760", "HOST:PORT"),
+        ("tcp:bad host!:5760", "host name"),
+        ("http://127.0.0.1:80", "unknown kind"),
+        ("/dev/ttyS0,12345", "serial speed"),
+        ("serial:ttyS0", "path"),
+        ("", "unknown kind"),
+    ],
+)
+def test_malformed_addresses_are_a_clear_value_error(text, words):
+    with pytest.raises(ValueError, match=words):
+        parse_address(text)
+    with pytest.raises(ValueError):
+        from follower.links.mavlink.link import MavlinkLink
+
+        MavlinkLink(config(address=text or "x"), _Clock())
+
+
+class _Clock:
+    def now(self) -> float:
+        return time.monotonic()
+
+
+def free_port(kind=socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind((LOCALHOST, 0))
+        return s.getsockname()[1]
+
+
+class Received:
+    def __init__(self):
+        self.chunks: list[tuple[bytes, bool]] = []
+        self.connects = 0
+        self.event = asyncio.Event()
+
+    def on_bytes(self, data: bytes, datagram: bool) -> bool:
+        self.chunks.append((data, datagram))
+        self.event.set()
+        return data.startswith(b"valid")
+
+    def on_connect(self) -> None:
+        self.connects += 1
+
+    async def wait(self, count: int, timeout: float = 2.0) -> None:
+        async def _wait():
+            while len(self.chunks) < count:
+                self.event.clear()
+                await self.event.wait()
+
+        await asyncio.wait_for(_wait(), timeout)
+
+
+async def _until(predicate, timeout: float = 2.0) -> None:
+    end = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < end, "timed out"
+        await asyncio.sleep(0.01)
+
+
+def test_udpin_answers_the_last_sender():
+    async def main():
+        got = Received()
+        port = free_port()
+        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        peer.bind((LOCALHOST, 0))
+        peer.settimeout(2.0)
+        intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            await _until(lambda: transport.connected)
+            assert not transport.write(b"nobody yet")  # no peer until the vehicle speaks
+            peer.sendto(b"junk", (LOCALHOST, port))
+            await got.wait(1)
+            assert not transport.write(b"still nobody")  # junk does not make a peer
+            peer.sendto(b"valid hello", (LOCALHOST, port))
+            await got.wait(2)
+            assert got.chunks == [(b"junk", True), (b"valid hello", True)] and got.connects == 1
+            assert transport.write(b"reply")
+            assert peer.recvfrom(100)[0] == b"reply"
+            intruder.sendto(b"junk from elsewhere", (LOCALHOST, port))
+            await got.wait(3)
+            assert transport.write(b"still to the vehicle")
+            assert peer.recvfrom(100)[0] == b"still to the vehicle"
+            assert transport.counters()["write_drops"] == 2
+        finally:
+            transport.close()
+            peer.close()
+            intruder.close()
+            await asyncio.wait_for(task, 2.0)
+
+    asyncio.run(main())
+
+
+def test_udpout_sends_and_hears_replies():
+    async def main():
+        got = Received()
+        peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        peer.bind((LOCALHOST, 0))
+        peer.settimeout(2.0)
+        address = parse_address(f"udpout:{LOCALHOST}:{peer.getsockname()[1]}")
+        transport = open_transport(address, got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        try:
+            await _until(lambda: transport.connected)
+            assert transport.write(b"ping")
+            data, sender = peer.recvfrom(100)
+            assert data == b"ping" and sender[0] == LOCALHOST
+            peer.sendto(b"pong", sender)
+            await got.wait(1)
+            assert got.chunks == [(b"pong", True)]
+        finally:
+            transport.close()
+            peer.close()
+            await asyncio.wait_for(task, 2.0)
+
+    asyncio.run(main())
+
+
+def test_tcp_client_reconnects_with_backoff():
+    async def main():
+        got = Received()
+        accepted: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
+
+        async def serve(reader, writer):
+            accepted.append((reader, writer))
+
+        server = await asyncio.start_server(serve, LOCALHOST, 0)
+        port = server.sockets[0].getsockname()[1]
+        transport = open_transport(parse_address(f"tcp:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        try:
+            await _until(lambda: accepted and transport.connected)
+            reader, writer = accepted[0]
+            writer.write(b"abc")
+            await writer.drain()
+            await got.wait(1)
+            assert got.chunks[0] == (b"abc", False)
+            assert transport.write(b"xyz")
+            assert await asyncio.wait_for(reader.readexactly(3), 2.0) == b"xyz"
+            writer.close()  # the vehicle side drops the connection
+            await _until(lambda: len(accepted) == 2 and transport.connected, timeout=5.0)
+            assert transport.reconnects == 1 and got.connects == 2
+            assert transport.write(b"again")
+            assert await asyncio.wait_for(accepted[1][0].readexactly(5), 2.0) == b"again"
+        finally:
+            transport.close()
+            server.close()
+            await asyncio.wait_for(task, 3.0)
+
+    asyncio.run(main())
+
+
+def test_tcp_client_keeps_trying_while_nobody_listens():
+    async def main():
+        got = Received()
+        port = free_port(socket.SOCK_STREAM)
+        transport = open_transport(parse_address(f"tcp:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        await asyncio.sleep(0.4)
+        assert not transport.connected and not transport.write(b"lost")
+        server = await asyncio.start_server(lambda r, w: None, LOCALHOST, port)
+        try:
+            await _until(lambda: transport.connected, timeout=3.0)
+        finally:
+            transport.close()
+            server.close()
+            await asyncio.wait_for(task, 3.0)
+
+    asyncio.run(main())
+
+
+def test_serial_on_a_pseudo_terminal():
+    async def main():
+        got = Received()
+        master, slave = os.openpty()
+        path = os.ttyname(slave)
+        transport = open_transport(parse_address(f"serial:{path}:57600"), got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        try:
+            await _until(lambda: transport.connected)
+            os.write(master, bytes(range(256)))
+            await _until(lambda: sum(len(c) for c, _ in got.chunks) >= 256)
+            assert b"".join(c for c, _ in got.chunks) == bytes(range(256))  # raw: no line discipline
+            assert transport.write(b"\xfd\x00\n\r\x03")
+            await asyncio.sleep(0.05)
+            assert os.read(master, 100) == b"\xfd\x00\n\r\x03"
+        finally:
+            transport.close()
+            await asyncio.wait_for(task, 3.0)
+            os.close(master)
+            os.close(slave)
+
+    asyncio.run(main())
+
+
+# -- the link against the simulated vehicles -------------------------------------------------------
+
+
+class SimVehicle:
+    """A simulated vehicle (world, protocol, side channel) on its own thread and event loop, so that a
+    test can block the link's loop while the vehicle flies on and records what reaches it."""
+
+    def __init__(self, protocol_cls, listen: str, *, start=(0.0, 0.0, 0.0, 0.7), seed: int = 0):
+        from follower.sim.vehicles.world import TruthClient
+
+        self.protocol_cls, self.listen, self.start, self.seed = protocol_cls, listen, start, seed
+        self.endpoint = f"tcp://{LOCALHOST}:{free_port(socket.SOCK_STREAM)}"
+        self.client = TruthClient(self.endpoint, timeout=2.0)
+        self._ready = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name="sim-vehicle", daemon=True)
+
+    def __enter__(self) -> "SimVehicle":
+        self._thread.start()
+        assert self._ready.wait(10.0), f"the simulated vehicle did not start: {self._error!r}"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(5.0)
+        assert not self._thread.is_alive()
+        assert self._error is None, f"the simulated vehicle failed: {self._error!r}"
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as exc:  # reported by __enter__ or the test
+            self._error = exc
+            self._ready.set()
+
+    async def _serve(self) -> None:
+        from follower.sim.drone import DroneParams
+        from follower.sim.vehicles.world import VehicleWorld, serve_truth
+
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        params = getattr(self.protocol_cls, "drone_params", DroneParams())  # the airframe the autopilot flies
+        world = VehicleWorld(self.seed, start=self.start, params=params)
+        protocol = self.protocol_cls(world, self.listen)
+        serving = (world.run(), protocol.run(), serve_truth(self.endpoint, world, protocol))
+        tasks = [asyncio.ensure_future(c) for c in serving]
+        self._ready.set()  # the protocol bound its socket when constructed
+        await self._stop.wait()
+        failed = [t.exception() for t in tasks if t.done() and not t.cancelled() and t.exception()]
+        world.close()
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        if failed:  # a part of the vehicle died during the test
+            raise failed[0]
+
+    def truth(self) -> dict:
+        return self.client.truth()
+
+    def pilot(self, mode: str) -> dict:
+        return self.client.pilot(mode)
+
+
+async def until(predicate, timeout: float, what: str, period: float = 0.01):
+    """Poll `predicate` (on the link's loop) until it is truthy; fail naming `what` after `timeout` s."""
+    end = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        assert time.monotonic() < end, f"timed out after {timeout:g} s waiting for {what}"
+        await asyncio.sleep(period)
+
+
+async def stream(link, command, seconds: float, rate: float = 30.0) -> None:
+    """The daemon's tick: send `command` at `rate` for `seconds`."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        link.send(np.asarray(command, dtype=np.float64), time.monotonic())
+        await asyncio.sleep(1.0 / rate)
+
+
+def in_yaw_frame(truth_before: dict, truth_after: dict) -> np.ndarray:
+    """The displacement from before to after, in the yaw frame the vehicle had before."""
+    delta = np.subtract(truth_after["position"], truth_before["position"])
+    yaw = truth_before["yaw"]
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([c * delta[0] + s * delta[1], -s * delta[0] + c * delta[1], delta[2]])
+
+
+def received(truth: dict, kind: str) -> int:
+    return truth["received"].get(kind, 0)
+
+
+def flood_packets(n: int, real: bytes, seed: int = 5) -> list[bytes]:
+    """Malformed packets of every kind, and valid frames from an intruding system."""
+    rng = np.random.default_rng(seed)
+    intruder = Codec(77, 1)
+    packets = []
+    for k in range(n):
+        kind = k % 5
+        if kind == 0:
+            packets.append(rng.integers(0, 256, int(rng.integers(1, 280))).astype(np.uint8).tobytes())
+        elif kind == 1:
+            bad = bytearray(real)
+            bad[int(rng.integers(1, len(bad)))] ^= 0x10
+            packets.append(bytes(bad))
+        elif kind == 2:
+            packets.append(real[: int(rng.integers(1, len(real)))])
+        elif kind == 3:
+            packets.append(bytes([0xFD, 0xFF]) + bytes(20))
+        else:
+            heartbeat = mavlink.MAVLink_heartbeat_message(2, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4, 3)
+            packets.append(intruder.encode(heartbeat))
+    return packets
+
+
+async def check_signs(link, vehicle: SimVehicle) -> None:
+    """Forward and left accelerate it forward and left along its heading; positive vz climbs; positive wz
+    turns it counter-clockwise."""
+    before = vehicle.truth()
+    await stream(link, [1.0, 0.6, 0.5, 0.0], 0.8)
+    after = vehicle.truth()
+    dx, dy, dz = in_yaw_frame(before, after)
+    assert dx > 0.08 and dy > 0.04 and dz > 0.2, (dx, dy, dz)
+    assert after["tilt"][0] > 0.01 and after["tilt"][1] > 0.005, after["tilt"]  # leaning forward and left
+    await stream(link, [0.0, 0.0, 0.0, 0.8], 0.8)
+    turned = vehicle.truth()
+    assert math.remainder(turned["yaw"] - after["yaw"], 2 * math.pi) > 0.3
+
+
+async def check_deadman_with_the_loop_blocked(link, vehicle: SimVehicle, setpoint_type: str) -> dict:
+    """Commands stop and the event loop is stuck for 2 s: the dead-man thread streams hover at >= 10 Hz."""
+    count = received(vehicle.truth(), setpoint_type)
+    time.sleep(2.0)  # blocks the link's event loop (this test's loop)
+    truth = vehicle.truth()
+    assert received(truth, setpoint_type) - count >= 15  # 1.5 s past the 0.5 s dead-man, at >= 10 Hz
+    assert abs(truth["velocity"][2]) < 0.15 and abs(truth["wz"]) < 0.1  # no climb, no turn
+    await asyncio.sleep(0.2)  # the loop catches up with what arrived meanwhile
+    h = link.health(time.monotonic())
+    assert h.connection.value == "connected" and h.detail["deadman"] and h.detail["deadman_engaged"] >= 1
+    return truth
+
+
+def test_ardupilot_flight():
+    from follower.links.mavlink.link import MavlinkLink
+    from follower.sim.vehicles.ardupilot import SimArduCopter
+
+    port = free_port()
+    settings = config(address=f"udpin:{LOCALHOST}:{port}", autopilot="ardupilot", takeoff_climb_mps=1.0)
+    link = MavlinkLink(settings, _Clock())
+
+    async def main(vehicle: SimVehicle):
+        task = asyncio.ensure_future(link.run())
+        try:
+            await fly(vehicle)
+        finally:
+            link.close()
+            await asyncio.wait_for(task, 2.0)
+
+    async def fly(vehicle: SimVehicle):
+        now = time.monotonic
+        # Connects, and asks for the telemetry ArduPilot does not send unasked.
+        h = await until(lambda: (h := link.health(now())).connection.value == "connected" and h, 3.0, "a HEARTBEAT")
+        assert (h.mode, h.armed, h.detail["autopilot"]) == ("STABILIZE", False, "ArduPilot")
+        assert not h.accepts_commands and "STABILIZE" in h.reason
+        sample = await until(link.latest, 3.0, "odometry")
+        truth = vehicle.truth()
+        assert sample.odometry.position == pytest.approx(truth["position"], abs=0.05)
+        assert sample.odometry.yaw == pytest.approx(truth["yaw"], abs=0.02)
+        assert sample.time <= sample.received < sample.time + 0.1
+        await until(lambda: link.health(now()).airborne is False, 2.0, "EXTENDED_SYS_STATE")
+
+        # Refused while not ours: nothing reaches the vehicle.
+        link.send([1.0, 0.0, 0.0, 0.0], now())
+        assert link.health(now()).detail["suppressed"] == 1
+        ok, sentence = link.vehicle("emergency", now())
+        assert not ok and "RC kill switch" in sentence
+        ok, sentence = link.vehicle("disarm", now())
+        assert ok, sentence
+
+        # Takeoff: GUIDED_NOGPS, arm, climb to 1.2 m; then the dead-man holds it there.
+        ok, sentence = link.vehicle("takeoff", now())
+        assert ok, sentence
+        assert not link.vehicle("guided", now())[0]  # one action at a time
+        await until(lambda: (link.health(now()).detail["action"] or {}).get("state") == "done", 12.0, "the takeoff")
+        truth = vehicle.truth()
+        assert truth["mode"] == "GUIDED_NOGPS" and truth["armed"] and truth["position"][2] > 1.1
+        assert received(truth, "SET_ATTITUDE_TARGET") > 20
+        h = await until(lambda: (h := link.health(now())).accepts_commands and h, 2.0, "accepting commands")
+        assert (h.mode, h.armed, h.airborne, h.reason) == ("GUIDED_NOGPS", True, True, "")
+        assert h.detail["last_ack"]["result"] == "ACCEPTED"
+
+        await check_signs(link, vehicle)
+        truth = await check_deadman_with_the_loop_blocked(link, vehicle, "SET_ATTITUDE_TARGET")
+        assert truth["setpoint"]["thrust"] == 0.5
+        roll, pitch, _ = Quaternion(truth["setpoint"]["q"]).euler
+        assert abs(roll) < 1e-6 and abs(pitch) < 1e-6
+        assert np.abs(truth["tilt"]).max() < 0.03  # level
+
+        # A flood of junk at the link's socket: odometry keeps flowing, replies still reach the vehicle.
+        real = Codec(1, 1).encode(mavlink.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))
+        packets = flood_packets(10_000, real)
+        flooder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            times_seen, began = [], now()
+            for k in range(0, len(packets), 250):  # 10k packets over about 0.6 s
+                for packet in packets[k : k + 250]:
+                    flooder.sendto(packet, (LOCALHOST, port))
+                await asyncio.sleep(0.015)
+                times_seen.append(link.latest().received)
+            lasted = now() - began
+        finally:
+            flooder.close()
+        await asyncio.sleep(0.2)
+        h = link.health(now())
+        assert h.connection.value == "connected" and h.accepts_commands
+        assert now() - link.latest().received < 0.1
+        assert len(set(times_seen)) > 0.8 * min(len(times_seen), 30 * lasted)  # odometry flowed throughout
+        assert h.detail["codec"]["dropped"] >= 8_000, h.detail["codec"]
+        hovers = received(vehicle.truth(), "SET_ATTITUDE_TARGET")  # the dead-man's, while we were quiet
+        await until(lambda: received(vehicle.truth(), "SET_ATTITUDE_TARGET") > hovers, 1.0, "our replies at the vehicle")
+
+        # The pilot's mode switch takes the vehicle from us; our commands stop reaching it (how soon it
+        # shows: test_ardupilot_reports_a_pilot_mode_switch_at_once).
+        assert vehicle.pilot("LOITER")["ok"]
+        h = await until(lambda: (h := link.health(now())) and not h.accepts_commands and h, 1.5, "the mode change")
+        assert "switched away from GUIDED_NOGPS" in h.reason and h.mode == "LOITER"
+        count = received(vehicle.truth(), "SET_ATTITUDE_TARGET")
+        await stream(link, [1.0, 0.0, 0.0, 0.0], 0.5)
+        assert received(vehicle.truth(), "SET_ATTITUDE_TARGET") == count
+        assert vehicle.truth()["mode"] == "LOITER"  # never asked back
+        assert not link.health(now()).detail["deadman"]
+
+        # Landing (the supervisor calls land() on every tick): LAND is asked for once, and held.
+        def landing():
+            link.land(now())
+            return vehicle.truth()["mode"] == "LAND"
+
+        await until(landing, 2.0, "LAND", period=0.05)
+        for _ in range(5):
+            link.land(now())
+            await asyncio.sleep(0.05)
+        truth = vehicle.truth()
+        assert truth["commands"].get(str(mavlink.MAV_CMD_DO_SET_MODE)) == 2  # takeoff's GUIDED_NOGPS, then LAND
+
+    with SimVehicle(SimArduCopter, f"udpout:{LOCALHOST}:{port}") as vehicle:
+        asyncio.run(main(vehicle))
+
+
+def test_ardupilot_reports_a_pilot_mode_switch_at_once():
+    from follower.links.mavlink.link import MavlinkLink
+    from follower.sim.vehicles.ardupilot import SimArduCopter
+
+    port = free_port()
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{port}"), _Clock())
+
+    async def main(vehicle: SimVehicle):
+        task = asyncio.ensure_future(link.run())
+        try:
+            await until(lambda: link.health(time.monotonic()).mode == "STABILIZE", 3.0, "a HEARTBEAT")
+            delays = []
+            for mode in ("ALT_HOLD", "STABILIZE"):  # a 1 Hz heartbeat passes both by luck 1 time in 100
+                assert vehicle.pilot(mode)["ok"]
+                switched = time.monotonic()
+                await until(lambda: link.health(time.monotonic()).mode == mode, 1.5, mode)
+                delays.append(time.monotonic() - switched)
+            assert max(delays) < 0.1, f"the pilot's mode changes took {delays} s to show"
+        finally:
+            link.close()
+            await asyncio.wait_for(task, 2.0)
+
+    with SimVehicle(SimArduCopter, f"udpout:{LOCALHOST}:{port}") as vehicle:
+        asyncio.run(main(vehicle))
+
+
+def test_px4_flight():
+    from follower.links.mavlink.link import MavlinkLink
+    from follower.sim.vehicles.px4 import SimPX4
+
+    port = free_port()
+    link = MavlinkLink(config(address=f"udpout:{LOCALHOST}:{port}", autopilot="px4", takeoff_altitude_m=1.2), _Clock())
+
+    async def main(vehicle: SimVehicle):
+        task = asyncio.ensure_future(link.run())
+        try:
+            await fly(vehicle)
+        finally:
+            link.close()
+            await asyncio.wait_for(task, 2.0)
+
+    async def fly(vehicle: SimVehicle):
+        now = time.monotonic
+        h = await until(lambda: (h := link.health(now())).connection.value == "connected" and h, 3.0, "a HEARTBEAT")
+        assert (h.mode, h.armed, h.detail["autopilot"]) == ("POSCTL", False, "PX4")
+        await until(link.latest, 3.0, "odometry")
+        await until(lambda: link.health(now()).airborne is False, 2.0, "EXTENDED_SYS_STATE")
+        ok, sentence = link.vehicle("guided", now())
+        assert not ok and "take off first" in sentence
+
+        # Takeoff: MIS_TAKEOFF_ALT, arm, MAV_CMD_NAV_TAKEOFF; PX4 climbs, then holds in LOITER.
+        ok, sentence = link.vehicle("takeoff", now())
+        assert ok, sentence
+        await until(lambda: (link.health(now()).detail["action"] or {}).get("state") == "done", 10.0, "the takeoff")
+        truth = vehicle.truth()
+        assert truth["params"]["MIS_TAKEOFF_ALT"] == pytest.approx(1.2)
+        assert truth["mode"] == "LOITER" and truth["position"][2] == pytest.approx(1.2, abs=0.2)
+        h = link.health(now())
+        assert not h.accepts_commands and "not OFFBOARD" in h.reason
+
+        # Guided: setpoints for about a second, then OFFBOARD.
+        ok, sentence = link.vehicle("guided", now())
+        assert ok, sentence
+        await until(lambda: link.health(now()).accepts_commands, 4.0, "OFFBOARD")
+        truth = vehicle.truth()
+        assert truth["mode"] == "OFFBOARD" and received(truth, "SET_POSITION_TARGET_LOCAL_NED") >= 15
+
+        await check_signs(link, vehicle)
+        truth = await check_deadman_with_the_loop_blocked(link, vehicle, "SET_POSITION_TARGET_LOCAL_NED")
+        assert truth["mode"] == "OFFBOARD"  # the hover stream kept PX4 from its offboard-loss failsafe
+        setpoint = truth["setpoint"]
+        assert setpoint["type_mask"] == 0x05C7 and (setpoint["vx"], setpoint["vy"], setpoint["vz"]) == (0.0, 0.0, 0.0)
+        assert setpoint["yaw_rate"] == 0.0
+
+        # The pilot's switch. PX4 reports modes only in its 1 Hz HEARTBEAT (it refuses a faster one).
+        assert vehicle.pilot("POSCTL")["ok"]
+        h = await until(lambda: (h := link.health(now())) and not h.accepts_commands and h, 1.5, "the mode change")
+        assert "switched away from OFFBOARD" in h.reason and h.mode == "POSCTL"
+        count = received(vehicle.truth(), "SET_POSITION_TARGET_LOCAL_NED")
+        await stream(link, [1.0, 0.0, 0.0, 0.0], 0.5)
+        assert received(vehicle.truth(), "SET_POSITION_TARGET_LOCAL_NED") == count
+        assert vehicle.truth()["mode"] == "POSCTL"  # never asked back
+
+        link.land(now())
+        await until(lambda: vehicle.truth()["mode"] == "LAND", 2.0, "LAND")
+        assert vehicle.truth()["commands"].get(str(mavlink.MAV_CMD_NAV_LAND)) == 1
+
+    with SimVehicle(SimPX4, f"udpin:{LOCALHOST}:{port}") as vehicle:
+        asyncio.run(main(vehicle))
+
+
+def test_a_vehicle_of_another_autopilot_than_configured_is_never_commanded():
+    from follower.core.io import Link
+    from follower.links.mavlink.link import MavlinkLink
+    from follower.sim.vehicles.ardupilot import SimArduCopter
+
+    port = free_port()
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{port}", autopilot="px4"), _Clock())
+    assert isinstance(link, Link)
+
+    async def main(vehicle: SimVehicle):
+        task = asyncio.ensure_future(link.run())
+        now = time.monotonic
+        h = await until(lambda: (h := link.health(now())).connection.value == "connected" and h, 3.0, "a HEARTBEAT")
+        assert h.detail["autopilot"] == "ArduPilot" and h.mode == "STABILIZE"
+        assert "configuration says 'px4'" in h.reason and not h.accepts_commands
+        for action in ("arm", "takeoff", "guided"):
+            ok, sentence = link.vehicle(action, now())
+            assert not ok and "configuration says 'px4'" in sentence
+        ok, sentence = link.vehicle("fly away", now())
+        assert not ok and sentence == "unknown action 'fly away': one of arm, disarm, takeoff, guided, emergency"
+        for _ in range(10):
+            link.send([1.0, 0.0, 0.0, 0.0], now())
+            link.hover(now())
+            link.land(now())
+            await asyncio.sleep(0.05)
+        truth = vehicle.truth()
+        assert not any(kind.startswith("SET_") for kind in truth["received"]), truth["received"]
+        assert truth["commands"].keys() <= {str(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)}  # telemetry only
+        assert link.latest() is not None  # odometry still flows: the operator can see the vehicle
+        link.close()
+        link.close()  # idempotent
+        await asyncio.wait_for(task, 2.0)
+        await asyncio.wait_for(link.run(), 1.0)  # a closed link's run() returns at once
+
+    with SimVehicle(SimArduCopter, f"udpout:{LOCALHOST}:{port}") as vehicle:
+        asyncio.run(main(vehicle))
+
+
+def test_health_before_any_vehicle():
+    from follower.links.mavlink.link import MavlinkLink
+
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{free_port()}"), _Clock())
+    h = link.health(time.monotonic())
+    assert h.connection.value == "connecting" and not h.accepts_commands and "no HEARTBEAT" in h.reason
+    assert link.latest() is None
+    assert link.vehicle("arm", time.monotonic()) == (False, "arm refused: the vehicle is not connected")
+    link.send([0.0, 0.0, 0.0, 0.0], time.monotonic())
+    assert link.health(time.monotonic()).detail["suppressed"] == 1
+    link.close()
+
+
+def test_a_step_that_times_out_says_what_the_vehicle_last_answered():
+    px4 = PX4(config(autopilot="px4"))
+    v = flying(mode="POSCTL", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+    seq = px4.arm(v, 0.0, True)
+    tries = 0
+    for k in range(80):  # 4 s at 20 Hz; the vehicle keeps saying "not now"
+        commands, _ = seq.poll(v, 0.05 * k)
+        tries += len(commands)
+        v.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0.05 * k)
+    assert seq.state == "failed" and "TEMPORARILY_REJECTED" in seq.message and "3 s" in seq.message
+    assert 5 <= tries <= 7  # asked again every 0.5 s: a temporary refusal is worth retrying
