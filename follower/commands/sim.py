@@ -3,6 +3,7 @@
     follower sim acquire --users 15 --minutes 3 --seed S --workers 2 --out data.h5
     follower sim preview data.h5 --out preview.png
     follower sim card data.h5 --out docs/
+    follower sim vehicle --protocol ardupilot --listen udpin:127.0.0.1:14550 --truth tcp://127.0.0.1:5601
 """
 
 from __future__ import annotations
@@ -41,10 +42,37 @@ def register(sub) -> None:
     c.add_argument("--out", default="docs", help="folder; figures go to OUT/img/")
     c.set_defaults(handler=_card)
 
+    v = ssub.add_parser("vehicle", help="a simulated vehicle speaking its real protocol on loopback (for HIL tests)")
+    v.add_argument("--protocol", required=True, help=f"the vehicle: {', '.join(VEHICLES)}")
+    v.add_argument("--listen", required=True,
+                   help="MAVLink: udpin:127.0.0.1:PORT (answer whoever sends) or udpout:127.0.0.1:PORT (send there); "
+                        "bebop: HOST:PORT of its discovery socket")
+    v.add_argument("--seed", type=int, default=0, help="the simulated user and the drone's disturbances")
+    v.add_argument("--truth", metavar="ENDPOINT", help="ZMQ endpoint of the side channel: truth and the pilot")
+    v.add_argument("--camera-port", type=int, help="serve the front camera on rtsp://127.0.0.1:PORT/front")
+    v.add_argument("--ekf-origin-delay", type=float, metavar="S",
+                   help="MAVLink: seconds before the vehicle has a position (SITL: about 40)")
+    v.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="MAVLink: an autopilot parameter's value at boot (repeatable)")
+    v.set_defaults(handler=_vehicle)
+    v.error = _usage_error  # one line on stderr and exit 2, as the handler's own errors
+
+
+# `follower sim vehicle --protocol NAME`: the protocol class, imported only when asked for.
+VEHICLES = {
+    "ardupilot": "follower.sim.vehicles.ardupilot:SimArduCopter",
+    "px4": "follower.sim.vehicles.px4:SimPX4",
+    "bebop": "follower.sim.vehicles.bebop:SimBebop",
+}
+
 
 def _fail(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return 2
+
+
+def _usage_error(message: str):
+    sys.exit(_fail(message))
 
 
 def writable_output(path: str | Path) -> str | None:
@@ -129,3 +157,93 @@ def _card(args) -> int:
     for p in written:
         print(p)
     return 0
+
+
+def _vehicle(args) -> int:
+    import importlib
+    import inspect
+
+    target = VEHICLES.get(args.protocol)
+    if target is None:
+        return _fail(f"--protocol {args.protocol!r}: choose one of {', '.join(VEHICLES)}")
+    options: dict = {}
+    if args.ekf_origin_delay is not None:
+        options["ekf_origin_delay"] = args.ekf_origin_delay
+    if args.param:
+        params = {}
+        for item in args.param:
+            name, _, value = item.partition("=")
+            try:
+                params[name.strip()] = float(value)
+            except ValueError:
+                return _fail(f"--param {item!r}: expected NAME=NUMBER")
+        options["params"] = params
+    if args.camera_port is not None and not 0 < args.camera_port < 65536:
+        return _fail(f"--camera-port {args.camera_port}: not a port number")
+    module, _, name = target.partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    try:
+        inspect.signature(cls).bind(None, args.listen, **options)
+    except TypeError:
+        return _fail(f"{', '.join('--' + k.replace('_', '-') for k in options)}: not an option of {args.protocol}")
+    import asyncio
+
+    return asyncio.run(_serve_vehicle(cls, args, options))
+
+
+async def _serve_vehicle(cls, args, options: dict) -> int:
+    """World, protocol, side channel and camera as tasks; "ready" once all are listening; 0 on a signal."""
+    import asyncio
+
+    from follower.sim.drone import DroneParams
+    from follower.sim.vehicles.world import VehicleWorld, serve_truth
+
+    params = getattr(cls, "drone_params", DroneParams())  # the airframe the autopilot flies
+    camera = renderer = None
+    if args.camera_port is not None:
+        try:
+            from follower.sim.vehicles import camera as camera_module
+
+            renderer = camera_module.renderer()
+        except (ImportError, RuntimeError, OSError) as exc:
+            return _fail(f"--camera-port: cannot render the camera ({exc}); it needs the sim extra (mujoco)")
+    world = VehicleWorld(args.seed, params=params, renderer=renderer)
+    try:
+        protocol = cls(world, args.listen, **options)
+        if renderer is not None:
+            camera = camera_module.CameraStream(world, args.camera_port)
+    except (ValueError, OSError) as exc:
+        return _fail(str(exc))
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    tasks = {asyncio.create_task(world.run()): "world", asyncio.create_task(protocol.run()): args.protocol}
+    if args.truth:
+        tasks[asyncio.create_task(serve_truth(args.truth, world, protocol))] = f"--truth {args.truth}"
+    if camera is not None:
+        tasks[asyncio.create_task(camera.run())] = f"--camera-port {args.camera_port}"
+    stopped = asyncio.create_task(stop.wait())
+    await asyncio.sleep(0)  # every task has run to its first wait: the side channel is bound
+    if camera is not None:
+        started = asyncio.create_task(camera.ready.wait())
+        await asyncio.wait([*tasks, started, stopped], timeout=60.0, return_when=asyncio.FIRST_COMPLETED)
+        started.cancel()
+    ready = not any(t.done() for t in tasks) and (camera is None or camera.ready.is_set())
+    if ready:
+        print("ready", flush=True)
+        await asyncio.wait([*tasks, stopped], return_when=asyncio.FIRST_COMPLETED)
+    ended = [t for t in tasks if t.done()]  # these stopped on their own: a failure
+    world.close()
+    for task in [*tasks, stopped]:
+        task.cancel()
+    await asyncio.gather(*tasks, stopped, return_exceptions=True)
+    if stop.is_set() and not ended:
+        return 0
+    for task in ended:
+        reason = "cancelled" if task.cancelled() else task.exception() or "stopped"
+        print(f"error: {tasks[task]}: {reason}", file=sys.stderr)
+    if camera is not None and not camera.ready.is_set() and not ended:
+        print(f"error: --camera-port {args.camera_port}: the camera did not start", file=sys.stderr)
+    return 1 if ready else 2
