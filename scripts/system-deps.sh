@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # Install the Debian packages the project needs, only those that are missing.
 # MuJoCo renders headless through EGL on Mesa's llvmpipe (MUJOCO_GL=egl).
+# GStreamer serves RTSP and sends RTP for the video tests and the simulated vehicles
+# (scripts/rtsp_server.py, run with Debian's /usr/bin/python3 for python3-gi; x264enc is in -ugly).
 set -euo pipefail
-packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0)
+packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
+  python3-gi gir1.2-gst-rtsp-server-1.0 gstreamer1.0-rtsp gstreamer1.0-tools
+  gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-plugins-ugly gstreamer1.0-plugins-bad
+  gstreamer1.0-libav)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -1,0 +1,258 @@
+"""The camera over the network: RTSP (a URL) or RTP described by an SDP file (the Bebop 2), decoded by
+OpenCV's FFmpeg backend in a thread of its own that keeps only the newest frame.
+
+Measured on loopback (bench/video_latency.py, shared/notes/MEASURED.md):
+- One decoder thread (no frame-threading delay); glass to latest() is then one frame period plus 2-5 ms
+  (70 ms at 15 fps, 36 ms at 30, 18 ms at 60), as if each picture were closed only when the next
+  one starts.
+- RTSP opens with a probe of the first packet only, which it keeps: the server's session description
+  carries the H.264 parameters (sprop-parameter-sets), so the first frame comes 0.08 s after the open
+  starts, which is what a reconnect costs. FFmpeg's default probe takes about 1 s; `fflags nobuffer`
+  would throw the probed packet (the start of the key frame) away, so that the first picture waited a
+  whole key-frame interval.
+- Without those parameters (an SDP file such as the Bebop's, or an RTSP server that leaves them out)
+  a quick probe leaves a capture with no picture size, which never decodes. SDP files, and RTSP
+  after such a capture, get a full probe: it waits for the next key frame and keeps it (fpsprobesize
+  0: FFmpeg's default also estimates the frame rate, over a second more).
+- `flags low_delay` is a decoder flag, and OpenCV hands these options to the demuxer only; it made no
+  difference, so it is not set.
+- Timeouts on open and read stop a frozen server from hanging the decoder: read() then returns False
+  after two or three read timeouts, and close() waits for that at most.
+- OpenCV scales a picture whose size changes mid-stream to the size the capture opened with; the
+  stretch to the policy's 108x60 is the same either way, and the new size shows after a reconnect.
+- Pictures sent as several slices each (x264's sliced threads) arrive with parts of every picture
+  stale, silently (no decoder error). The senders here use one slice per picture; a camera that slices
+  its pictures must be checked (as tests/test_video.py's quadrant test does) before it flies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import os
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from follower.core.io import Connection, Frame, VideoHealth
+from follower.video.preprocess import preprocess
+
+# The FFmpeg backend reads this variable when a capture opens: one open at a time sets it.
+_OPTIONS_VARIABLE = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
+_OPEN_LOCK = threading.Lock()
+_PROTOCOL = {"rtsp": "rtsp_transport;tcp", "sdp": "protocol_whitelist;file,udp,rtp"}
+_QUICK_PROBE = "probesize;32|analyzeduration;0"
+_FULL_PROBE = "fpsprobesize;0"
+
+_FPS_WINDOW = 30  # frames over which the reported rate is measured
+_TIMING_WINDOW_S = 2.0  # the fastest frame of this span anchors stream time to ours
+
+
+class _StreamTime:
+    """Maps a stream's presentation times (the camera's own clock) onto the daemon's clock.
+
+    A frame delayed on the way has a larger (receive - pts) than one that was not; the smallest offset
+    seen over a short window is the undelayed path, whose latency the configuration estimates. The
+    window keeps camera clock drift out; a stream without timestamps, or one that restarts them, resets
+    it, which gives exactly receive time - latency.
+    """
+
+    def __init__(self, latency: float):
+        self.latency = latency
+        # (received, receive - pts), offsets increasing: its head is the window's smallest offset.
+        self._offsets: collections.deque[tuple[float, float]] = collections.deque()
+        self._last_pts: float | None = None
+
+    def reset(self) -> None:
+        self._offsets.clear()
+        self._last_pts = None
+
+    def capture_time(self, pts: float, received: float) -> float:
+        if self._last_pts is not None and pts <= self._last_pts:
+            self._offsets.clear()
+        self._last_pts = pts
+        offset = received - pts
+        while self._offsets and self._offsets[-1][1] >= offset:
+            self._offsets.pop()
+        self._offsets.append((received, offset))
+        while self._offsets[0][0] < received - _TIMING_WINDOW_S:
+            self._offsets.popleft()
+        return pts + self._offsets[0][1] - self.latency
+
+
+class StreamSource:
+    """follower.core.io.FrameSource for config kinds "rtsp" (url = rtsp://...) and "sdp" (url = SDP file)."""
+
+    def __init__(self, config, clock):
+        if config.kind not in _PROTOCOL:
+            raise ValueError(f"video kind must be one of {sorted(_PROTOCOL)}, got {config.kind!r}")
+        self.kind = config.kind
+        self.url = config.url
+        self.clock = clock
+        self.open_timeout_ms = int(config.open_timeout_ms)
+        self.read_timeout_ms = int(config.read_timeout_ms)
+        self.lost_after = config.lost_after_ms / 1000.0
+        self.reconnect_min = config.reconnect_min_ms / 1000.0
+        self.reconnect_max = config.reconnect_max_ms / 1000.0
+        self._timing = _StreamTime(config.latency_ms / 1000.0)
+        self._probe_fully = config.kind == "sdp"  # or, for RTSP, once a quick probe found no picture size
+
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()  # guards the fields below; held only to copy or swap them
+        self._frame: Frame | None = None
+        self._seq = 0
+        self._dropped = 0
+        self._reconnects = 0
+        self._reason = f"opening {self.url}"
+        self._source_size: tuple[int, int] | None = None
+        self._receive_times: collections.deque[float] = collections.deque(maxlen=_FPS_WINDOW)
+
+    # --- the FrameSource contract -----------------------------------------------------------------
+
+    async def run(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("StreamSource.run() called twice")
+        loop = asyncio.get_running_loop()
+        ended = loop.create_future()
+
+        def decode_then_wake():
+            try:
+                self._decode_until_closed()
+            finally:
+                try:
+                    loop.call_soon_threadsafe(lambda: ended.done() or ended.set_result(None))
+                except RuntimeError:  # the loop has already closed: nobody waits for us
+                    pass
+
+        self._thread = threading.Thread(target=decode_then_wake, name=f"video {self.url}", daemon=True)
+        self._thread.start()
+        try:
+            await ended
+        finally:
+            self.close()
+
+    def latest(self) -> Frame | None:
+        return self._frame  # swapped whole under the lock by the decoder; reading a reference never waits
+
+    def health(self, now: float) -> VideoHealth:
+        with self._lock:
+            frame, reason = self._frame, self._reason
+            frames, dropped, reconnects = self._seq, self._dropped, self._reconnects
+            times, size = tuple(self._receive_times), self._source_size
+        last = frame.received if frame is not None else None
+        if last is None:
+            connection = Connection.CONNECTING
+        elif now - last <= self.lost_after:
+            connection, reason = Connection.CONNECTED, ""
+        else:
+            connection = Connection.LOST
+            reason = f"no frame for {now - last:.1f} s" + (f"; {reason}" if reason else "")
+        fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+        detail = {
+            "fps": round(fps, 1) if connection is Connection.CONNECTED else 0.0,
+            "url": self.url,
+            "probe": "full" if self._probe_fully else "quick",
+        }
+        if size is not None:
+            detail["source_size"] = f"{size[0]}x{size[1]}"
+        return VideoHealth(connection, last, frames, dropped, reconnects, reason, detail)
+
+    def close(self) -> None:
+        """Ask the decoder to stop; it ends within open_timeout or about 3 read timeouts, and run() returns."""
+        self._stop.set()
+
+    # --- the decoder thread -----------------------------------------------------------------------
+
+    def _decode_until_closed(self) -> None:
+        delay = self.reconnect_min
+        opened_before = False
+        while not self._stop.is_set():
+            capture, outcome = self._open()
+            if capture is not None:
+                if opened_before:
+                    with self._lock:
+                        self._reconnects += 1
+                opened_before = True
+                self._set_reason(f"opened {self.url}, waiting for a frame")
+                try:
+                    decoded, outcome = self._read_until_failure(capture)
+                finally:
+                    capture.release()
+                if decoded:
+                    delay = self.reconnect_min
+            if self._stop.is_set():
+                break
+            self._set_reason(f"{outcome}; retrying in {delay:.1f} s")
+            if self._stop.wait(delay):
+                break
+            self._set_reason(f"{outcome}; reopening")
+            delay = min(2.0 * delay, self.reconnect_max)
+
+    def _open(self) -> tuple[cv2.VideoCapture | None, str]:
+        """An opened capture, or None and why not."""
+        if self.kind == "sdp" and not Path(self.url).is_file():
+            return None, f"no SDP file at {self.url}"
+        params = [
+            cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, self.open_timeout_ms,
+            cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms,
+            cv2.CAP_PROP_N_THREADS, 1,
+        ]  # fmt: skip
+        with _OPEN_LOCK:
+            previous = os.environ.get(_OPTIONS_VARIABLE)
+            probe = _FULL_PROBE if self._probe_fully else _QUICK_PROBE
+            os.environ[_OPTIONS_VARIABLE] = f"{_PROTOCOL[self.kind]}|{probe}"
+            try:
+                capture = cv2.VideoCapture(self.url, cv2.CAP_FFMPEG, params)
+            finally:
+                if previous is None:
+                    del os.environ[_OPTIONS_VARIABLE]
+                else:
+                    os.environ[_OPTIONS_VARIABLE] = previous
+        if not capture.isOpened():
+            capture.release()
+            return None, f"cannot open {self.url} (refused, or no answer within {self.open_timeout_ms} ms)"
+        if capture.get(cv2.CAP_PROP_FRAME_WIDTH) <= 0:  # no SPS seen: read() would fail forever
+            capture.release()
+            if not self._probe_fully:
+                self._probe_fully = True
+                return None, f"no picture size in the first packet of {self.url}; probing fully"
+            return None, f"no picture parameters from {self.url} within {self.open_timeout_ms} ms"
+        self._timing.reset()
+        return capture, ""
+
+    def _read_until_failure(self, capture: cv2.VideoCapture) -> tuple[bool, str]:
+        """Decode until the stream stops or close(): whether any frame was decoded, and why it stopped."""
+        decoded = False
+        try:
+            while not self._stop.is_set():
+                ok, image = capture.read()
+                if not ok:
+                    return decoded, "stream ended or timed out"
+                received = self.clock.now()
+                decoded |= self._accept(image, received, capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+        except cv2.error as exc:  # a decoder failure is the stream's fault: reconnect rather than die
+            return decoded, f"decoder error: {str(exc).strip().splitlines()[-1]}"
+        return decoded, "closed"
+
+    def _accept(self, image, received: float, pts: float) -> bool:
+        """Preprocess a decoded picture and make it the newest frame; drop and count one that is unusable."""
+        usable = isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] == 3 and image.size > 0
+        if not usable or image.dtype != np.uint8:
+            with self._lock:
+                self._dropped += 1
+            return False
+        policy_image = preprocess(image, color="bgr")
+        capture_time = self._timing.capture_time(pts, received)
+        with self._lock:
+            self._frame = Frame(image=policy_image, time=capture_time, seq=self._seq, received=received)
+            self._seq += 1
+            self._source_size = (image.shape[1], image.shape[0])
+            self._receive_times.append(received)
+        return True
+
+    def _set_reason(self, reason: str) -> None:
+        with self._lock:
+            self._reason = reason
