@@ -25,6 +25,8 @@ from follower.policy.base import Outputs, Policy
 
 log = logging.getLogger("follower.daemon")
 
+DEVICE_STOP_S = 5.0  # how long a closed camera or link may take to end its run() task
+
 # States in which the policy runs (in HOLD too, so that its faults are seen before it flies again).
 FLYING = (State.ENGAGED, State.HOLD)
 
@@ -204,11 +206,18 @@ class Daemon:
                 k += 1
         finally:
             self.shutdown()
-            for d, task in zip((self.camera, self.link), devices):
-                d.close()
-                task.cancel()
-            await asyncio.gather(*devices, return_exceptions=True)
+            await self._stop_devices(devices)
         return self.stats
+
+    async def _stop_devices(self, devices: list[asyncio.Future]) -> None:
+        """close() both, give their tasks time to finish (a decoder thread ends within its timeouts;
+        one still inside a C library at interpreter exit would abort the process), then cancel."""
+        for d in (self.camera, self.link):
+            d.close()
+        _, pending = await asyncio.wait(devices, timeout=DEVICE_STOP_S)
+        for task in pending:
+            task.cancel()
+        await asyncio.gather(*devices, return_exceptions=True)
 
     @staticmethod
     async def _device(device) -> None:

@@ -1,0 +1,203 @@
+"""Hardware-in-the-loop fixtures: the daemon and a simulated vehicle, each its own process, talking over
+the vehicle's real protocol on loopback; the camera as a real RTSP stream from the vehicle's process;
+the operator over the daemon's ZMQ console; the truth (and the simulated pilot) over the vehicle's
+side channel.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from follower.daemon.console import ConsoleClient, ConsoleTimeout
+from follower.sim.vehicles.world import TruthClient
+
+ROOT = Path(__file__).resolve().parents[2]
+FOLLOWER = [sys.executable, "-m", "follower.cli"]
+PROTOCOLS = ("ardupilot", "px4", "bebop")
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
+    """Poll `predicate` until it returns something truthy; fail the test naming `what` on timeout."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval)
+    pytest.fail(f"timed out after {timeout:g} s waiting for {what} (last: {last!r})")
+
+
+class Process:
+    """A child process whose output goes to a log file (shown when a test fails)."""
+
+    def __init__(self, name: str, args: list[str], log_dir: Path):
+        self.name = name
+        self.log = log_dir / f"{name}.log"
+        self._out = open(self.log, "wb")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=self._out, stderr=subprocess.STDOUT, env=env)
+
+    def wait_line(self, text: str, timeout: float) -> str:
+        def seen():
+            if self.proc.poll() is not None:
+                pytest.fail(f"{self.name} exited with {self.proc.returncode}:\n{self.tail()}")
+            for line in self.log.read_text(errors="replace").splitlines():
+                if line.startswith(text):
+                    return line
+            return None
+        return wait_for(seen, timeout, f"{self.name} to print {text!r}")
+
+    def tail(self, lines: int = 40) -> str:
+        return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+
+    def signal(self, sig: int) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        self.signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+        self._out.close()
+        return self.proc.returncode
+
+
+@dataclass
+class Vehicle:
+    protocol: str
+    process: Process
+    truth: TruthClient
+    link_section: dict  # the daemon config's [link] for this vehicle
+    camera_url: str
+
+    def state(self) -> dict:
+        return self.truth.truth()
+
+
+def start_vehicle(protocol: str, log_dir: Path, seed: int = 0) -> Vehicle:
+    truth_endpoint = f"tcp://127.0.0.1:{free_port()}"
+    camera_port = free_port()
+    if protocol == "bebop":
+        discovery, d2c = free_port(), free_port(socket.SOCK_DGRAM)
+        listen = f"127.0.0.1:{discovery}"
+        link = {"kind": "bebop", "host": "127.0.0.1", "discovery_port": discovery, "d2c_port": d2c}
+    else:
+        port = free_port(socket.SOCK_DGRAM)
+        listen = f"udpin:127.0.0.1:{port}"
+        link = {"kind": "mavlink", "address": f"udpout:127.0.0.1:{port}", "autopilot": protocol}
+    process = Process(f"vehicle-{protocol}", FOLLOWER + [
+        "sim", "vehicle", "--protocol", protocol, "--listen", listen, "--seed", str(seed),
+        "--truth", truth_endpoint, "--camera-port", str(camera_port)], log_dir)
+    process.wait_line("ready", timeout=60)
+    return Vehicle(protocol, process, TruthClient(truth_endpoint), link, f"rtsp://127.0.0.1:{camera_port}/front")
+
+
+def _toml(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def write_config(path: Path, sections: dict[str, dict]) -> Path:
+    lines = []
+    for name, values in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{key} = {_toml(value)}" for key, value in values.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+    return path
+
+
+@dataclass
+class Daemon:
+    process: Process
+    console: ConsoleClient
+    config: Path
+
+    def request(self, cmd: str, **args) -> dict:
+        return self.console.request({"cmd": cmd, **args})
+
+    def vehicle(self, action: str) -> dict:
+        return self.request("vehicle", action=action)
+
+    def status(self) -> dict:
+        return self.request("status")
+
+
+def start_daemon(vehicle: Vehicle, tmp_path: Path, policy: str = "a1") -> Daemon:
+    command = f"tcp://127.0.0.1:{free_port()}"
+    config = write_config(tmp_path / f"{vehicle.protocol}.toml", {
+        "video": {"kind": "rtsp", "url": vehicle.camera_url},
+        "link": vehicle.link_section,
+        "policies": {"dir": str(ROOT / "policies"), "load": [policy], "active": policy},
+        "console": {"command": command, "status": f"tcp://127.0.0.1:{free_port()}"},
+        "log": {"dir": str(tmp_path / "flights"), "frames": False},
+    })
+    process = Process(f"daemon-{vehicle.protocol}", FOLLOWER + ["run", "--config", str(config)], tmp_path)
+    console = ConsoleClient(command, timeout=2.0)
+    daemon = Daemon(process, console, config)
+
+    def answers():
+        if process.proc.poll() is not None:
+            pytest.fail(f"the daemon exited with {process.proc.returncode}:\n{process.tail()}")
+        try:
+            return daemon.status()
+        except ConsoleTimeout:
+            return None
+    wait_for(answers, 60, "the daemon's console")
+    return daemon
+
+
+@pytest.fixture
+def hil(tmp_path, request):
+    """Start vehicles and daemons; stop them all at the end and show their logs if the test failed."""
+    started: list[Process] = []
+
+    class Hil:
+        def vehicle(self, protocol: str, seed: int = 0) -> Vehicle:
+            v = start_vehicle(protocol, tmp_path, seed)
+            started.append(v.process)
+            return v
+
+        def daemon(self, vehicle: Vehicle, policy: str = "a1") -> Daemon:
+            d = start_daemon(vehicle, tmp_path, policy)
+            started.append(d.process)
+            return d
+
+    yield Hil()
+    for p in reversed(started):
+        p.stop()
+    report = getattr(request.node, "rep_call", None)
+    if report is not None and report.failed:
+        for p in started:
+            print(f"----- {p.name} -----\n{p.tail()}")
+
+
+@pytest.hookimpl(tryfirst=True, hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, "rep_" + rep.when, rep)

@@ -1,0 +1,126 @@
+"""The daemon (`follower run`) flies each simulated vehicle over its real protocol, in another process:
+connection and console, an operator's take-off and engage with the shipped A1 policy on the vehicle's
+RTSP camera, the dead-man when the daemon is killed, and a pilot's mode change.
+
+What is asserted comes from the vehicle's side (what it actually received and did), read on its
+truth side channel, not from the daemon's own account.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from tests.hil.conftest import FOLLOWER, PROTOCOLS, ROOT, wait_for
+
+pytestmark = pytest.mark.slow
+
+# After the daemon dies, how long each vehicle may take to hover on its own (its timeout, plus settling):
+# ArduPilot levels after GUID_TIMEOUT (3 s); PX4 leaves OFFBOARD after COM_OF_LOSS_T (1 s) for a hold;
+# the Bebop hovers about 0.25 s after its last PCMD.
+HOVER_WITHIN = {"ardupilot": 4.5, "px4": 2.5, "bebop": 1.5}
+# The mode a pilot's RC switch selects. (The Bebop has no modes and one controller at a time: us.)
+PILOT = {"ardupilot": "LOITER", "px4": "POSCTL"}
+REPORTS_SWITCH_WITHIN = {"ardupilot": 0.05, "px4": 1.05}  # s: ArduCopter sends a HEARTBEAT at once
+
+
+def last_command_time(truth: dict, protocol: str) -> float | None:
+    """World time of the last movement command the vehicle received from us."""
+    return truth["bebop"]["last_pcmd_time"] if protocol == "bebop" else truth["setpoint_time"]
+
+
+def link_status(daemon) -> dict | None:
+    """The daemon's status once its link is connected and knows whether the vehicle is airborne."""
+    status = daemon.status()
+    link = status.get("link")
+    return status if link and link["connection"] == "connected" and link["airborne"] is not None else None
+
+
+def take_off_and_engage(vehicle, daemon) -> None:
+    """The operator's sequence: take off, put the vehicle in our mode, engage."""
+    wait_for(lambda: link_status(daemon), 20, "the link to connect")
+    reply = daemon.vehicle("takeoff")
+    assert reply["ok"], reply
+    wait_for(lambda: vehicle.state()["position"][2] > 0.8, 30, "the vehicle to take off")
+    wait_for(lambda: daemon.vehicle("guided")["ok"], 15, "the vehicle to take 'guided' (after its take-off)")
+    wait_for(lambda: (daemon.status()["link"] or {}).get("accepts_commands"), 15, "the vehicle to accept commands")
+    wait_for(lambda: daemon.request("engage")["ok"], 15, "engage to be accepted (frames arriving)")
+    wait_for(lambda: daemon.status()["state"] == "engaged", 5, "the daemon to engage")
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
+    vehicle = hil.vehicle(protocol)
+    daemon = hil.daemon(vehicle)
+    status = wait_for(lambda: link_status(daemon), 20, "the link to connect")
+    link = status["link"]
+    assert link["mode"] and link["armed"] is False and link["airborne"] is False
+    assert link["accepts_commands"] is False and link["reason"]
+    assert status["state"] == "passive" and "vehicle_refuses" in status["faults"]
+    reply = daemon.request("engage")
+    assert not reply["ok"] and link["reason"].split(":")[0] in reply["message"]
+    # The same through the operator's command line.
+    out = subprocess.run(FOLLOWER + ["console", "status", "--endpoint", daemon.console.endpoint],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and '"connection": "connected"' in out.stdout and '"armed": false' in out.stdout
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_a1_flies_the_vehicle_and_the_dead_man_hovers_it_when_the_daemon_is_killed(hil, protocol):
+    vehicle = hil.vehicle(protocol)
+    daemon = hil.daemon(vehicle, policy="a1")
+    take_off_and_engage(vehicle, daemon)
+
+    # Fly: the user stands 1.5 m ahead; A1 must keep them in view and near the target distance.
+    samples = []
+    t_end = time.monotonic() + 12.0
+    while time.monotonic() < t_end:
+        truth = vehicle.state()
+        samples.append((truth["errors"]["distance"], truth["errors"]["azimuth"]))
+        time.sleep(0.1)
+    errors = np.array(samples)
+    assert daemon.status()["state"] == "engaged"
+    assert np.median(errors[:, 0]) < 0.6, f"median distance error {np.median(errors[:, 0]):.2f} m"
+    assert np.percentile(errors[:, 1], 90) < math.radians(35), "the user left the middle of the view"
+    before = vehicle.state()
+    assert before["t"] - last_command_time(before, protocol) < 0.2  # commands were streaming
+
+    # kill -9: no goodbye, no last hover from the daemon.
+    daemon.process.signal(signal.SIGKILL)
+    killed = before["t"]
+
+    def hovering():
+        s = vehicle.state()
+        tilt = max(abs(v) for v in s["tilt"])
+        hover = tilt < math.radians(1.5) and abs(s["velocity"][2]) < 0.1 and abs(s["wz"]) < 0.05
+        return s if hover else None
+    s = wait_for(hovering, HOVER_WITHIN[protocol] + 2.0, "the vehicle to hover on its own")
+    assert s["t"] - killed < HOVER_WITHIN[protocol], f"hovering only {s['t'] - killed:.1f} s after the kill"
+    assert s["position"][2] > 0.5 and not s["on_ground"]
+    if protocol == "px4":
+        assert s["mode"] != "OFFBOARD"  # COM_OF_LOSS_T: its own failsafe took over
+
+
+@pytest.mark.parametrize("protocol", sorted(PILOT))
+def test_a_pilots_mode_change_stops_our_commands_at_once(hil, protocol):
+    vehicle = hil.vehicle(protocol)
+    daemon = hil.daemon(vehicle, policy="a1")
+    take_off_and_engage(vehicle, daemon)
+    time.sleep(1.0)
+
+    reply = vehicle.truth.pilot(PILOT[protocol])
+    assert reply["ok"], reply
+    switched = vehicle.state()["t"]
+    status = wait_for(lambda: (s := daemon.status())["state"] == "passive" and s, 2.0, "the daemon to go passive")
+    assert "vehicle stopped accepting commands" in status["reason"]
+    time.sleep(1.0)
+    truth = vehicle.state()
+    # The daemon learns of the switch from the vehicle (ArduCopter sends a HEARTBEAT at once; PX4 waits
+    # for its next 1 Hz HEARTBEAT), and from then on sends nothing.
+    assert last_command_time(truth, protocol) - switched < REPORTS_SWITCH_WITHIN[protocol] + 0.05
+    assert truth["mode"] == PILOT[protocol]  # and the daemon never asked for its mode back
