@@ -60,10 +60,10 @@ class StreamVideo(_Model):
     kind: Literal["rtsp", "sdp"]
     url: str = Field(min_length=1, description="rtsp://host/path or the path of an SDP file")
     open_timeout_ms: int = Field(3000, gt=0, le=60000)
-    read_timeout_ms: int = Field(500, gt=0, le=60000, description="a frozen stream is noticed after about 3x this")
-    latency_ms: float = Field(
-        40.0, ge=0.0, le=2000.0, description="glass to decoded of the fastest frames (bench/video_latency.py)"
-    )
+    read_timeout_ms: int = Field(500, gt=0, le=60000, description="a frozen stream is noticed after 2-3x this")
+    # About one frame period plus a few ms on loopback at 30 fps (bench/video_latency.py); too high is the
+    # safe side: frames then look older than they are.
+    latency_ms: float = Field(40.0, ge=0.0, le=2000.0, description="glass to decoded of the fastest frames")
     lost_after_ms: float = Field(500.0, gt=0.0, le=60000.0, description="no frame for this long: the video is lost")
     reconnect_min_ms: float = Field(100.0, gt=0.0, le=60000.0, description="first wait before reopening")
     reconnect_max_ms: float = Field(5000.0, gt=0.0, le=60000.0, description="the doubling wait stops here")
