@@ -93,7 +93,9 @@ class Vehicle:
         return self.truth.truth()
 
 
-def start_vehicle(protocol: str, log_dir: Path, seed: int = 0) -> Vehicle:
+def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False) -> Vehicle:
+    """A simulated vehicle process. MAVLink: the vehicle listens (udpin) and the daemon sends to it, or
+    with `daemon_listens` the other way round, as SITL's --out does."""
     truth_endpoint = f"tcp://127.0.0.1:{free_port()}"
     camera_port = free_port()
     if protocol == "bebop":
@@ -102,8 +104,9 @@ def start_vehicle(protocol: str, log_dir: Path, seed: int = 0) -> Vehicle:
         link = {"kind": "bebop", "host": "127.0.0.1", "discovery_port": discovery, "d2c_port": d2c}
     else:
         port = free_port(socket.SOCK_DGRAM)
-        listen = f"udpin:127.0.0.1:{port}"
-        link = {"kind": "mavlink", "address": f"udpout:127.0.0.1:{port}", "autopilot": protocol}
+        ours, theirs = ("udpin", "udpout") if daemon_listens else ("udpout", "udpin")
+        listen = f"{theirs}:127.0.0.1:{port}"
+        link = {"kind": "mavlink", "address": f"{ours}:127.0.0.1:{port}", "autopilot": protocol}
     process = Process(f"vehicle-{protocol}", FOLLOWER + [
         "sim", "vehicle", "--protocol", protocol, "--listen", listen, "--seed", str(seed),
         "--truth", truth_endpoint, "--camera-port", str(camera_port)], log_dir)
@@ -177,8 +180,8 @@ def hil(tmp_path, request):
     started: list[Process] = []
 
     class Hil:
-        def vehicle(self, protocol: str, seed: int = 0) -> Vehicle:
-            v = start_vehicle(protocol, tmp_path, seed)
+        def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False) -> Vehicle:
+            v = start_vehicle(protocol, tmp_path, seed, daemon_listens)
             started.append(v.process)
             return v
 

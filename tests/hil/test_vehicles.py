@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import signal
+import socket
 import subprocess
 import time
 
@@ -124,3 +125,43 @@ def test_a_pilots_mode_change_stops_our_commands_at_once(hil, protocol):
     # for its next 1 Hz HEARTBEAT), and from then on sends nothing.
     assert last_command_time(truth, protocol) - switched < REPORTS_SWITCH_WITHIN[protocol] + 0.05
     assert truth["mode"] == PILOT[protocol]  # and the daemon never asked for its mode back
+
+
+def garbage(count: int, seed: int = 0) -> list[bytes]:
+    """Malformed datagrams of every kind the codecs drop: random bytes, MAVLink 2 and ARNetworkAL headers
+    with lying lengths, truncated frames."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        body = rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+        kind = i % 4
+        if kind == 1:
+            body = b"\xfd" + bytes([255, 0, 0, 0, 1, 1]) + body  # MAVLink 2 magic, length 255, short body
+        elif kind == 2:
+            body = bytes([4, 127, i % 256]) + (60000).to_bytes(4, "little") + body  # ARNetworkAL, size 60000
+        elif kind == 3:
+            body = body[:3]
+        out.append(body)
+    return out
+
+
+@pytest.mark.parametrize("protocol", ["ardupilot", "bebop"])
+def test_a_flood_of_malformed_packets_at_the_daemon_leaves_the_tick_and_the_flight_alone(hil, protocol):
+    vehicle = hil.vehicle(protocol, daemon_listens=True)
+    daemon = hil.daemon(vehicle, policy="a1")
+    take_off_and_engage(vehicle, daemon)
+    port = vehicle.link_section["d2c_port"] if protocol == "bebop" else int(vehicle.link_section["address"].split(":")[2])
+    packets = garbage(10_000)
+    before, t0 = daemon.status(), time.monotonic()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        for packet in packets:
+            sock.sendto(packet, ("127.0.0.1", port))
+    time.sleep(2.0)
+    after, t1 = daemon.status(), time.monotonic()
+    rate = (after["ticks"] - before["ticks"]) / (t1 - t0)
+    assert rate > 27.0, f"the tick ran at {rate:.1f} Hz during the flood"
+    assert after["deadline_misses"] - before["deadline_misses"] <= 3
+    assert after["state"] == "engaged" and after["link"]["connection"] == "connected"
+    codec = after["link"]["codec"]
+    dropped = codec["malformed_frames"] if protocol == "bebop" else codec["dropped"]
+    assert dropped >= 1000, f"the link's codec counted too little dropped: {codec}"
