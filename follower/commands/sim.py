@@ -221,7 +221,7 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
         loop.add_signal_handler(sig, stop.set)
     tasks = {asyncio.create_task(world.run()): "world", asyncio.create_task(protocol.run()): args.protocol}
     if args.truth:
-        tasks[asyncio.create_task(serve_truth(args.truth, world, protocol))] = f"--truth {args.truth}"
+        tasks[asyncio.create_task(serve_truth(args.truth, world, protocol, camera))] = f"--truth {args.truth}"
     if camera is not None:
         tasks[asyncio.create_task(camera.run())] = f"--camera-port {args.camera_port}"
     stopped = asyncio.create_task(stop.wait())

@@ -161,15 +161,19 @@ class TruthServer:
 
     {"cmd": "truth"}                -> world.truth() merged with protocol.truth_extra()
     {"cmd": "pilot", "mode": NAME}  -> {"ok": bool, "message": str} from protocol.pilot(NAME)
+    {"cmd": "fault", "target": "vehicle" | "camera", "fault": NAME, ...}
+                                    -> {"ok": bool, "message": str} from target.inject(NAME, the request):
+                                       fault injection for the hardware-in-the-loop tests
     Anything else gets {"ok": false, "error": ...}; poll() never blocks and never raises.
     """
 
-    def __init__(self, endpoint: str, world: VehicleWorld, protocol):
+    def __init__(self, endpoint: str, world: VehicleWorld, protocol, camera=None):
         import zmq
 
         self._zmq = zmq
         self.world = world
         self.protocol = protocol
+        self.targets = {"vehicle": protocol, "camera": camera}
         self.context = zmq.Context.instance()
         self.socket = self.context.socket(zmq.REP)
         self.socket.setsockopt(zmq.LINGER, 0)
@@ -194,7 +198,13 @@ class TruthServer:
             if cmd == "pilot" and isinstance(request.get("mode"), str):
                 ok, message = self.protocol.pilot(request["mode"])
                 return {"ok": bool(ok), "message": str(message)}
-            return {"ok": False, "error": "requests: {\"cmd\": \"truth\"} or {\"cmd\": \"pilot\", \"mode\": NAME}"}
+            if cmd == "fault" and isinstance(request.get("fault"), str):
+                target = self.targets.get(request.get("target"))
+                if target is None or not hasattr(target, "inject"):
+                    return {"ok": False, "error": f"no fault injection for target {request.get('target')!r}"}
+                ok, message = target.inject(request["fault"], request)
+                return {"ok": bool(ok), "message": str(message)}
+            return {"ok": False, "error": "requests: truth, pilot (mode), fault (target, fault)"}
         except Exception as exc:  # a test's bad request must not end the vehicle
             log.warning("truth request failed: %s", exc)
             return {"ok": False, "error": str(exc)}
@@ -203,9 +213,9 @@ class TruthServer:
         self.socket.close()
 
 
-async def serve_truth(endpoint: str, world: VehicleWorld, protocol, rate_hz: float = 50.0) -> None:
+async def serve_truth(endpoint: str, world: VehicleWorld, protocol, camera=None, rate_hz: float = 50.0) -> None:
     """Answer side-channel requests at `rate_hz` until cancelled."""
-    server = TruthServer(endpoint, world, protocol)
+    server = TruthServer(endpoint, world, protocol, camera)
     try:
         while True:
             server.poll()
@@ -241,3 +251,6 @@ class TruthClient:
 
     def pilot(self, mode: str) -> dict:
         return self.request({"cmd": "pilot", "mode": mode})
+
+    def fault(self, target: str, fault: str, **args) -> dict:
+        return self.request({"cmd": "fault", "target": target, "fault": fault, **args})
