@@ -123,6 +123,8 @@ class Daemon:
         now = self.clock.now()
         if command == "land" and self.supervisor.state is State.PASSIVE:
             # Not ours to fly, but an operator may still ask the vehicle to land itself.
+            if not self.link.health(now).airborne:
+                return False, "passive, and the vehicle is not airborne: nothing to land"
             self.link.land(now)
             return True, "passive: asked the vehicle to land itself"
         return tuple(self.supervisor.request(now, command))

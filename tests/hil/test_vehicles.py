@@ -69,6 +69,12 @@ def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
     out = subprocess.run(FOLLOWER + ["console", "status", "--endpoint", daemon.console.endpoint],
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and '"connection": "connected"' in out.stdout and '"armed": false' in out.stdout
+    # The operator's take-off, from the command line too: the vehicle climbs.
+    out = subprocess.run(FOLLOWER + ["console", "takeoff", "--endpoint", daemon.console.endpoint],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    wait_for(lambda: vehicle.state()["position"][2] > 0.5, 30, "the vehicle to take off")
+    assert daemon.status()["state"] == "passive"  # taking off is the vehicle's doing, not a flight of ours
 
 
 @pytest.mark.parametrize("protocol", PROTOCOLS)
