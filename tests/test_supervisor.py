@@ -500,8 +500,11 @@ def test_property_passive_without_requests_stays_passive(ticks):
 
 
 def _frame(level=100):
+    """A picture: smooth shading (a wall, a person) with a little sensor noise."""
     rng = np.random.default_rng(0)
-    return np.clip(rng.normal(level, level / 5, (60, 108, 3)), 0, 255).astype(np.uint8)
+    rows, cols = np.mgrid[0:60, 0:108]
+    shading = level * (0.6 + 0.4 * np.sin(cols / 15.0)[..., None] * np.cos(rows / 11.0)[..., None])
+    return np.clip(shading + rng.normal(0, level / 40, (60, 108, 3)), 0, 255).astype(np.uint8)
 
 
 def test_judge_frame_good():
@@ -526,6 +529,8 @@ def test_judge_frame_black_frame_with_noise():
     "frame, words",
     [
         (np.full((60, 108, 3), 128, np.uint8), "every pixel"),
+        (np.broadcast_to(np.array([0, 158, 0], np.uint8), (60, 108, 3)).copy(), "every pixel is (0, 158, 0)"),
+        (np.random.default_rng(1).integers(0, 256, (60, 108, 3), dtype=np.uint8), "noise"),
         (np.zeros((108, 60, 3), np.uint8), "shape"),
         (np.zeros((60, 108), np.uint8), "shape"),
         (np.full((60, 108, 3), np.nan, np.float32), "dtype"),

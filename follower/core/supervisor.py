@@ -313,6 +313,19 @@ class Supervisor:
         return Reply(False, f"unknown request {command!r}; one of {', '.join(REQUESTS)}")
 
 
+# A picture has structure: neighbouring pixels differ far less than pixels differ from the frame's mean
+# (rendered frames: at most 0.25; white noise: about 1.4). Above this, the frame is noise.
+NOISE_ROUGHNESS = 0.8
+
+
+def _roughness(channel: np.ndarray) -> float:
+    """Mean |difference of horizontal neighbours| over mean |deviation from the mean|, of one channel."""
+    g = channel.astype(np.int16)
+    step = int(np.abs(g[:, 1:] - g[:, :-1]).sum()) / (g.shape[0] * (g.shape[1] - 1))
+    spread = float(np.abs(g - g.mean()).mean())
+    return step / spread if spread else 0.0
+
+
 class FrameVerdict(NamedTuple):
     black: bool
     corrupt: bool
@@ -321,8 +334,9 @@ class FrameVerdict(NamedTuple):
 
 def judge_frame(frame, black_level: float, shape: tuple[int, ...] = IMAGE_SHAPE) -> FrameVerdict:
     """Is a preprocessed frame usable? Black: mean level below `black_level`. Corrupt: not a uint8
-    array of `shape` (a float array could hold NaN), or every pixel the same value (a decoder that
-    lost the stream fills grey or green). A few microseconds on 60x108x3."""
+    array of `shape` (a float array could hold NaN); one flat colour (a decoder that lost the stream
+    fills grey or green); or no picture at all, only noise (a decoder fed garbage). Tens of
+    microseconds on 60x108x3."""
     if not isinstance(frame, np.ndarray):
         return FrameVerdict(False, True, f"frame is a {type(frame).__name__}, not an array")
     if frame.dtype != np.uint8:
@@ -334,6 +348,9 @@ def judge_frame(frame, black_level: float, shape: tuple[int, ...] = IMAGE_SHAPE)
     mean = total / frame.size
     if mean < black_level:
         return FrameVerdict(True, False, f"frame mean level {mean:.1f} below {black_level:g}")
-    if frame.max() == frame.min():
-        return FrameVerdict(False, True, f"every pixel is {int(frame.flat[0])}")
+    if (frame == frame[0, 0]).all():
+        return FrameVerdict(False, True, f"every pixel is {tuple(int(v) for v in frame[0, 0])}")
+    ratio = _roughness(frame[::2, :, 1])  # every other row of one channel is plenty
+    if ratio > NOISE_ROUGHNESS:
+        return FrameVerdict(False, True, f"frame is noise, not a picture (roughness {ratio:.2f})")
     return FrameVerdict(False, False, None)
