@@ -1,46 +1,78 @@
 """The daemon's configuration: pydantic models loaded from a TOML file (see configs/).
 
-Every model forbids unknown keys, and every number has a range, so a typo or a bad value is refused
-at start with one line that names the key, rather than flying with a default the operator did not mean.
+Every model forbids unknown keys, and every number has a finite range, so a typo or a bad value is
+refused at start with one line that names the key, rather than flying with a default the operator did
+not mean. Values are strict: a number is not read from a string, a boolean is not a number (nor a
+number a boolean), a float is not an integer (an integer is accepted where a float is asked), and
+NaN and infinity are refused everywhere. The ranges are listed in docs/operations.md, generated from
+these models by `ranges_markdown()` (tests/test_hardening_config.py keeps the two in step).
 """
 
 from __future__ import annotations
 
 import ipaddress
+import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, Union, get_args, get_origin
 from urllib.parse import urlparse
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, field_validator, model_validator
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
 
 from follower.core import controller as C
 from follower.core.fence import Fence
 from follower.tomlfile import read_toml
 
 
+_HOST_PORT = r"^[^:\s]+:\d{1,5}$"
+MAX_PORT = 65535
+
+
+def _check_port(text: str) -> None:
+    """A port at the end of HOST:PORT (or scheme://HOST:PORT) must be 1..65535. Other malformed
+    addresses are left to the adapter that parses them (it names what is wrong at start)."""
+    port = text.rpartition(":")[2].partition("/")[0]
+    if port.isascii() and port.isdigit() and not 0 < int(port) <= MAX_PORT:
+        raise ValueError(f"the port must be between 1 and {MAX_PORT}")
+
+
 class ConfigError(Exception):
     """A configuration file that cannot be used; str() is one line naming the file, key and value."""
 
 
+# strict: no "30" -> 30.0, no True -> 1; allow_inf_nan=False: NaN and +-inf are refused on every float.
+STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+# Paths are read from TOML strings, so they are the one type that converts.
+LaxPath = Annotated[Path, Strict(False)]
+
+
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = STRICT
 
 
 class DaemonSection(_Model):
-    rate_hz: float = Field(30.0, gt=0.0, le=200.0, description="tick rate")
-    inference_deadline_ms: float = Field(25.0, gt=0.0, le=1000.0, description="a later policy output gives hover")
+    # At least 1 Hz: a slower tick stalls the daemon (and SIGTERM waits for the next tick).
+    rate_hz: float = Field(30.0, ge=1.0, le=200.0, description="tick rate")
+    inference_deadline_ms: float = Field(25.0, ge=1.0, le=1000.0, description="a later policy output gives hover")
 
 
 class ControllerParams(_Model):
     """Parameters of controller C (follower.core.controller), used by A1 and for labels."""
 
-    distance: float = Field(C.DISTANCE, gt=0.0, le=10.0)
-    tau: float = Field(C.TAU, gt=0.0, le=10.0)
-    eta: float = Field(C.ETA, gt=0.0, le=10.0)
-    delay: float = Field(C.DELAY, ge=0.0, le=2.0)
-    v_max: float = Field(C.V_MAX, gt=0.0, le=10.0)
-    a_max: float = Field(C.A_MAX, gt=0.0, le=10.0)
-    w_max: float = Field(C.W_MAX, gt=0.0, le=10.0)
+    distance: float = Field(C.DISTANCE, ge=0.3, le=10.0, description="how far in front of the head to hover",
+                            json_schema_extra={"unit": "m"})
+    tau: float = Field(C.TAU, ge=0.01, le=10.0, description="time constant to reach the desired velocity / heading",
+                       json_schema_extra={"unit": "s"})
+    eta: float = Field(C.ETA, ge=0.01, le=10.0, description="time constant to reach the target point",
+                       json_schema_extra={"unit": "s"})
+    delay: float = Field(C.DELAY, ge=0.0, le=2.0, description="latency compensation", json_schema_extra={"unit": "s"})
+    v_max: float = Field(C.V_MAX, ge=0.01, le=10.0, description="horizontal speed limit", json_schema_extra={"unit": "m/s"})
+    a_max: float = Field(C.A_MAX, ge=0.01, le=10.0, description="per-component horizontal acceleration limit",
+                         json_schema_extra={"unit": "m/s^2"})
+    w_max: float = Field(C.W_MAX, ge=0.01, le=10.0, description="yaw-rate limit", json_schema_extra={"unit": "rad/s"})
 
 
 class SupervisorSection(_Model):
@@ -101,6 +133,13 @@ class MavlinkLink(_Model):
     takeoff_altitude_m: float = Field(1.2, ge=0.3, le=10.0, description="height above the ground to take off to")
     takeoff_climb_mps: float = Field(0.5, gt=0.0, le=2.5, description="ArduPilot: climb rate of the takeoff")
 
+    @field_validator("address")
+    @classmethod
+    def _address_port(cls, address: str) -> str:
+        if address.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
+            _check_port(address)
+        return address
+
     @model_validator(mode="after")
     def _within_vehicle_limits(self) -> "MavlinkLink":
         if self.autopilot == "px4" and self.deadman_ms > 800.0:
@@ -119,22 +158,29 @@ class BebopLink(_Model):
 
     kind: Literal["bebop"]
     host: str = Field("192.168.42.1", min_length=1)
-    discovery_port: int = Field(44444, gt=0, lt=65536)
-    d2c_port: int = Field(43210, gt=0, lt=65536, description="UDP port we receive the drone's data on")
+    discovery_port: int = Field(44444, ge=1, le=65535)
+    d2c_port: int = Field(43210, ge=1, le=65535, description="UDP port we receive the drone's data on")
     deadman_ms: float = Field(150.0, gt=0.0, le=1000.0, description="no send()/hover() this long: send hover")
     handshake_timeout_ms: float = Field(3000.0, ge=100.0, le=60000.0)
     link_timeout_ms: float = Field(1000.0, ge=200.0, le=10000.0, description="no data this long: link lost (navdata is 5 Hz)")
     odometry_lag_ms: float = Field(50.0, ge=0.0, le=1000.0, description="the drone's velocity is this old when it arrives")
-    stream_port: int = Field(55004, gt=0, lt=65536, description="UDP port the drone streams H.264 RTP to")
-    stream_control_port: int = Field(55005, gt=0, lt=65536, description="its RTCP port")
-    sdp_path: Path | None = Field(None, description="write the SDP file of the video stream here on connect")
-    pose_feed: str | None = Field(None, pattern=r"^[^:\s]+:\d{1,5}$",
+    stream_port: int = Field(55004, ge=1, le=65535, description="UDP port the drone streams H.264 RTP to")
+    stream_control_port: int = Field(55005, ge=1, le=65535, description="its RTCP port")
+    sdp_path: LaxPath | None = Field(None, description="write the SDP file of the video stream here on connect")
+    pose_feed: str | None = Field(None, pattern=_HOST_PORT,
                                   description="HOST:PORT to receive an external pose (UDP JSON) instead of dead reckoning")
     pose_max_age_ms: float = Field(300.0, gt=0.0, le=5000.0, description="an older external pose falls back to dead reckoning")
 
+    @field_validator("pose_feed")
+    @classmethod
+    def _pose_feed_port(cls, feed: str | None) -> str | None:
+        if feed is not None:
+            _check_port(feed)
+        return feed
+
 
 class PoliciesSection(_Model):
-    dir: Path = Path("policies")
+    dir: LaxPath = Path("policies")
     load: list[str] = Field(default_factory=lambda: ["a1", "a2", "a3"], min_length=1)
     active: str = "a1"
 
@@ -160,8 +206,15 @@ def _is_loopback(endpoint: str) -> bool:
 class ConsoleSection(_Model):
     command: str = Field("tcp://127.0.0.1:5555", description="REP socket for commands")
     status: str = Field("tcp://127.0.0.1:5556", description="PUB socket streaming status at 10 Hz")
-    curve_secret_key: Path | None = Field(None, description="server key file from `follower console keys`")
-    curve_authorized_keys: Path | None = Field(None, description="folder of the clients' public keys")
+    curve_secret_key: LaxPath | None = Field(None, description="server key file from `follower console keys`")
+    curve_authorized_keys: LaxPath | None = Field(None, description="folder of the clients' public keys")
+
+    @field_validator("command", "status")
+    @classmethod
+    def _endpoint_port(cls, endpoint: str) -> str:
+        if endpoint.startswith(("tcp://", "udp://", "ws://", "wss://")):
+            _check_port(endpoint)
+        return endpoint
 
     @model_validator(mode="after")
     def _remote_needs_curve(self) -> "ConsoleSection":
@@ -175,7 +228,7 @@ class ConsoleSection(_Model):
 
 
 class LogSection(_Model):
-    dir: Path = Path("runs/flights")
+    dir: LaxPath = Path("runs/flights")
     frames: bool = Field(True, description="record the 108x60 frames (JPEG) for replay")
 
 
@@ -183,7 +236,7 @@ class _PluginSection(BaseModel):
     """A [video] or [link] of a kind a third-party package adds (entry points `follower.video`,
     `follower.links`): its other keys are that adapter's to check."""
 
-    model_config = ConfigDict(extra="allow", frozen=True)
+    model_config = ConfigDict(extra="allow", frozen=True, strict=True, allow_inf_nan=False)
     kind: str
 
     @staticmethod
@@ -248,12 +301,171 @@ class Config(_Model):
 
 
 _TAGGED = ("video", "link")  # discriminated unions: pydantic puts the tag in the error's location
+_TAG_MODELS = {"video": {"sim": SimVideo, "rtsp": StreamVideo, "sdp": StreamVideo},
+               "link": {"sim": SimLink, "mavlink": MavlinkLink, "bebop": BebopLink}}
+_SECTIONS = {"daemon": DaemonSection, "policies": PoliciesSection, "controller": ControllerParams, "fence": Fence,
+             "supervisor": SupervisorSection, "console": ConsoleSection, "log": LogSection}
+_UNIT_SUFFIXES = (("_ms", "ms"), ("_hz", "Hz"), ("_deg", "deg"), ("_mps", "m/s"), ("_s", "s"), ("_m", "m"))
+_NUMBER_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number", "float_type",
+                  "float_parsing", "int_type", "int_parsing", "int_from_float", "bool_type", "bool_parsing"}
 
 
-def _describe(error: dict) -> str:
-    loc = [str(part) for part in error["loc"]]
+# -- ranges: one home for what every number may be (the error messages and docs/operations.md) ------
+
+
+@dataclass(frozen=True)
+class Range:
+    """The allowed values of one numeric config key; every bound is finite."""
+
+    kind: str  # "float", "int" or "bool"
+    low: float | None = None
+    low_open: bool = False  # gt rather than ge
+    high: float | None = None
+    high_open: bool = False
+    unit: str = ""
+
+    def interval(self) -> str:
+        if self.kind == "bool":
+            return "true or false"
+        lo = f"{'>' if self.low_open else '>='} {self.low:g}" if self.low is not None else ""
+        hi = f"{'<' if self.high_open else '<='} {self.high:g}" if self.high is not None else ""
+        return ", ".join(x for x in (lo, hi) if x)
+
+    def sentence(self) -> str:
+        """'must be a number between 0.3 and 10 m' and the like."""
+        if self.kind == "bool":
+            return "must be true or false"
+        what = "an integer" if self.kind == "int" else "a number"
+        unit = f" {self.unit}" if self.unit else ""
+        if self.low is not None and self.high is not None and not self.low_open and not self.high_open:
+            return f"must be {what} between {self.low:g} and {self.high:g}{unit}"
+        parts = []
+        if self.low is not None:
+            parts.append(f"{'greater than' if self.low_open else 'at least'} {self.low:g}")
+        if self.high is not None:
+            parts.append(f"{'less than' if self.high_open else 'at most'} {self.high:g}")
+        return f"must be {what} {' and '.join(parts)}{unit}"
+
+    def contains(self, value) -> bool:
+        if self.kind == "bool":
+            return isinstance(value, bool)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        if self.kind == "int" and not isinstance(value, int):
+            return False
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        if self.high is not None and (value >= self.high if self.high_open else value > self.high):
+            return False
+        return True
+
+
+def _unit(name: str, field: FieldInfo) -> str:
+    extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+    if "unit" in extra:
+        return str(extra["unit"])
+    return next((unit for suffix, unit in _UNIT_SUFFIXES if name.endswith(suffix)), "")
+
+
+def _bounds(kind: str, metadata, unit: str) -> Range:
+    low = high = None
+    low_open = high_open = False
+    for m in metadata:
+        if isinstance(m, Ge):
+            low = m.ge
+        elif isinstance(m, Gt):
+            low, low_open = m.gt, True
+        elif isinstance(m, Le):
+            high = m.le
+        elif isinstance(m, Lt):
+            high, high_open = m.lt, True
+    return Range(kind, low, low_open, high, high_open, unit)
+
+
+def field_range(name: str, field: FieldInfo) -> Range | None:
+    """The Range of a numeric or boolean field (for a (low, high) pair: of each number), else None."""
+    annotation = field.annotation
+    args = [a for a in get_args(annotation) if a is not type(None)]
+    if get_origin(annotation) is Union and len(args) == 1:  # Optional[X]
+        annotation = args[0]
+    if annotation is bool:
+        return Range("bool")
+    if annotation in (int, float):
+        return _bounds(annotation.__name__, field.metadata, _unit(name, field))
+    if get_origin(annotation) is tuple:
+        items = get_args(annotation)
+        if items and all(get_origin(i) is Annotated and get_args(i)[0] is float for i in items):
+            inner = get_args(items[0])[1:]
+            metadata = [m for info in inner if isinstance(info, FieldInfo) for m in info.metadata]
+            return _bounds("float", metadata, _unit(name, field))
+    return None
+
+
+def _models_in(annotation) -> list[type[BaseModel]]:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    found: list[type[BaseModel]] = []
+    for arg in get_args(annotation):
+        for m in _models_in(arg):
+            if m not in found:
+                found.append(m)
+    return found
+
+
+def section_models() -> list[tuple[str, type[BaseModel]]]:
+    """(section, model) for every built-in model a config file can hold, found by walking Config."""
+    out = []
+    for section, field in Config.model_fields.items():
+        for model in _models_in(field.annotation):
+            if not issubclass(model, _PluginSection):
+                out.append((section, model))
+    return out
+
+
+def config_ranges() -> list[tuple[str, type[BaseModel], str, Range, object, str]]:
+    """(section, model, key, Range, default, description) for every number and boolean in the config."""
+    rows = []
+    for section, model in section_models():
+        for key, field in model.model_fields.items():
+            r = field_range(key, field)
+            if r is not None:
+                rows.append((section, model, key, r, field.get_default(call_default_factory=True), field.description or ""))
+    return rows
+
+
+def ranges_markdown() -> str:
+    """The table of docs/operations.md, "Ranges" (regenerate it with this function after a change)."""
+    lines = ["| key | kind | allowed | unit | default | meaning |", "|---|---|---|---|---|---|"]
+    for section, model, key, r, default, description in config_ranges():
+        kinds = [k for k, m in _TAG_MODELS.get(section, {}).items() if m is model]
+        where = f"{section}.{key}" + (f" ({' / '.join(kinds)})" if kinds else "")
+        if isinstance(default, tuple):
+            default = "[" + ", ".join(f"{v:g}" for v in default) + "]"
+        elif isinstance(default, bool):
+            default = str(default).lower()
+        elif isinstance(default, float):
+            default = f"{default:g}"
+        kind = r.kind + (" pair" if isinstance(model.model_fields[key].get_default(), tuple) else "")
+        lines.append(f"| `{where}` | {kind} | {r.interval()} | {r.unit} | {default} | {description} |")
+    return "\n".join(lines) + "\n"
+
+
+def _field_at(loc: list[str], tag: str | None) -> tuple[str, FieldInfo] | None:
+    """The model field an error location points at (loc without the union tag)."""
+    if not loc:
+        return None
+    model = _TAG_MODELS.get(loc[0], {}).get(tag or "") if loc[0] in _TAGGED else _SECTIONS.get(loc[0])
+    if model is None or len(loc) < 2 or loc[1] not in model.model_fields:
+        return None
+    return loc[1], model.model_fields[loc[1]]
+
+
+def describe_error(error: dict, prefix: tuple[str, ...] = ()) -> str:
+    """One readable line for one pydantic error of the config (or of a section under `prefix`)."""
+    loc = [*prefix, *(str(part) for part in error["loc"])]
+    tag = None
     if len(loc) > 2 and loc[0] in _TAGGED:
-        del loc[1]
+        tag = loc.pop(1)
     key = ".".join(loc)
     message = error["msg"].removeprefix("Value error, ")
     value = error.get("input")
@@ -263,9 +475,22 @@ def _describe(error: dict) -> str:
         return f"missing key {key!r}"
     if error["type"] == "union_tag_invalid":
         return f"{key}.kind = {value.get('kind')!r}: must be one of {error['ctx']['expected_tags']}"
-    if isinstance(value, dict):
+    if error["type"] in _NUMBER_ERRORS:
+        found = _field_at(loc, tag)
+        r = field_range(*found) if found else None
+        if r is not None:
+            return f"{key} = {_shown(value)}: {r.sentence()}"
+    if isinstance(value, dict) and error["type"] == "value_error":
         return message  # a check across keys: its message names them
-    return f"{key} = {value!r}: {message}"
+    return f"{key} = {_shown(value)}: {message}"
+
+
+def _shown(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+_describe = describe_error
 
 
 def parse_config(data: dict, source: str = "<config>") -> Config:

@@ -32,31 +32,46 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
 from follower.core.types import world_to_yaw, yaw_to_world
 
-Interval = tuple[float, float]
+# Box walls in metres: a few hundred metres either way, the floor and ceiling within 0..150 m (about
+# the legal ceiling of a small drone). Strict(False) on the pair only: TOML gives [lo, hi] as a list;
+# the numbers themselves stay strict and finite.
+_Horizontal = Annotated[float, Field(ge=-500.0, le=500.0)]
+_Vertical = Annotated[float, Field(ge=0.0, le=150.0)]
+Interval = Annotated[tuple[_Horizontal, _Horizontal], Strict(False)]
+VerticalInterval = Annotated[tuple[_Vertical, _Vertical], Strict(False)]
 
 
 class Fence(BaseModel):
     """Box and gains; the defaults are the authors' arena."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no numbers from strings or booleans; allow_inf_nan=False: `margin = inf` would switch off
+    # the outside-the-box hover and `wz_max = inf` let any yaw rate through. Every bound is finite.
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
-    x: Interval = (-2.4, 2.4)
-    y: Interval = (-2.4, 2.4)
-    z: Interval = (0.5, 2.0)
-    margin: float = Field(0.5, ge=0.0, description="m outside the box beyond which the fence hovers")
-    eta: float = Field(1.0, gt=0.0, description="s, time constant to reach a wall")
-    tau: float = Field(0.5, gt=0.0, description="s, time constant of the braking velocity loop")
-    delay: float = Field(0.1, ge=0.0, description="s, latency the braking law anticipates")
-    a_max: float = Field(1.0, gt=0.0, description="m/s^2, per-component horizontal limit")
-    a_brake: float = Field(0.8, gt=0.0, description="m/s^2, braking the stopping bound counts on (<= a_max)")
-    dt: float = Field(1.0 / 30.0, gt=0.0, description="s, control period (one command is held this long)")
-    eta_z: float = Field(1.0, gt=0.0, description="s, time constant to reach ceiling or floor")
-    vz_max: float = Field(1.0, gt=0.0, description="m/s, climb and descent limit")
-    wz_max: float = Field(2.0, gt=0.0, description="rad/s, yaw-rate limit")
+    x: Interval = Field((-2.4, 2.4), description="box, world x (low, high)", json_schema_extra={"unit": "m"})
+    y: Interval = Field((-2.4, 2.4), description="box, world y (low, high)", json_schema_extra={"unit": "m"})
+    z: VerticalInterval = Field((0.5, 2.0), description="box, height (floor, ceiling)", json_schema_extra={"unit": "m"})
+    margin: float = Field(0.5, ge=0.0, le=5.0, description="outside the box beyond which the fence hovers",
+                          json_schema_extra={"unit": "m"})
+    eta: float = Field(1.0, ge=0.05, le=10.0, description="time constant to reach a wall", json_schema_extra={"unit": "s"})
+    tau: float = Field(0.5, ge=0.05, le=10.0, description="time constant of the braking velocity loop",
+                       json_schema_extra={"unit": "s"})
+    delay: float = Field(0.1, ge=0.0, le=2.0, description="latency the braking law anticipates", json_schema_extra={"unit": "s"})
+    a_max: float = Field(1.0, ge=0.05, le=10.0, description="per-component horizontal limit", json_schema_extra={"unit": "m/s^2"})
+    a_brake: float = Field(0.8, ge=0.05, le=10.0, description="braking the stopping bound counts on (<= a_max)",
+                           json_schema_extra={"unit": "m/s^2"})
+    dt: float = Field(1.0 / 30.0, ge=0.005, le=1.0, description="control period (one command is held this long)",
+                      json_schema_extra={"unit": "s"})
+    eta_z: float = Field(1.0, ge=0.05, le=10.0, description="time constant to reach ceiling or floor",
+                         json_schema_extra={"unit": "s"})
+    vz_max: float = Field(1.0, ge=0.01, le=5.0, description="climb and descent limit", json_schema_extra={"unit": "m/s"})
+    wz_max: float = Field(2.0, ge=0.01, le=2.0 * math.pi, description="yaw-rate limit", json_schema_extra={"unit": "rad/s"})
 
     @model_validator(mode="after")
     def _ordered(self) -> "Fence":

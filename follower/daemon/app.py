@@ -2,6 +2,12 @@
 
 The console is served between ticks on the loop's own thread (ConsoleServer.poll never blocks), so
 operator commands touch the runtime without locks and take effect on the next tick.
+
+Nothing outside the tick can end it: Services catches every exception of the console, of status
+publishing and of sd_notify, logs it (the first few with a traceback, then every 100th) and counts
+it per service in `Services.errors` (in the status as "service_errors"); the tick goes on.
+SIGTERM, SIGINT, SIGHUP and SIGQUIT all end the daemon the same way: hover if flying, flush the
+log, return.
 """
 
 from __future__ import annotations
@@ -9,12 +15,18 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+from collections import Counter
 
 from follower.config import Config
 from follower.daemon.console import ConsoleServer
 from follower.daemon.runtime import Daemon
 
 log = logging.getLogger("follower.daemon")
+
+# Each ends the daemon as SIGTERM does. SIGHUP (the terminal closed, or `systemctl kill -s HUP`)
+# does not reload the config: a restart does, passive again. SIGQUIT would otherwise dump core
+# without hovering.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 
 
 def handle_request(daemon: Daemon, request: dict) -> dict:
@@ -32,33 +44,77 @@ def handle_request(daemon: Daemon, request: dict) -> dict:
         ok, message = daemon.vehicle(request["action"])
     else:  # engage, hold, land, release: the console has validated the name
         ok, message = daemon.request(cmd)
+    if not ok:  # a refusal is an error reply: `follower console` prints its "error" as the one sentence
+        return {"ok": False, "error": message, "message": message}
     return {"ok": ok, "message": message}
 
 
 class Services:
-    """Called by the daemon after every tick: console requests, 10 Hz status, systemd status."""
+    """Called by the daemon after every tick: console requests, 10 Hz status, systemd status.
+
+    Never raises: each service's failure is logged and counted in `errors` (by service name)."""
 
     def __init__(self, daemon: Daemon, console: ConsoleServer | None, notifier=None):
         self.daemon = daemon
         self.console = console
         self.notifier = notifier
         self._state = None
+        self.errors: Counter[str] = Counter()
+
+    def status(self) -> dict:
+        """The daemon's status plus the errors caught here and in the console."""
+        status = self.daemon.status()
+        errors = dict(self.errors)
+        if self.console is not None and getattr(self.console, "errors", 0):
+            errors["console_requests"] = self.console.errors
+        status["service_errors"] = errors
+        return status
+
+    def handle(self, request: dict) -> dict:
+        """The console's handler: `status` with the errors counted here, the rest by handle_request."""
+        if request["cmd"] == "status":
+            return self.status()
+        return handle_request(self.daemon, request)
+
+    def _failed(self, service: str) -> None:
+        self.errors[service] += 1
+        n = self.errors[service]
+        if n <= 5:
+            log.exception("%s failed (%d so far); the tick goes on", service, n)
+        elif n % 100 == 0:
+            log.error("%s failed (%d so far); the tick goes on", service, n)
 
     def __call__(self, record) -> None:
         if self.console is not None:
-            self.console.poll()
-            self.console.publish_if_due(record.time, self.daemon.status)
+            try:
+                self.console.poll()
+            except Exception:  # noqa: BLE001 - poll() catches its own; this is the backstop
+                self._failed("console")
+            try:
+                self.console.publish_if_due(record.time, self.status)
+            except Exception:  # noqa: BLE001
+                self._failed("status")
         if self.notifier is not None and record.state != self._state:
-            self._state = record.state
-            self.notifier.status(f"{record.state}: {record.reason} (policy {record.policy})")
+            try:
+                self._state = record.state
+                self.notifier.status(f"{record.state}: {record.reason} (policy {record.policy})")
+            except Exception:  # noqa: BLE001
+                self._failed("sd_notify")
 
 
 async def run_daemon(daemon: Daemon, config: Config, *, notifier=None, duration: float | None = None,
-                     handle_signals: bool = True, console: ConsoleServer | None = None):
-    """Run until SIGTERM/SIGINT (or `duration`): hover, flush the log, and return the stats."""
+                     handle_signals: bool = True, console: ConsoleServer | None = None,
+                     services: Services | None = None):
+    """Run until SIGTERM/SIGINT/SIGHUP/SIGQUIT (or `duration`): hover, flush the log, and return the stats.
+
+    `console` (default: one bound to config.console, answered by the services) and `services`
+    (default: new ones) may be given, to bind elsewhere or to read the services' error counts."""
     own_console = console is None
-    console = console or ConsoleServer(config.console, lambda req: handle_request(daemon, req))
-    services = Services(daemon, console, notifier)
+    services = services or Services(daemon, None, notifier)
+    if services.notifier is None:
+        services.notifier = notifier
+    console = console or ConsoleServer(config.console, services.handle)
+    services.console = console
     user_hook = daemon.on_tick
 
     def on_tick(record):
@@ -69,19 +125,25 @@ async def run_daemon(daemon: Daemon, config: Config, *, notifier=None, duration:
     daemon.on_tick = on_tick
     loop = asyncio.get_running_loop()
     if handle_signals:
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in STOP_SIGNALS:
             loop.add_signal_handler(sig, daemon.stop)
     log.info("console on %s, status on %s", console.command_endpoint, console.status_endpoint)
     if notifier is not None:
-        notifier.ready()
+        _quietly(notifier.ready)
     try:
         return await daemon.run(duration=duration)
     finally:
         if notifier is not None:
-            notifier.stopping()
+            _quietly(notifier.stopping)
         if handle_signals:
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in STOP_SIGNALS:
                 loop.remove_signal_handler(sig)
         if own_console:
             console.close()
 
+
+def _quietly(call) -> None:
+    try:
+        call()
+    except Exception:  # noqa: BLE001 - sd_notify must never stop a start or a stop
+        log.exception("sd_notify failed")

@@ -13,10 +13,12 @@ Requests are one JSON object per message, validated with pydantic before the han
     | {"cmd": "hold"} | {"cmd": "land"} | {"cmd": "release"} | {"cmd": "set", "param": P, "value": V}
     | {"cmd": "vehicle", "action": "arm" | "disarm" | "takeoff" | "guided" | "emergency"}
 
-Anything else (not JSON, not an object, NaN, over MAX_REQUEST bytes, several frames, an unknown
-command, a missing or extra or mistyped argument) gets {"ok": false, "error": "..."} and the handler
-is not called. A handler that raises, or returns something that is not a JSON object, also gives an
-error reply: a REP socket must answer every request, or that client is stuck. Messages over
+Anything else (not JSON, not an object, NaN, over MAX_REQUEST bytes, nested deeper than MAX_DEPTH,
+several frames, an unknown command, a missing or extra or mistyped argument) gets {"ok": false,
+"error": "..."} and the handler is not called. Nothing a client sends can raise out of poll(): an
+unexpected exception anywhere in parsing, handling or answering is logged, counted in
+`ConsoleServer.errors`, and answered with an error reply; the tick goes on. A handler that raises,
+or returns something that is not a JSON object, also gives an error reply: a REP socket must answer every request, or that client is stuck. Messages over
 MAX_WIRE bytes are refused by libzmq itself (ZMQ_MAXMSGSIZE: the peer is disconnected without a
 reply), so a client cannot make the daemon allocate much.
 
@@ -52,6 +54,7 @@ MAX_WIRE = 65536  # bytes: ZMQ_MAXMSGSIZE; larger messages are dropped by libzmq
 STATUS_TOPIC = b"status"
 STATUS_PERIOD = 0.1  # s: 10 Hz
 MAX_PER_POLL = 16  # requests served per poll(), so a flood cannot stretch a tick
+MAX_DEPTH = 8  # nesting of JSON arrays/objects; deeper requests are refused before json.loads recurses
 
 
 # -- request shapes -----------------------------------------------------------------------------
@@ -101,7 +104,9 @@ class SetReq(_Req):
     cmd: Literal["set"]
     param: StrictStr = Field(pattern=r"^[a-z_][a-z0-9_.]{0,63}$")
     # Strict: "1" stays a string, true stays a bool; the handler decides what the parameter accepts.
-    value: Union[StrictBool, StrictInt, StrictFloat, Annotated[StrictStr, Field(max_length=256)]]
+    # Finite: JSON has no NaN, but 1e400 parses as infinity.
+    value: Union[StrictBool, StrictInt, Annotated[StrictFloat, Field(allow_inf_nan=False)],
+                 Annotated[StrictStr, Field(max_length=256)]]
 
 
 Request = Annotated[
@@ -112,23 +117,70 @@ COMMANDS = ("status", "policies", "use", "engage", "hold", "land", "release", "s
 _REQUEST = TypeAdapter(Request)
 
 
+_INTERNAL_ERROR = b'{"ok": false, "error": "internal error"}'
+
+
 class RequestError(ValueError):
     """A request that is refused before the handler; str() is the error sent back."""
+
+
+class UnexpectedRequestError(RequestError):
+    """A request on which the parser itself failed (a bug, or an input nobody foresaw): refused like
+    any bad request, and counted and logged by the server."""
 
 
 def _reject_constant(name: str):
     raise RequestError(f"{name} is not valid JSON")
 
 
+def _nesting(raw: bytes) -> int:
+    """How deep the JSON arrays and objects in raw nest (brackets inside strings do not count)."""
+    if raw.count(b"[") + raw.count(b"{") <= MAX_DEPTH:
+        return 0  # cannot be deeper than the guard; the common case costs two counts
+    depth = deepest = 0
+    in_string = escaped = False
+    for byte in raw:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif byte == 0x5C:  # backslash
+                escaped = True
+            elif byte == 0x22:  # quote
+                in_string = False
+        elif byte == 0x22:
+            in_string = True
+        elif byte in (0x5B, 0x7B):
+            depth += 1
+            deepest = max(deepest, depth)
+        elif byte in (0x5D, 0x7D):
+            depth -= 1
+    return deepest
+
+
 def parse_request(raw: bytes) -> dict:
-    """Validate one request message; returns the normalised request or raises RequestError."""
+    """Validate one request message; returns the normalised request or raises RequestError (and
+    nothing else: whatever the bytes, any other exception is turned into a RequestError)."""
+    try:
+        return _parse(raw)
+    except RequestError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the boundary: no input may raise anything else
+        raise UnexpectedRequestError(f"request not understood ({type(exc).__name__}: {str(exc)[:100]})") from exc
+
+
+def _parse(raw: bytes) -> dict:
+    if not isinstance(raw, (bytes, bytearray, memoryview)):
+        raise RequestError(f"a request is bytes, got {type(raw).__name__}")
+    raw = bytes(raw)
     if len(raw) > MAX_REQUEST:
         raise RequestError(f"request too large ({len(raw)} bytes, limit {MAX_REQUEST})")
+    if _nesting(raw) > MAX_DEPTH:
+        raise RequestError(f"request nested too deep (limit {MAX_DEPTH} levels)")
     try:
         data = json.loads(raw, parse_constant=_reject_constant)
     except RequestError:
         raise
-    except (ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise RequestError(f"not JSON: {exc}") from None
     if not isinstance(data, dict):
         raise RequestError(f"a request is a JSON object, got {type(data).__name__}")
@@ -232,6 +284,7 @@ class ConsoleServer:
         self.handler = handler
         self.auth = None
         self._next_status = -math.inf
+        self.errors = 0  # unexpected exceptions caught at the boundary (logged); the tick went on
         self.rep = self.pub = None
         try:
             curve = config.curve_secret_key is not None
@@ -279,26 +332,73 @@ class ConsoleServer:
 
     def poll(self, timeout_ms: int = 0) -> int:
         """Serve the waiting requests (at most MAX_PER_POLL); returns how many. Waits up to
-        timeout_ms for the first one (0: never blocks)."""
+        timeout_ms for the first one (0: never blocks). Never raises: a failure is logged and
+        counted in `errors`, and the request still gets an error reply where the socket allows."""
         served = 0
-        if timeout_ms and not self.rep.poll(timeout_ms, zmq.POLLIN):
+        try:
+            if timeout_ms and not self.rep.poll(timeout_ms, zmq.POLLIN):
+                return 0
+        except Exception:  # noqa: BLE001
+            self._failed("console poll failed")
             return 0
         while served < MAX_PER_POLL:
             try:
                 frames = self.rep.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 break
-            self.rep.send(self._answer(frames))
+            except Exception:  # noqa: BLE001 - e.g. a socket in a bad state: try again next tick
+                self._failed("console receive failed")
+                break
+            try:
+                answer = self._answer(frames)
+            except Exception:  # noqa: BLE001 - _answer catches its own; this is the backstop
+                self._failed("console answer failed")
+                answer = _INTERNAL_ERROR
+            try:
+                self.rep.send(answer, zmq.NOBLOCK)
+            except Exception:  # noqa: BLE001 - a REP socket that could not answer is reset below
+                self._failed("console reply failed")
+                self._reset_rep()
+                break
             served += 1
         return served
+
+    def _failed(self, what: str) -> None:
+        self.errors += 1
+        # The first few with a traceback, then one line every 100th: a flood must not flood the journal.
+        if self.errors <= 5:
+            log.exception("%s (%d so far); the tick goes on", what, self.errors)
+        elif self.errors % 100 == 0:
+            log.error("%s (%d so far); the tick goes on", what, self.errors)
+
+    def _reset_rep(self) -> None:
+        """A REP socket stuck between receive and send: a fresh one on the same endpoint."""
+        try:
+            endpoint, opts = self.command_endpoint, (zmq.MAXMSGSIZE, MAX_WIRE)
+            keys = None
+            if self.rep.curve_server:
+                keys = (self.rep.curve_publickey, self.rep.curve_secretkey)
+            self.rep.close(linger=0)
+            self.rep = self._socket(zmq.REP, keys)
+            self.rep.setsockopt(*opts)
+            self.rep.bind(endpoint)
+        except Exception:  # noqa: BLE001
+            self.errors += 1
+            log.exception("console command socket could not be reset")
 
     def _answer(self, frames: list[bytes]) -> bytes:
         if len(frames) != 1:
             return to_json(error(f"a request is one message frame, got {len(frames)}"))
         try:
             request = parse_request(frames[0])
+        except UnexpectedRequestError as exc:
+            self._failed(f"console parser failed on {frames[0][:100]!r}")
+            return to_json(error(str(exc)))
         except RequestError as exc:
             return to_json(error(str(exc)))
+        except Exception as exc:  # noqa: BLE001 - parse_request raises nothing else; belt and braces
+            self._failed("console parser failed")
+            return to_json(error(f"internal error: {type(exc).__name__}"))
         try:
             reply = self.handler(request)
             if not isinstance(reply, dict):
@@ -306,8 +406,8 @@ class ConsoleServer:
             reply = {"ok": True, **reply} if "ok" not in reply else reply
             return to_json(reply)
         except Exception as exc:  # the client must get an answer, whatever the handler did
-            log.exception("console handler failed on %r", request)
-            return to_json(error(f"internal error: {type(exc).__name__}: {exc}"))
+            self._failed(f"console handler failed on {str(request)[:200]}")
+            return to_json(error(f"internal error: {type(exc).__name__}: {str(exc)[:200]}"))
 
     # -- status --
 
@@ -317,6 +417,9 @@ class ConsoleServer:
             self.pub.send_multipart([STATUS_TOPIC, to_json(status)], zmq.NOBLOCK)
             return True
         except zmq.Again:
+            return False
+        except Exception:  # noqa: BLE001 - status is best effort; the tick goes on
+            self._failed("status publish failed")
             return False
 
     def publish_if_due(self, now: float, make_status: Callable[[], dict]) -> bool:
@@ -328,7 +431,12 @@ class ConsoleServer:
         self._next_status += STATUS_PERIOD
         if self._next_status <= now:
             self._next_status = now + STATUS_PERIOD
-        self.publish(make_status())
+        try:
+            status = make_status()
+        except Exception:  # noqa: BLE001 - a status that cannot be made is skipped, not fatal
+            self._failed("status could not be made")
+            return False
+        self.publish(status)
         return True
 
     def close(self) -> None:

@@ -2,8 +2,9 @@
 
 The protocol is a datagram of newline-separated KEY=VALUE lines sent to the unix socket named by
 NOTIFY_SOCKET (a path, or '@name' for the abstract namespace). With NOTIFY_SOCKET unset (not under
-systemd, or Type= is not notify) every call is a no-op that returns False. A failed send is logged
-once and never raised: losing a notification must not take the flight down with it (a missed
+systemd, or Type= is not notify) every call is a no-op that returns False. A failed send (or any
+other failure in notify: a bad address, a value whose str() raises) is counted, logged once and
+never raised: losing a notification must not take the flight down with it (a missed
 WATCHDOG=1 gets the daemon restarted by systemd, which is the intended outcome of a dead tick).
 
     notifier = Notifier.from_env()
@@ -54,6 +55,7 @@ class Notifier:
         self.watchdog_interval = watchdog_interval
         self._sock: socket.socket | None = None
         self._warned = False
+        self.errors = 0  # failed notifications (logged once)
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None) -> "Notifier":
@@ -73,20 +75,23 @@ class Notifier:
         """Send KEY=VALUE lines (keys are upper-cased); True if the datagram went out."""
         if self.address is None:
             return False
-        lines = []
-        for key, value in fields.items():
-            text = str(value).replace("\n", " ")  # a newline would start a new assignment
-            lines.append(f"{key.upper()}={text}")
         try:
+            lines = []
+            for key, value in fields.items():
+                text = str(value).replace("\n", " ")  # a newline would start a new assignment
+                lines.append(f"{key.upper()}={text}")
+            # Lone surrogates (from a reason that came off the wire) must not raise UnicodeEncodeError.
+            datagram = "\n".join(lines).encode("utf-8", "replace")
             if self._sock is None:
                 # Non-blocking: if the receiver stops reading, a full queue must drop our message,
                 # not block the tick that sends it (a blocked tick would also starve SIGTERM).
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
-            self._sock.sendto("\n".join(lines).encode(), _address(self.address))
+            self._sock.sendto(datagram, _address(self.address))
             return True
-        except OSError as exc:
+        except Exception as exc:  # noqa: BLE001 - OSError, a bad address, a value whose str() raises
+            self.errors += 1
             if not self._warned:
-                log.warning("sd_notify to %r failed: %s", self.address, exc)
+                log.warning("sd_notify to %r failed: %s: %s", self.address, type(exc).__name__, exc)
                 self._warned = True
             return False
 

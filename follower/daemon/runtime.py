@@ -16,8 +16,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydantic import ValidationError
 
-from follower.config import Config, ControllerParams
+from follower.config import Config, ControllerParams, describe_error
 from follower.core import fence as fence_mod
 from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
@@ -144,8 +145,12 @@ class Daemon:
             return False, f"unknown parameter {param!r}; settable: controller.{{{','.join(ControllerParams.model_fields)}}}"
         try:
             params = ControllerParams(**{**self._controller_now(), key: value})
-        except Exception as exc:
-            return False, f"{param} = {value!r}: {str(exc).splitlines()[-1].strip()}"
+        except ValidationError as exc:
+            # The same strict, finite ranges as the config file, as one sentence naming the key
+            # ("controller.distance = 20: must be a number between 0.3 and 10 m").
+            errors = exc.errors()
+            mine = [e for e in errors if e["loc"] and e["loc"][0] == key] or errors
+            return False, describe_error(mine[0], ("controller",))
         self._apply_controller(params)
         return True, f"{param} = {getattr(params, key)}"
 
