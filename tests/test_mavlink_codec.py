@@ -350,7 +350,17 @@ def test_time_mapping_restarts_when_the_vehicle_reboots():
 
 def test_time_mapping_follows_drift_through_its_window():
     sync = VehicleTime(window=2.0)
-    for k in range(400):  # our clock runs 1% fast
+    for k in range(4000):  # our clock runs 500 ppm fast (a crystal is off by 20-100 ppm)
         vehicle = 0.05 * k
-        result = sync.to_clock(int(vehicle * 1000), 1.01 * vehicle + 0.001)
-    assert result == pytest.approx(1.01 * vehicle + 0.001, abs=0.025)
+        result = sync.to_clock(int(vehicle * 1000), 1.0005 * vehicle + 0.001)
+    assert result == pytest.approx(1.0005 * vehicle + 0.001, abs=0.005)
+
+
+def test_a_delay_that_grows_and_stays_is_not_taken_for_a_clock_offset():
+    sync = VehicleTime(window=10.0)
+    ages = []
+    for k in range(3000):  # 30 Hz for 100 s; from 10 s on every message is 0.7 s late (a congested radio)
+        vehicle = k / 30.0
+        received = vehicle + 0.002 + (0.7 if vehicle >= 10.0 else 0.0)
+        ages.append(received - sync.to_clock(int(vehicle * 1000), received))
+    assert min(ages[300:]) > 0.6  # still 0.7 s old a minute and a half later: odometry stays stale

@@ -63,6 +63,7 @@ class MavlinkLink:
         self._autopilot: Autopilot | None = None
         self._unfit: str | None = "no HEARTBEAT from the vehicle yet"  # why this vehicle may not be flown
         self._heartbeat: float | None = None
+        self._awaiting_heartbeat = False  # an outage ended, but no HEARTBEAT has come since
         self._last_receive: float | None = None
         self._switched_away = False  # left our mode since we last saw it
         self._latest: OdometrySample | None = None
@@ -79,7 +80,7 @@ class MavlinkLink:
         self._seen: dict[int, float] = {}
         self._requested: dict[int, float] = {}
         self._last_ack: dict | None = None
-        counters = ("suppressed", "hover_suppressed", "nonfinite", "deadman_hovers", "deadman_engaged")
+        counters = ("suppressed", "hover_suppressed", "nonfinite", "reordered", "deadman_hovers", "deadman_engaged")
         self._counts = dict.fromkeys(counters, 0)
         self._deadman_on = False
         self._closing = threading.Event()
@@ -210,7 +211,11 @@ class MavlinkLink:
     def _connection(self, now: float) -> Connection:
         if self._heartbeat is None:
             return Connection.CONNECTING
-        if now - self._heartbeat > self.config.heartbeat_timeout_s:
+        # Any message from the autopilot is a sign of life: one HEARTBEAT lost on a lossy radio is not a
+        # lost link. The mode it reports must still be recent: two HEARTBEATs may go missing, not three,
+        # and after an outage the link is back only with a HEARTBEAT (a pilot may have switched meanwhile).
+        timeout = self.config.heartbeat_timeout_s
+        if self._awaiting_heartbeat or now - self._last_receive > timeout or now - self._heartbeat > 2.0 * timeout:
             return Connection.LOST
         return Connection.CONNECTED
 
@@ -264,6 +269,8 @@ class MavlinkLink:
                 if message.get_srcComponent() != self._codec.vehicle[1]:
                     continue  # another component of the vehicle (a gimbal, a camera): not the autopilot
                 valid = True
+                if self._last_receive is not None and now - self._last_receive > self.config.heartbeat_timeout_s:
+                    self._awaiting_heartbeat = True  # after an outage, only a HEARTBEAT says what mode it is in
                 self._last_receive = now
                 self._seen[message.get_msgId()] = now
                 handler = self._HANDLERS.get(message.get_type())
@@ -273,6 +280,7 @@ class MavlinkLink:
 
     def _on_heartbeat(self, m, now: float) -> None:
         self._heartbeat = now
+        self._awaiting_heartbeat = False
         self._vehicle.target = self._codec.vehicle
         cls = FLAVOURS.get(m.autopilot)
         if cls is None:
@@ -315,8 +323,11 @@ class MavlinkLink:
             self._counts["nonfinite"] += 1
             return
         v = self._vehicle
-        v.position, v.velocity = position, velocity
         measured = self._time.to_clock(m.time_boot_ms, now)
+        if self._latest is not None and measured < self._latest.time:
+            self._counts["reordered"] += 1  # an older estimate overtaken by a newer one: keep the newer
+            return
+        v.position, v.velocity = position, velocity
         if v.yaw is not None:
             odometry = frames.odometry_from_ned(position, velocity, v.yaw)
             self._latest = OdometrySample(odometry, time=measured, received=now, landed=v.landed)
