@@ -178,6 +178,7 @@ def start_daemon(vehicle: Vehicle, tmp_path: Path, policy: str = "a1") -> Daemon
 def hil(tmp_path, request):
     """Start vehicles and daemons; stop them all at the end and show their logs if the test failed."""
     started: list[Process] = []
+    daemons: list[Daemon] = []
 
     class Hil:
         def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False) -> Vehicle:
@@ -188,9 +189,12 @@ def hil(tmp_path, request):
         def daemon(self, vehicle: Vehicle, policy: str = "a1") -> Daemon:
             d = start_daemon(vehicle, tmp_path, policy)
             started.append(d.process)
+            daemons.append(d)
             return d
 
     yield Hil()
+    for d in daemons:
+        d.console.close()  # a ZMQ context left to the garbage collector can hang pytest at exit
     for p in reversed(started):
         p.stop()
     report = getattr(request.node, "rep_call", None)
@@ -204,3 +208,42 @@ def pytest_runtest_makereport(item, call):
     outcome = yield
     rep = outcome.get_result()
     setattr(item, "rep_" + rep.when, rep)
+
+
+# -- link fault injection: a vehicle behind a UDP proxy (tests/hil/udp_proxy.py) -----------------------
+
+
+def start_vehicle_behind_proxy(protocol: str, log_dir: Path, seed: int = 0, **proxy_options):
+    """A MAVLink vehicle (udpin) with a UdpProxy in front of it: the daemon's [link] sends to the proxy
+    (udpout), which forwards both ways with whatever impairment a test switches on. (Vehicle, UdpProxy);
+    the caller stops both (the `proxied` fixture does)."""
+    from tests.hil.udp_proxy import UdpProxy
+
+    if protocol not in ("ardupilot", "px4"):
+        raise ValueError(f"{protocol}: the UDP proxy is for the MAVLink vehicles")
+    vehicle = start_vehicle(protocol, log_dir, seed)
+    vehicle_port = int(vehicle.link_section["address"].rsplit(":", 1)[1])
+    proxy = UdpProxy(vehicle_port, seed=seed, **proxy_options).start()
+    vehicle.link_section = {**vehicle.link_section, "address": f"udpout:127.0.0.1:{proxy.front_port}"}
+    return vehicle, proxy
+
+
+@pytest.fixture
+def proxied(tmp_path, request):
+    """`proxied(protocol, seed=0)` -> (Vehicle, UdpProxy): a vehicle behind a proxy, both stopped at the end
+    (the vehicle's log shown if the test failed). Start its daemon with the `hil` fixture as usual."""
+    started: list = []
+
+    def start(protocol: str, seed: int = 0, **proxy_options):
+        vehicle, proxy = start_vehicle_behind_proxy(protocol, tmp_path, seed, **proxy_options)
+        started.append((vehicle, proxy))
+        return vehicle, proxy
+
+    yield start
+    for vehicle, proxy in reversed(started):
+        proxy.stop()
+        vehicle.process.stop()
+    report = getattr(request.node, "rep_call", None)
+    if report is not None and report.failed:
+        for vehicle, proxy in started:
+            print(f"----- {vehicle.process.name} (proxy {proxy.counters()}) -----\n{vehicle.process.tail()}")

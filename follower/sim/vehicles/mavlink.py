@@ -70,6 +70,10 @@ STREAMS = {
 }
 POSITION_MESSAGES = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                      mavlink.MAVLINK_MSG_ID_HOME_POSITION}
+# Fault injection (`MavlinkVehicle.inject`, from the side channel): the odometry fault and its modes.
+ODOMETRY_FAULT_MODES = ("stop", "freeze")
+ODOMETRY_MESSAGES = (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+MAX_FAULT_S = 30.0
 
 
 # -- addresses ------------------------------------------------------------------------------------
@@ -262,6 +266,7 @@ class MavlinkVehicle:
         self.param_misses: Counter = Counter()
         self.setpoint: dict | None = None  # the last setpoint message, as received
         self.setpoint_time: float | None = None
+        self.odometry_fault: dict | None = None  # see inject(): mode, until, and the frozen messages
         self.handlers = {
             "HEARTBEAT": lambda msg, now: None,
             "COMMAND_LONG": self._on_command_long,
@@ -539,6 +544,14 @@ class MavlinkVehicle:
 
     def message(self, msgid: int, now: float):
         """The message `msgid` as it stands now, or None if the vehicle has nothing to say (no position)."""
+        fault = self.odometry_fault
+        if fault is not None and now >= fault["until"]:
+            fault = self.odometry_fault = None
+        if fault is not None:
+            if fault["mode"] == "stop" and msgid in POSITION_MESSAGES:
+                return None
+            if fault["mode"] == "freeze" and msgid in fault["frozen"]:
+                return fault["frozen"][msgid]
         if msgid in POSITION_MESSAGES and not self.has_position(now):
             return None
         if msgid == mavlink.MAVLINK_MSG_ID_HOME_POSITION and self.home is None:
@@ -806,6 +819,8 @@ class MavlinkVehicle:
             "statustext": list(self.statustexts),
             "params": {name: p.value for name, p in self.params.items()},
             "param_misses": dict(self.param_misses),
+            "odometry_fault": None if self.odometry_fault is None else
+            {k: v for k, v in self.odometry_fault.items() if k != "frozen"},
         }
 
     def pilot(self, mode: str) -> tuple[bool, str]:
@@ -817,6 +832,32 @@ class MavlinkVehicle:
 
     def mode_alias(self, name: str) -> str | None:
         raise NotImplementedError
+
+    def inject(self, fault: str, request: dict) -> tuple[bool, str]:
+        """A fault for the hardware-in-the-loop tests (the side channel's "fault" request); it ends by itself.
+
+        "freeze_odometry", {"seconds": S, "mode": "stop" | "freeze"}:
+        - "stop" (default): the estimator loses its position for S seconds: no LOCAL_POSITION_NED (nor
+          GLOBAL_POSITION_INT, HOME_POSITION), while ATTITUDE goes on. This is what both real autopilots
+          do with a failed or stuck estimator: ArduPilot sends LOCAL_POSITION_NED only while the EKF gives a
+          position (stamped with the time of sending, never replayed), PX4 only on a new estimator output.
+        - "freeze": ATTITUDE and LOCAL_POSITION_NED keep streaming at their rates with the contents and
+          time_boot_ms they had at the onset, as a wedged bridge or a stuck estimator that republishes its
+          last output would; only their time stamps show the daemon that they are old.
+        """
+        if fault != "freeze_odometry":
+            return False, f"unknown vehicle fault {fault!r}; one of freeze_odometry"
+        seconds, mode = request.get("seconds", 1.0), request.get("mode", "stop")
+        if not isinstance(seconds, (int, float)) or isinstance(seconds, bool) or not 0 < seconds <= MAX_FAULT_S:
+            return False, f"seconds must be a number in (0, {MAX_FAULT_S:g}], got {seconds!r}"
+        if mode not in ODOMETRY_FAULT_MODES:
+            return False, f"mode must be one of {', '.join(ODOMETRY_FAULT_MODES)}, got {mode!r}"
+        now = self.world.now()
+        frozen = {m: self.message(m, now) for m in ODOMETRY_MESSAGES} if mode == "freeze" else {}
+        self.odometry_fault = {"mode": mode, "since": now, "until": now + float(seconds),
+                               "frozen": {m: msg for m, msg in frozen.items() if msg is not None}}
+        log.info("vehicle fault: odometry %s for %g s", mode, seconds)
+        return True, f"odometry {'stopped' if mode == 'stop' else 'frozen'} for {seconds:g} s"
 
     # -- asyncio shell -----------------------------------------------------------------------------
 
