@@ -19,6 +19,7 @@ from follower.links.mavlink import frames
 from follower.links.mavlink.autopilots import PX4, ArduPilotCopter, Sequence, VehicleState
 from follower.links.mavlink.codec import Codec, mavlink
 from follower.links.mavlink.transport import Address, open_transport, parse_address
+from tests.sockets import free_port
 
 G = frames.GRAVITY
 LOCALHOST = "127.0.0.1"
@@ -238,10 +239,6 @@ class _Clock:
         return time.monotonic()
 
 
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind((LOCALHOST, 0))
-        return s.getsockname()[1]
 
 
 class Received:
@@ -277,7 +274,7 @@ async def _until(predicate, timeout: float = 2.0) -> None:
 def test_udpin_answers_the_last_sender():
     async def main():
         got = Received()
-        port = free_port()
+        port = free_port(socket.SOCK_DGRAM)
         transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
         task = asyncio.ensure_future(transport.run())
         peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -561,7 +558,7 @@ def test_ardupilot_flight():
     from follower.links.mavlink.link import MavlinkLink
     from follower.sim.vehicles.ardupilot import SimArduCopter
 
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     settings = config(address=f"udpin:{LOCALHOST}:{port}", autopilot="ardupilot", takeoff_climb_mps=1.0)
     link = MavlinkLink(settings, _Clock())
 
@@ -667,7 +664,7 @@ def test_ardupilot_reports_a_pilot_mode_switch_at_once():
     from follower.links.mavlink.link import MavlinkLink
     from follower.sim.vehicles.ardupilot import SimArduCopter
 
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{port}"), _Clock())
 
     async def main(vehicle: SimVehicle):
@@ -693,7 +690,7 @@ def test_px4_flight():
     from follower.links.mavlink.link import MavlinkLink
     from follower.sim.vehicles.px4 import SimPX4
 
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     link = MavlinkLink(config(address=f"udpout:{LOCALHOST}:{port}", autopilot="px4", takeoff_altitude_m=1.2), _Clock())
 
     async def main(vehicle: SimVehicle):
@@ -759,7 +756,7 @@ def test_a_vehicle_of_another_autopilot_than_configured_is_never_commanded():
     from follower.links.mavlink.link import MavlinkLink
     from follower.sim.vehicles.ardupilot import SimArduCopter
 
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{port}", autopilot="px4"), _Clock())
     assert isinstance(link, Link)
 
@@ -795,7 +792,7 @@ def test_a_vehicle_of_another_autopilot_than_configured_is_never_commanded():
 def test_health_before_any_vehicle():
     from follower.links.mavlink.link import MavlinkLink
 
-    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{free_port()}"), _Clock())
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{free_port(socket.SOCK_DGRAM)}"), _Clock())
     h = link.health(time.monotonic())
     assert h.connection.value == "connecting" and not h.accepts_commands and "no HEARTBEAT" in h.reason
     assert link.latest() is None

@@ -19,15 +19,12 @@ import pytest
 from follower.links.bebop.codec import ArNetwork, CommandReceived
 from follower.links.bebop.discovery import HandshakeRequest, parse_response
 from follower.sim.vehicles.world import TruthClient
+from tests.sockets import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPARROT = ROOT / ".peers/pyparrot/bin/python"
 
 
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(predicate, timeout: float, step: float = 0.05, what: str = "condition"):

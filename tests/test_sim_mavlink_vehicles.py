@@ -31,6 +31,7 @@ from follower.sim.vehicles.ardupilot import SimArduCopter  # noqa: E402
 from follower.sim.vehicles.mavlink import parse_address, quaternion_from_euler  # noqa: E402
 from follower.sim.vehicles.px4 import SimPX4  # noqa: E402
 from follower.sim.vehicles.world import TruthClient, VehicleWorld  # noqa: E402
+from tests.sockets import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 MAVSDK_PYTHON = ROOT / ".peers" / "mavsdk" / "bin" / "python"
@@ -603,10 +604,6 @@ def test_connection_strings_are_checked():
 # -- over a real socket, `follower sim vehicle` in its own process -------------------------------------
 
 
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class VehicleProcess:
@@ -683,7 +680,7 @@ def wait_truth(vehicle: VehicleProcess, predicate, timeout: float, what: str) ->
 
 
 def test_ardupilot_process_over_udp_streams_flies_and_obeys_the_pilot():
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     vehicle = VehicleProcess("ardupilot", f"udpin:127.0.0.1:{port}")
     try:
         link = Link(socket.socket(socket.AF_INET, socket.SOCK_DGRAM), ("127.0.0.1", port))
@@ -778,7 +775,7 @@ def test_the_vehicle_command_refuses_bad_arguments_in_one_line(args, message):
 def test_mavsdk_connects_reads_telemetry_arms_and_flies_both_vehicles_in_offboard():
     runs = {}
     for protocol in ("ardupilot", "px4"):
-        port = free_port()
+        port = free_port(socket.SOCK_DGRAM)
         vehicle = VehicleProcess(protocol, f"udpout:127.0.0.1:{port}")
         peer = subprocess.Popen([str(MAVSDK_PYTHON), str(ROOT / "tests" / "peers" / "mavsdk_fly.py"),
                                  "--url", f"udpin://127.0.0.1:{port}"], cwd=ROOT, stdout=subprocess.PIPE,

@@ -22,6 +22,7 @@ from follower.config import ConfigError, StreamVideo, parse_config
 from follower.core.io import Connection, FrameSource
 from follower.core.types import IMAGE_SHAPE
 from follower.video.stream import StreamSource, _StreamTime
+from tests.sockets import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ROOT / "scripts" / "rtsp_server.py"
@@ -58,10 +59,6 @@ class MonotonicClock:
         return time.monotonic()
 
 
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def read_line(stream, timeout: float) -> bytes:

@@ -19,16 +19,13 @@ import pytest
 
 from follower.daemon.console import ConsoleClient, ConsoleTimeout
 from follower.sim.vehicles.world import TruthClient
+from tests.sockets import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 FOLLOWER = [sys.executable, "-m", "follower.cli"]
 PROTOCOLS = ("ardupilot", "px4", "bebop")
 
 
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
