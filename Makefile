@@ -21,8 +21,9 @@ system-deps:
 peers:
 	@bash scripts/peers.sh
 
+# --force: `follower demo` does not replace an earlier run's runs/demo/ without it.
 demo: $(STAMP) system-deps
-	$(VENV)/bin/follower demo
+	$(VENV)/bin/follower demo --force
 
 test: $(STAMP) system-deps peers
 	$(VENV)/bin/python -m pytest -q

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from follower.commands.args import Parser, check_outputs
 
 # Modules with a `register(subparsers)` function, in the order their commands are listed.
 COMMAND_MODULES = (
@@ -25,7 +28,7 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="follower", description=__doc__.splitlines()[0])
+    parser = Parser(prog="follower", description=__doc__.splitlines()[0])  # sub-parsers inherit its class
     parser.add_argument("--version", action="version", version=f"follower {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
@@ -40,13 +43,28 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Bad arguments: one line and exit 2 (follower.commands.args). An exception no handler expected:
+    one line and exit 1, not a traceback (FOLLOWER_TRACEBACK=1 shows it, for a bug report)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a usage error (2), --help or --version (0): returned, as every other outcome
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        refused = check_outputs(parser, args)
+        if refused:
+            print(refused, file=sys.stderr)
+            return 2
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if os.environ.get("FOLLOWER_TRACEBACK"):
+            raise
+        detail = " ".join(str(exc).split()) or "no message"
+        print(f"error: {detail} ({type(exc).__name__}; FOLLOWER_TRACEBACK=1 shows where)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -305,7 +305,7 @@ def test_cli_reads_endpoints_from_config(served, tmp_path, capsys):
     cfg = tmp_path / "f.toml"
     cfg.write_text(f'[console]\ncommand = "{served.server.command_endpoint}"\nstatus = "{served.server.status_endpoint}"\n')
     assert main(["console", "status", "--config", str(cfg)]) == 0
-    assert main(["console", "status", "--config", str(tmp_path / "missing.toml")]) == 1
+    assert main(["console", "status", "--config", str(tmp_path / "missing.toml")]) == 2  # a bad argument
     assert "no such file" in capsys.readouterr().err
 
 

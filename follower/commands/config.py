@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import sys
 
+from follower.commands.args import InputFile
+
 
 def register(sub) -> None:
     p = sub.add_parser("config", help="check or show a configuration file")
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     check = csub.add_parser("check", help="validate FILE; exit 2 naming the bad key if it is invalid")
-    check.add_argument("file")
+    check.add_argument("file", type=InputFile())
     check.set_defaults(handler=_check)
     show = csub.add_parser("show", help="print FILE with every default filled in, as JSON")
-    show.add_argument("file")
+    show.add_argument("file", type=InputFile())
     show.set_defaults(handler=_show)
 
 
@@ -39,6 +41,12 @@ def _check(args) -> int:
             camera_class(config.video.kind)
     except PluginError as exc:
         print(f"error: {args.file}: {exc}", file=sys.stderr)
+        return 2
+    from follower.daemon.flightlog import log_dir_problem
+
+    problem = log_dir_problem(config.log.dir)  # `follower run` would exit 2 on it
+    if problem is not None:
+        print(f"error: {args.file}: log.dir {config.log.dir}: {problem}", file=sys.stderr)
         return 2
     print(f"{args.file}: ok")
     return 0

@@ -17,7 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import math
 from pathlib import Path
+
+from follower.commands.args import TIMEOUT, Endpoint, InputDir, InputFile, OutputDir, count, simple_name
+from follower.core.jsonable import dumps, to_json
 
 ACTIONS = {
     "status": "the daemon's state, policy, faults and input ages",
@@ -43,12 +47,13 @@ def register(sub) -> None:
     p = sub.add_parser("console", help="talk to a running daemon (status, use, engage, hold, land, watch, keys)",
                        description=__doc__.split("\n\n")[0])
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--config", metavar="FILE", help="daemon config whose [console] section names the endpoints")
-    common.add_argument("--endpoint", metavar="EP", help="command (REP) endpoint, e.g. tcp://127.0.0.1:5555")
-    common.add_argument("--status-endpoint", metavar="EP", help="status (PUB) endpoint, for watch")
-    common.add_argument("--timeout", type=float, default=2.0, metavar="S", help="seconds to wait for the daemon (default 2)")
-    common.add_argument("--keys", metavar="DIR", help="CURVE key folder from `follower console keys`")
-    common.add_argument("--client", default="client", metavar="NAME", help="client key name in --keys (default client)")
+    common.add_argument("--config", metavar="FILE", type=InputFile(), help="daemon config whose [console] section names the endpoints")
+    common.add_argument("--endpoint", metavar="EP", type=Endpoint(), help="command (REP) endpoint, e.g. tcp://127.0.0.1:5555")
+    common.add_argument("--status-endpoint", metavar="EP", type=Endpoint(), help="status (PUB) endpoint, for watch")
+    common.add_argument("--timeout", type=TIMEOUT, default=2.0, metavar="S",
+                        help="seconds to wait for the daemon, above 0 and at most 3600 (default 2)")
+    common.add_argument("--keys", metavar="DIR", type=InputDir(), help="CURVE key folder from `follower console keys`")
+    common.add_argument("--client", default="client", metavar="NAME", type=simple_name, help="client key name in --keys (default client)")
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     for name, help_text in {**ACTIONS, **VEHICLE}.items():
         a = csub.add_parser(name, help=help_text, parents=[common])
@@ -59,11 +64,11 @@ def register(sub) -> None:
             a.add_argument("value", metavar="VALUE", help="a JSON number, true/false, or text")
         a.set_defaults(handler=_request)
     w = csub.add_parser("watch", help="print the status stream, one JSON line per message", parents=[common])
-    w.add_argument("--count", type=int, metavar="N", help="exit after N messages (with --timeout: exit 1 if silent)")
+    w.add_argument("--count", type=count(), metavar="N", help="exit after N messages (with --timeout: exit 1 if silent)")
     w.set_defaults(handler=_watch)
     k = csub.add_parser("keys", help="generate server and client CURVE key pairs")
-    k.add_argument("--out", required=True, metavar="DIR", help="folder for the keys (authorized client keys go in DIR/authorized)")
-    k.add_argument("--client", default="client", metavar="NAME", help="client key name (default client)")
+    k.add_argument("--out", required=True, metavar="DIR", type=OutputDir(), help="folder for the keys (authorized client keys go in DIR/authorized)")
+    k.add_argument("--client", default="client", metavar="NAME", type=simple_name, help="client key name (default client)")
     k.add_argument("--force", action="store_true", help="replace an existing server key (its clients lose access)")
     k.set_defaults(handler=_keys)
 
@@ -99,9 +104,13 @@ def _settings(args):
 
 
 def _value(text: str):
+    """A JSON number, true/false or string; anything else (NaN, Infinity, lists) is sent as text,
+    so the request stays strict JSON and the daemon names the bad value."""
     try:
         value = json.loads(text)
     except ValueError:
+        return text
+    if isinstance(value, float) and not math.isfinite(value):
         return text
     return value if isinstance(value, (int, float, bool, str)) else text
 
@@ -127,7 +136,7 @@ def _request(args) -> int:
             return _fail(str(exc))
     if not reply.get("ok", False):
         return _fail(str(reply.get("error", reply)))
-    print(json.dumps(reply, indent=2))
+    print(to_json(reply, indent=2))
     return 0
 
 
@@ -152,7 +161,7 @@ def _watch(args) -> int:
                 continue
             warned = False
             seen += 1
-            print(json.dumps(status, separators=(",", ":")), flush=True)
+            print(dumps(status).decode(), flush=True)
     return 0
 
 

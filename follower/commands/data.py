@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import sys
+
+from follower.commands.args import InputPath, Number, OutputFile, add_force, seconds
 
 
 def register(sub) -> None:
@@ -14,8 +17,9 @@ def register(sub) -> None:
         description="Convert the authors' ROS 1 bags into the dataset schema: one session per bag, one sample "
         "per camera frame, other topics matched by nearest record time. See docs/import-bags.md.",
     )
-    imp.add_argument("source", metavar="DIR", help="directory holding *.bag files, or one .bag file")
-    imp.add_argument("--out", required=True, help="dataset file to write (HDF5), written atomically")
+    imp.add_argument("source", metavar="DIR", type=InputPath(), help="directory holding *.bag files, or one .bag file")
+    imp.add_argument("--out", required=True, type=OutputFile(), help="dataset file to write (HDF5), written atomically")
+    add_force(imp, "--out")
     imp.add_argument(
         "--test-sessions",
         default=None,
@@ -23,15 +27,15 @@ def register(sub) -> None:
         help="comma-separated session numbers (as the bag names carry them) or names for the test split; "
         "default: the paper's 3,4,6,15 when the bag names carry numbers; 'none' for no test split",
     )
-    imp.add_argument("--max-gap", type=float, default=0.1, metavar="S",
+    imp.add_argument("--max-gap", type=seconds(0, 10), default=0.1, metavar="S",
                      help="drop a frame whose nearest motion-capture message is farther than S seconds (0.1)")
-    imp.add_argument("--max-odom-gap", type=float, default=0.25, metavar="S",
+    imp.add_argument("--max-odom-gap", type=seconds(0, 10), default=0.25, metavar="S",
                      help="the same for the ~5 Hz /bebop/odom (0.25)")
     imp.add_argument("--odom-match", choices=("nearest", "held"), default="nearest",
                      help="match /bebop/odom by nearest record time (as the paper) or hold the latest (as in flight)")
     imp.add_argument("--mocap-twist-frame", choices=("auto", "world", "body"), default="auto",
                      help="frame of the /bebop/mocap_odom twist; auto: child_frame_id rule of REP-103 (auto)")
-    imp.add_argument("--head-yaw-offset", type=float, default=0.0, metavar="RAD",
+    imp.add_argument("--head-yaw-offset", type=Number(float, -math.pi, math.pi, "rad"), default=0.0, metavar="RAD",
                      help="added to the head's yaw, for a head rigid body not facing along x (0)")
     imp.add_argument("--no-progress", action="store_true", help="no progress bar")
     imp.set_defaults(handler=_import_bags)

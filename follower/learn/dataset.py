@@ -11,21 +11,38 @@
 
 Writing is atomic: sessions stream into `<out>.partial` and the file is renamed into place only when
 every session is written, so an interrupted writer leaves either a complete file or none.
+
+Integrity: every array is stored with HDF5's fletcher32 filter (each chunk carries a checksum that
+HDF5 checks on every read), the file uses the HDF5 1.10 format, whose metadata (superblock, object
+headers, chunk indexes) carry checksums too, and each group's attributes carry a CRC-32 of their
+values (attrs_crc32; string attributes live in a heap that has no checksum of its own). A flipped bit
+is then a DatasetError naming the session, never silently different data. Files written before this
+(no checksums) still read; `Dataset.checksummed` says False and the commands say so. Non-finite
+values are refused on write and on read, naming the session and the array.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from follower.core.jsonable import to_json
 from follower.core.types import IMAGE_SHAPE
 
 SCHEMA_VERSION = 1
+# The standard unseen-user test set (docs/learning.md) is generated with this seed, kept for testing:
+#   follower sim acquire --users 12 --minutes 1 --seed 9001 --test-sessions 0 --out data/test-users.h5
+# Training refuses a file made with it, so no model ever sees those people.
+TEST_SEED = 9001
+ATTRS_CRC = "attrs_crc32"  # the attribute holding a group's attribute checksum
+# Checksums per chunk (fletcher32) and in the metadata (the 1.10 format; HDF5 >= 1.10 reads it).
+LIBVER = ("v110", "latest")
 
 # name -> (trailing shape, dtype)
 FIELDS: dict[str, tuple[tuple[int, ...], np.dtype]] = {
@@ -74,13 +91,49 @@ class Session:
                 raise ValueError(f"session {self.name}: {name} has shape {a.shape}, expected {(n, *shape)}")
             if a.dtype != dtype:
                 raise ValueError(f"session {self.name}: {name} has dtype {a.dtype}, expected {dtype}")
+            bad = non_finite_row(a)
+            if bad is not None:
+                raise ValueError(f"session {self.name}: {name} holds a NaN or infinite value (row {bad})")
+
+
+def non_finite_row(a: np.ndarray) -> int | None:
+    """The first row of a float array holding a NaN or an infinity, or None."""
+    if a.dtype.kind != "f" or not len(a):
+        return None
+    finite = np.isfinite(a).reshape(len(a), -1).all(axis=1)
+    return None if finite.all() else int(np.argmin(finite))
+
+
+def _canonical(value) -> bytes:
+    """Bytes of an attribute's value as h5py reads it back, for the attributes' CRC."""
+    if isinstance(value, str):
+        return b"s" + value.encode("utf-8", "surrogatepass")
+    if isinstance(value, bytes):
+        return b"b" + value
+    a = np.asarray(value)
+    if a.dtype == object:
+        return b"o" + repr(a.tolist()).encode()
+    return a.dtype.str.encode() + repr(a.shape).encode() + a.tobytes()
+
+
+def attrs_crc(attrs) -> int:
+    """CRC-32 over a group's attributes (names and values), ATTRS_CRC itself excluded."""
+    crc = 0
+    for key in sorted(k for k in attrs.keys() if k != ATTRS_CRC):
+        crc = zlib.crc32(key.encode() + b"\0" + _canonical(attrs[key]) + b"\0", crc)
+    return crc
+
+
+def _seal(attrs) -> None:
+    # Computed from the values read back, so the reader's canonical form matches by construction.
+    attrs[ATTRS_CRC] = np.uint32(attrs_crc(attrs))
 
 
 def _attr_value(v):
     """HDF5 attributes hold scalars, strings and arrays; anything else is stored as JSON."""
     if isinstance(v, (str, int, float, bool, np.integer, np.floating, np.ndarray)):
         return v
-    return json.dumps(v)
+    return to_json(v)
 
 
 def write_dataset(path: str | Path, sessions: Iterable[Session], attrs: dict | None = None) -> Path:
@@ -89,19 +142,21 @@ def write_dataset(path: str | Path, sessions: Iterable[Session], attrs: dict | N
     path = Path(path)
     partial = path.with_name(path.name + ".partial")
     try:
-        with h5py.File(partial, "w") as f:
+        with h5py.File(partial, "w", libver=LIBVER) as f:
             f.attrs["schema_version"] = SCHEMA_VERSION
             for k, v in (attrs or {}).items():
                 f.attrs[k] = _attr_value(v)
+            _seal(f.attrs)
             for s in sessions:
                 s.validate()
                 g = f.create_group(s.name)
                 for name in FIELDS:
                     a = getattr(s, name)
-                    chunks = (min(len(a), 256), *a.shape[1:]) if len(a) else None
-                    g.create_dataset(name, data=a, chunks=chunks)
+                    chunks = (max(1, min(len(a), 256)), *a.shape[1:])
+                    g.create_dataset(name, data=a, chunks=chunks, fletcher32=True)
                 for k, v in s.attrs.items():
                     g.attrs[k] = _attr_value(v)
+                _seal(g.attrs)
         os.replace(partial, path)
     except OSError as exc:
         partial.unlink(missing_ok=True)
@@ -112,8 +167,22 @@ def write_dataset(path: str | Path, sessions: Iterable[Session], attrs: dict | N
     return path
 
 
+# What HDF5 raises on a damaged file: a failed checksum or filter is an OSError; damaged structures
+# can surface as the others.
+_CORRUPT = (OSError, KeyError, RuntimeError, ValueError, TypeError, UnicodeDecodeError)
+
+
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    if "checksum" in text.lower() or "filter returned failure" in text.lower():
+        return f"checksum mismatch, the file is corrupt ({text})"
+    return f"corrupt or unreadable ({type(exc).__name__}: {text})"
+
+
 class Dataset:
-    """A validated, read-only view of a dataset file. Arrays load on demand."""
+    """A validated, read-only view of a dataset file. Arrays load on demand; every read is checked
+    (checksums where the file has them, finite values always) and fails with a DatasetError that
+    names the session."""
 
     def __init__(self, path: str | Path):
         h5py = _h5py()
@@ -122,7 +191,7 @@ class Dataset:
             raise DatasetError(f"{self.path}: no such file")
         try:
             self._file = h5py.File(self.path, "r")
-        except OSError as exc:
+        except _CORRUPT as exc:
             raise DatasetError(f"{self.path}: not a readable HDF5 file (corrupt or truncated?): {exc}") from None
         try:
             self._validate()
@@ -131,56 +200,95 @@ class Dataset:
             raise
 
     def _validate(self) -> None:
-        version = self._file.attrs.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise DatasetError(f"{self.path}: schema_version {version!r}, expected {SCHEMA_VERSION}")
-        if not self.sessions:
-            raise DatasetError(f"{self.path}: holds no sessions")
-        for name in self.sessions:
-            g = self._file[name]
-            n = None
-            for key, (shape, dtype) in FIELDS.items():
-                if key not in g:
-                    raise DatasetError(f"{self.path}: session {name} lacks dataset {key!r}")
-                d = g[key]
-                n = d.shape[0] if n is None else n
-                if d.shape != (n, *shape) or d.dtype != dtype:
-                    raise DatasetError(
-                        f"{self.path}: {name}/{key} is {d.shape} {d.dtype}, expected {(n, *shape)} {dtype}"
-                    )
+        where = "the file's attributes"
+        try:
+            version = self._file.attrs.get("schema_version")
+            if version != SCHEMA_VERSION:
+                raise DatasetError(f"{self.path}: schema_version {version!r}, expected {SCHEMA_VERSION}")
+            self._check_attrs(self._file.attrs, where)
+            where = "the list of sessions"
+            self._sessions = sorted(self._file.keys())
+            if not self._sessions:
+                raise DatasetError(f"{self.path}: holds no sessions")
+            self.checksummed = ATTRS_CRC in self._file.attrs
+            for name in self._sessions:
+                where = f"session {name}"
+                g = self._file[name]
+                self._check_attrs(g.attrs, where)
+                n = None
+                for key, (shape, dtype) in FIELDS.items():
+                    if key not in g:
+                        raise DatasetError(f"{self.path}: session {name} lacks dataset {key!r}")
+                    d = g[key]
+                    n = d.shape[0] if n is None else n
+                    if d.shape != (n, *shape) or d.dtype != dtype:
+                        raise DatasetError(
+                            f"{self.path}: {name}/{key} is {d.shape} {d.dtype}, expected {(n, *shape)} {dtype}"
+                        )
+                    self.checksummed = self.checksummed and d.fletcher32
+        except _CORRUPT as exc:
+            raise DatasetError(f"{self.path}: {where}: {_why(exc)}") from None
+
+    def _check_attrs(self, attrs, where: str) -> None:
+        stored = attrs.get(ATTRS_CRC)
+        if stored is not None and int(stored) != attrs_crc(attrs):
+            raise DatasetError(f"{self.path}: {where}: attribute checksum mismatch, the file is corrupt")
+
+    def integrity_note(self) -> str | None:
+        """One line for a file written without checksums (before they were added), else None."""
+        if self.checksummed:
+            return None
+        return (f"{self.path}: written without checksums (an older follower): corruption cannot be detected; "
+                "NaN and infinite values still are")
 
     @property
     def sessions(self) -> list[str]:
-        return sorted(self._file.keys())
+        return list(self._sessions)
 
     @property
     def attrs(self) -> dict:
-        return dict(self._file.attrs)
+        try:
+            return {k: v for k, v in self._file.attrs.items() if k != ATTRS_CRC}
+        except _CORRUPT as exc:
+            raise DatasetError(f"{self.path}: the file's attributes: {_why(exc)}") from None
 
     def __len__(self) -> int:
-        return sum(self._file[s]["t"].shape[0] for s in self.sessions)
+        return sum(self.session_length(s) for s in self.sessions)
 
     def session_length(self, name: str) -> int:
-        return self._file[name]["t"].shape[0]
+        return self._file[name]["t"].shape[0]  # checked by _validate
 
     def read(self, name: str, key: str, index=slice(None)) -> np.ndarray:
-        """One array (or rows of it) of one session; errors name the file."""
+        """One array (or rows of it) of one session; errors name the file and the session. A NaN or
+        an infinity (a label, a pose, a time) is refused: nothing downstream can use it."""
         try:
-            return self._file[name][key][index]
-        except (OSError, KeyError) as exc:
-            raise DatasetError(f"{self.path}: cannot read {name}/{key}: {exc}") from None
+            a = self._file[name][key][index]
+        except _CORRUPT as exc:
+            raise DatasetError(f"{self.path}: session {name}: cannot read {key}: {_why(exc)}") from None
+        bad = non_finite_row(np.atleast_1d(a))
+        if bad is not None:
+            raise DatasetError(f"{self.path}: session {name}: {key} holds a NaN or infinite value "
+                               f"(row {bad} of those read); fix or drop the session")
+        return a
 
     def session(self, name: str) -> Session:
         arrays = {key: self.read(name, key) for key in FIELDS}
-        return Session(name=name, attrs=dict(self._file[name].attrs), **arrays)
+        try:
+            attrs = {k: v for k, v in self._file[name].attrs.items() if k != ATTRS_CRC}
+        except _CORRUPT as exc:
+            raise DatasetError(f"{self.path}: session {name}: {_why(exc)}") from None
+        return Session(name=name, attrs=attrs, **arrays)
 
     def __iter__(self) -> Iterator[Session]:
         return (self.session(s) for s in self.sessions)
 
     def test_sessions(self) -> list[str]:
         value = self._file.attrs.get("test_sessions", "[]")
-        names = json.loads(value) if isinstance(value, str) else list(value)
-        return [n for n in names if n in self._file]
+        try:
+            names = json.loads(value) if isinstance(value, str) else list(value)
+        except ValueError:
+            raise DatasetError(f"{self.path}: attribute test_sessions is not a JSON list: {value!r}") from None
+        return [n for n in names if n in self._sessions]
 
     def close(self) -> None:
         self._file.close()

@@ -10,13 +10,13 @@ an examples sheet and a JSON of statistics for docs/dataset.md. Errors reading t
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from follower.core.jsonable import to_json
 from follower.core.types import CONTROL_FIELDS
 from follower.learn.dataset import Dataset, DatasetError
 from follower.sim.state import project, projected_radius_px
@@ -304,6 +304,6 @@ def make_card(path, out_dir) -> list[Path]:
         stats = statistics(ds, L)
         written = [histograms(L, img / "dataset_hist.png"), examples(ds, L, img / "dataset_examples.png")]
     stats_path = img / "dataset_stats.json"
-    stats_path.write_text(json.dumps(stats, indent=1) + "\n")
+    stats_path.write_text(to_json(stats, indent=1) + "\n")
     written.append(stats_path)
     return written
