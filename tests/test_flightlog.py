@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from follower.core.supervisor import State, Transition
-from follower.daemon.flightlog import FRAME, TICK, TRANSITION, FlightLog, FlightReader, flight_path, read_flight
+from follower.daemon.flightlog import ANNOTATIONS, FRAME, TICK, TRANSITION, FlightLog, FlightReader, flight_path, read_flight
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -93,12 +93,13 @@ def test_mcap_reader_sees_json_channels_with_schemas(tmp_path):
         reader = make_reader(f)
         summary = reader.get_summary()
         channels = {c.topic: c for c in summary.channels.values()}
-        assert set(channels) == {TICK, TRANSITION, FRAME}
+        assert set(channels) == {TICK, TRANSITION, FRAME, ANNOTATIONS}
         for c in channels.values():
             schema = summary.schemas[c.schema_id]
             assert c.message_encoding == "json" and schema.encoding == "jsonschema"
             json.loads(schema.data)
         assert summary.schemas[channels[FRAME].schema_id].name == "foxglove.CompressedImage"
+        assert summary.schemas[channels[ANNOTATIONS].schema_id].name == "foxglove.ImageAnnotations"
         assert summary.statistics.channel_message_counts[channels[TICK].id] == 20
         image = next(json.loads(m.data) for _, c, m in reader.iter_messages(topics=[FRAME]))
         assert image["format"] == "jpeg" and set(image["timestamp"]) == {"sec", "nsec"}
@@ -219,5 +220,5 @@ def test_bad_frames_and_odd_values_do_not_break_the_log(tmp_path):
         log.tick({"tick": 2}, frame_for(2), 2)
     assert log.frames_skipped == 2
     messages = list(read_flight(path))
-    assert [topic for topic, _, _ in messages] == [TICK, TICK, TICK, FRAME]
+    assert [topic for topic, _, _ in messages] == [TICK, TICK, TICK, FRAME, ANNOTATIONS]
     assert messages[0][2]["obj"].startswith("<object object")

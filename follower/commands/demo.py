@@ -12,23 +12,30 @@ commands overlaid).
 from __future__ import annotations
 
 import asyncio
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from follower.commands.args import SEED, InputDir, OutputDir, add_force, seconds
+from follower.core.jsonable import to_json
+
 SEGMENTS = ("a1", "a2", "a3")
+OUTPUTS = ("summary.json", "flight.mcap", "camera.mp4")
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="fly the simulated demo: A1, then A2, then A3, through the console")
-    p.add_argument("--duration", type=float, default=72.0, help="seconds of flight (split among A1, A2, A3)")
-    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="folder for summary.json, flight.mcap, camera.mp4")
-    p.add_argument("--policies", type=Path, default=Path("policies"), help="folder holding a1/, a2/, a3/")
-    p.add_argument("--seed", type=int, default=0)
+    # At least 6 s: two per approach, the first second passive; at most an hour of simulated flight.
+    p.add_argument("--duration", type=seconds(6.0, 3600.0, above=False), default=72.0,
+                   help="seconds of flight (split among A1, A2, A3)")
+    p.add_argument("--out", type=OutputDir(*OUTPUTS), default="runs/demo",
+                   help="folder for summary.json, flight.mcap, camera.mp4")
+    p.add_argument("--policies", type=InputDir(), default="policies", help="folder holding a1/, a2/, a3/")
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of a virtual one")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
+    add_force(p, "outputs in --out")
     p.set_defaults(handler=run)
 
 
@@ -85,26 +92,11 @@ class Recorder:
 
 
 def overlay(image: np.ndarray, record) -> np.ndarray:
-    """The 108x60 camera frame at 4x, with the approach, state and command drawn on it."""
-    import cv2
+    """The 108x60 camera frame at 4x, with the approach, state, estimated head and command drawn on it
+    (the same overlay the flight log and the live view carry as /annotations)."""
+    from follower.daemon.overlay import draw
 
-    big = cv2.resize(image[:, :, ::-1], (432, 240), interpolation=cv2.INTER_NEAREST)
-    colour = (80, 220, 80) if record.state == "engaged" else (60, 160, 255)
-    cv2.putText(big, f"{record.policy.upper()}  {record.state}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
-    if record.pose is not None:  # the estimated head position
-        from follower.sim.state import project
-
-        uv = project(np.array(record.pose[:3]))
-        if uv is not None:
-            cv2.circle(big, (int(uv[0] * 4), int(uv[1] * 4)), 10, (255, 255, 0), 1, cv2.LINE_AA)
-    if record.command is not None:
-        ax, ay, vz, wz = record.command
-        centre = (216, 200)
-        # Forward acceleration up, leftward acceleration left, as seen from behind the drone.
-        tip = (int(centre[0] - 40 * ay), int(centre[1] - 40 * ax))
-        cv2.arrowedLine(big, centre, tip, (0, 255, 255), 2, cv2.LINE_AA, tipLength=0.3)
-        cv2.putText(big, f"vz {vz:+.2f}  wz {wz:+.2f}", (6, 232), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    return big
+    return draw(image, record, scale=4)
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
@@ -130,9 +122,6 @@ def run(args) -> int:
     from follower.policy.registry import load_policies
     from follower.sim.devices import simulated_world
 
-    if args.duration < 6.0:
-        print("error: --duration must be at least 6 s (three approaches)", file=sys.stderr)
-        return 2
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         policies = load_policies(args.policies, list(SEGMENTS))
@@ -177,7 +166,7 @@ def run(args) -> int:
     stats, operator = asyncio.run(main())
     summary = recorder.summary(stats, daemon.period)
     summary["operator"] = [{"t": round(t, 3), "request": req, "reply": rep.get("message", rep)} for t, req, rep in operator.replies]
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (args.out / "summary.json").write_text(to_json(summary, indent=2) + "\n")
     if recorder.frames:
         write_video(args.out / "camera.mp4", recorder.frames, config.daemon.rate_hz)
 

@@ -10,13 +10,16 @@ import asyncio
 import logging
 import sys
 
+from follower.commands.args import SEED, InputFile, seconds
+
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run the control daemon (starts passive; engage from the console)")
-    p.add_argument("--config", required=True, help="TOML configuration (see configs/)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (tests)")
-    p.add_argument("--seed", type=int, default=0, help="simulated world seed (video and link kind 'sim')")
+    p.add_argument("--config", required=True, type=InputFile(), help="TOML configuration (see configs/)")
+    p.add_argument("--duration", type=seconds(0, 1e7), default=None, help="stop after this many seconds (tests)")
+    p.add_argument("--seed", type=SEED, default=0, help="simulated world seed (video and link kind 'sim')")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--live", action="store_true", help="stream the live view to Foxglove (as [live] enabled = true)")
     p.set_defaults(handler=run)
 
 
@@ -55,14 +58,26 @@ def run(args) -> int:
         camera, link = open_devices(config, clock, args.seed)
     except (PluginError, ValueError, OSError) as exc:
         return fail(f"{args.config}: {exc}")
-    path = flight_path(config.log.dir)
-    flight_log = FlightLog(path, frames=config.log.frames)
-    notifier = Notifier.from_env()
-    daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log, notifier=notifier)
-    logging.getLogger("follower").info("flight log %s", path)
     try:
+        path = flight_path(config.log.dir)
+        flight_log = FlightLog(path, frames=config.log.frames)
+    except OSError as exc:  # FlightLog removes a file it could not start
+        return fail(f"{args.config}: log.dir {config.log.dir}: cannot write flight logs there: {exc.strerror or exc}")
+    live = None
+    try:
+        if args.live or config.live.enabled:
+            from follower.daemon.live import LiveView
+
+            live = LiveView(config.live)
+        notifier = Notifier.from_env()
+        daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log, live=live, notifier=notifier)
+        logging.getLogger("follower").info("flight log %s", path)
         stats = asyncio.run(run_daemon(daemon, config, notifier=notifier, duration=args.duration))
-    except OSError as exc:  # e.g. the console's port is taken
+    except OSError as exc:  # e.g. the console's or the live view's port is taken
+        if flight_log.ticks == 0:
+            flight_log.discard()  # a failed start leaves no empty flight log behind
+        if live is not None:
+            live.abandon()
         return fail(f"cannot start: {exc}")
     logging.getLogger("follower").info("stopped after %d ticks, %d deadline misses", stats.ticks, stats.deadline_misses)
     return 0

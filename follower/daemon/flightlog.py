@@ -1,11 +1,5 @@
-"""The flight log: one MCAP file per flight, JSON channels with JSON schemas (Foxglove shows them).
-
-Channels:
-
-- /tick        every tick: the caller's record (times and ages of the inputs, the policy's raw and
-               intermediate outputs, the fenced command, supervisor state and reasons, active policy).
-- /transition  supervisor transitions (time, source, target, reason).
-- /frame       the 108x60 RGB frame as foxglove.CompressedImage (JPEG), when frames=True.
+"""The flight log: one MCAP file per flight, the channels of follower.daemon.topics (JSON messages with
+JSON schemas, which Foxglove shows; the live view carries the same ones).
 
 Crash safety: messages collect in an in-memory chunk; every `flush_interval` of log time (or
 `chunk_bytes` of payload) the chunk is compressed and written to the file straight away (the
@@ -14,8 +8,10 @@ written). A SIGKILL therefore loses at most the chunk in progress; the summary a
 `close()` writes are then missing, and `read_flight` reads such a file up to its last complete
 chunk. (A power cut can lose what the OS had not yet written; fsync=True syncs every chunk.)
 
-Write errors (a full disk) raise OSError from tick(); the caller decides whether flying on without
-a log is acceptable.
+A FlightLog itself is synchronous: a write error (a full disk, EIO, a read-only remount, the file
+deleted) raises OSError from write()/tick(). The daemon never calls it from the tick: it hands the
+encoded messages to an Outlet (follower.daemon.outlet), whose thread writes them and which turns a
+failure into one journal line, a count and a closed log, while the flight goes on.
 
 Cost per tick: a JSON encode (tens of microseconds) and, with frames, a JPEG encode of 108x60 (about
 0.1 ms); every flush a zstd compression of the chunk (about a millisecond for half a second of log).
@@ -23,74 +19,23 @@ Cost per tick: a JSON encode (tens of microseconds) and, with frames, a JPEG enc
 
 from __future__ import annotations
 
-import base64
-import json
+import errno
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from follower.daemon.jsonable import dumps, plain
+from follower.daemon.topics import (ANNOTATIONS, FRAME, SCHEMAS, TICK, TRANSITION, decode, encode_tick_messages,
+                                    encode_transition, schema_bytes, topics)
 
-TICK, TRANSITION, FRAME = "/tick", "/transition", "/frame"
-
-_NUMBERS = {"type": "array", "items": {"type": ["number", "null"]}}
-TICK_SCHEMA = {
-    "title": "follower.Tick",
-    "description": "One control tick; times in seconds on the daemon's clock, SI units, null = not finite",
-    "type": "object",
-    "properties": {
-        "tick": {"type": "integer"},
-        "t": {"type": "number", "description": "tick time"},
-        "frame_time": {"type": ["number", "null"]},
-        "frame_age": {"type": ["number", "null"]},
-        "odometry_time": {"type": ["number", "null"]},
-        "odometry_age": {"type": ["number", "null"]},
-        "policy": {"type": "string", "description": "active policy"},
-        "raw": {**_NUMBERS, "description": "policy output (ax, ay, vz, wz)"},
-        "pose": {**_NUMBERS, "description": "estimated head pose (x, y, z, theta), A1/A3"},
-        "command": {**_NUMBERS, "description": "fenced command sent (ax, ay, vz, wz)"},
-        "state": {"type": "string"},
-        "output": {"type": "string"},
-        "faults": {"type": "array", "items": {"type": "string"}},
-        "reason": {"type": "string"},
-        "inference_ms": {"type": ["number", "null"]},
-        "link": {"type": "string", "description": "vehicle link: connecting, connected, lost"},
-        "vehicle_mode": {"type": ["string", "null"], "description": "the vehicle's flight mode"},
-    },
-    "additionalProperties": True,
-}
-TRANSITION_SCHEMA = {
-    "title": "follower.Transition",
-    "type": "object",
-    "properties": {
-        "time": {"type": "number"},
-        "source": {"type": "string"},
-        "target": {"type": "string"},
-        "reason": {"type": "string"},
-    },
-    "additionalProperties": True,
-}
-# Foxglove's well-known schema, in its JSON form (bytes are base64 strings).
-COMPRESSED_IMAGE_SCHEMA = {
-    "title": "foxglove.CompressedImage",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
-        },
-        "frame_id": {"type": "string"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-        "format": {"type": "string"},
-    },
-}
+__all__ = ["ANNOTATIONS", "FRAME", "TICK", "TRANSITION", "FlightLog", "FlightReader", "flight_path",
+           "log_dir_problem", "read_flight"]
 
 
 class _Unbuffered:
@@ -115,6 +60,12 @@ class _Unbuffered:
     def tell(self) -> int:
         return self.position
 
+    def check(self) -> None:
+        """Raise if the file is gone (its directory removed mid-flight): writes to a deleted file
+        succeed, but nothing would be left to read."""
+        if os.fstat(self.fd).st_nlink == 0:
+            raise OSError(errno.ENOENT, "the flight log file was deleted", None)
+
     def flush(self) -> None:
         pass
 
@@ -136,51 +87,74 @@ def flight_path(log_dir: str | Path, wall_time: float | None = None) -> Path:
     return path
 
 
+def log_dir_problem(log_dir: str | Path) -> str | None:
+    """Why flight logs could not be written under log_dir (without creating it), or None."""
+    d = Path(log_dir)
+    probe = d
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        return f"{probe} is not a directory"
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        return f"{probe} is not writable" if probe == d else f"cannot create it: {probe} is not writable"
+    return None
+
+
 class FlightLog:
     """See the module docstring. Times are nanoseconds (log_time_ns; e.g. time.monotonic_ns() or
-    the tick time * 1e9)."""
+    the tick time * 1e9). `open_stream(path, fsync)` makes the file object under the writer (tests
+    give it one that fails like a full disk)."""
 
     def __init__(self, path: str | Path, frames: bool = True, *, metadata: dict[str, str] | None = None,
                  flush_interval: float = 0.5, chunk_bytes: int = 256 * 1024, jpeg_quality: int = 90,
-                 fsync: bool = False) -> None:
+                 fsync: bool = False, open_stream: Callable[[Path, bool], Any] | None = None) -> None:
         self.path = Path(path)
         self.frames = frames
+        self.topics = topics(frames)
         self.flush_interval_ns = int(flush_interval * 1e9)
         self.chunk_bytes = chunk_bytes
         self.jpeg_quality = jpeg_quality
-        self._stream = _Unbuffered(self.path, fsync)
-        # The writer's own chunk limit sits above ours, so chunks end where we flush.
-        self._writer = Writer(self._stream, chunk_size=4 * chunk_bytes, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="follower")
-        if metadata:
-            self._writer.add_metadata("follower", {str(k): str(v) for k, v in metadata.items()})
-        self._channels = {
-            TICK: self._channel(TICK, TICK_SCHEMA),
-            TRANSITION: self._channel(TRANSITION, TRANSITION_SCHEMA),
-        }
+        self.closed = False
         if frames:
-            import cv2  # here, not on the first tick: the import takes a good fraction of a second
-
-            self._cv2 = cv2
-            self._channels[FRAME] = self._channel(FRAME, COMPRESSED_IMAGE_SCHEMA)
+            import cv2  # noqa: F401 - here, not on the first tick: the import takes a good fraction of a second
+        self._stream = (open_stream or _Unbuffered)(self.path, fsync)
+        try:
+            # The writer's own chunk limit sits above ours, so chunks end where we flush.
+            self._writer = Writer(self._stream, chunk_size=4 * chunk_bytes, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library="follower")
+            if metadata:
+                self._writer.add_metadata("follower", {str(k): str(v) for k, v in metadata.items()})
+            self._channels = {t: self._channel(t) for t in self.topics}
+        except BaseException:
+            self.discard()  # a log that could not even start leaves no file behind
+            raise
         self._sequence = dict.fromkeys(self._channels, 0)
         self._pending_bytes = 0
         self._last_flush_ns: int | None = None
         self.ticks = 0
         self.frames_skipped = 0
-        self.closed = False
 
-    def _channel(self, topic: str, schema: dict) -> int:
-        schema_id = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+    def _channel(self, topic: str) -> int:
+        schema_id = self._writer.register_schema(SCHEMAS[topic]["title"], "jsonschema", schema_bytes(topic))
         return self._writer.register_channel(topic, "json", schema_id)
 
-    def _add(self, topic: str, data: bytes, log_time_ns: int) -> None:
-        self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=data,
-                                 publish_time=log_time_ns, sequence=self._sequence[topic])
-        self._sequence[topic] += 1
-        self._pending_bytes += len(data)
-
-    def _maybe_flush(self, log_time_ns: int) -> None:
+    def write(self, messages: list[tuple[str, bytes]], log_time_ns: int) -> None:
+        """Log encoded messages (follower.daemon.topics) of one time, then flush if one is due (so a
+        tick's messages share a chunk); a topic this log does not carry is ignored."""
+        if self.closed:
+            return
+        log_time_ns = int(log_time_ns)
+        for topic, data in messages:
+            if topic not in self._channels:
+                continue
+            self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=data,
+                                     publish_time=log_time_ns, sequence=self._sequence[topic])
+            self._sequence[topic] += 1
+            self._pending_bytes += len(data)
+            if topic == TICK:
+                self.ticks += 1
         if self._last_flush_ns is None:
             self._last_flush_ns = log_time_ns
         if self._pending_bytes >= self.chunk_bytes or log_time_ns - self._last_flush_ns >= self.flush_interval_ns:
@@ -188,47 +162,25 @@ class FlightLog:
             self._last_flush_ns = log_time_ns
 
     def tick(self, record: dict[str, Any], frame: np.ndarray | None, log_time_ns: int) -> None:
-        """Log one tick (and its frame, if frames are on and one is given)."""
-        log_time_ns = int(log_time_ns)
-        self._add(TICK, dumps(record), log_time_ns)
-        if self.frames and frame is not None:
-            image = self._image(frame, log_time_ns)
-            if image is None:
-                self.frames_skipped += 1  # a corrupt frame is the supervisor's business, not a log crash
-            else:
-                self._add(FRAME, image, log_time_ns)
-        self.ticks += 1
-        self._maybe_flush(log_time_ns)
+        """Encode and log one tick (and its frame and overlay, if frames are on and one is given)."""
+        self.write(encode_tick_messages(record, frame if self.frames else None, log_time_ns, self.jpeg_quality,
+                                        on_bad_frame=self._bad_frame), log_time_ns)
+
+    def _bad_frame(self) -> None:
+        self.frames_skipped += 1  # a corrupt frame is the supervisor's business, not a log crash
 
     def transition(self, record: Any, log_time_ns: int) -> None:
         """Log a supervisor transition (a follower.core.supervisor.Transition or a dict)."""
-        log_time_ns = int(log_time_ns)
-        self._add(TRANSITION, dumps(plain(record)), log_time_ns)
-        self._maybe_flush(log_time_ns)
-
-    def _image(self, frame: np.ndarray, log_time_ns: int) -> bytes | None:
-        """The frame as a CompressedImage message, or None if it is not an RGB uint8 image."""
-        cv2 = self._cv2
-        if not (isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3
-                and frame.shape[2] == 3 and frame.shape[0] > 0 and frame.shape[1] > 0):
-            return None
-        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(frame[..., ::-1]),
-                                [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if not ok:
-            return None
-        sec, nsec = divmod(log_time_ns, 1_000_000_000)
-        return dumps({
-            "timestamp": {"sec": sec, "nsec": nsec},
-            "frame_id": "camera",
-            "data": base64.b64encode(jpeg.tobytes()).decode(),
-            "format": "jpeg",
-        })
+        self.write([(TRANSITION, encode_transition(record))], log_time_ns)
 
     def flush(self) -> None:
         """Finish the chunk in progress and write it to the file now."""
         if not self.closed:
             self._writer.flush()
             self._pending_bytes = 0
+            check = getattr(self._stream, "check", None)
+            if check is not None:
+                check()
 
     def close(self) -> None:
         """Write the last chunk, the indexes and the footer. Idempotent."""
@@ -239,6 +191,24 @@ class FlightLog:
         finally:
             self._stream.close()
             self.closed = True
+
+    def abandon(self) -> None:
+        """Close the file as it is, after a write failed: what was written reads back to its last
+        complete chunk. Never raises."""
+        self.closed = True
+        try:
+            self._stream.close()
+        except Exception:  # noqa: BLE001 - closing a file on a failed disk may fail too
+            pass
+
+    def discard(self) -> None:
+        """Close and remove the file (a start that failed before the first tick). Never raises."""
+        self.abandon()
+        try:
+            if self.path.is_file():  # never a device (/dev/full) or anything else we did not create
+                self.path.unlink()
+        except OSError:
+            pass
 
     def __enter__(self) -> "FlightLog":
         return self
@@ -293,14 +263,7 @@ class FlightReader:
                     self.metadata[record.name] = dict(record.metadata)
 
     def _decode(self, topic: str, data: bytes) -> Any:
-        value = json.loads(data)
-        if topic == FRAME and self.decode_frames:
-            import cv2
-
-            jpeg = np.frombuffer(base64.b64decode(value["data"]), np.uint8)
-            bgr = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
-            return np.ascontiguousarray(bgr[..., ::-1])
-        return value
+        return decode(topic, data, self.decode_frames)
 
 
 def read_flight(path: str | Path, decode_frames: bool = True) -> Iterator[tuple[str, int, Any]]:

@@ -1,7 +1,9 @@
 """The tick: one asyncio loop at a fixed rate on absolute deadlines.
 
 Each tick takes the newest frame and odometry, runs the active policy in the one inference thread,
-lets the supervisor decide, clamps through the fence, sends, and logs. A tick whose inference is not
+lets the supervisor decide, clamps through the fence, sends, and hands the tick's messages to the
+flight log's and the live view's outlets (queues their own threads write from: a full, failed or
+slow disk never delays or stops the tick). A tick whose inference is not
 back within the deadline sends hover (the supervisor sees `output_late`), and while the inference
 thread is still busy with a late frame the next ticks do not queue more work behind it.
 """
@@ -22,6 +24,9 @@ from follower.config import Config, ControllerParams, describe_error
 from follower.core import fence as fence_mod
 from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
+from follower.daemon.clock import VirtualClock
+from follower.daemon.outlet import Outlet
+from follower.daemon.topics import FRAME, encode_tick_messages
 from follower.policy.base import Outputs, Policy
 
 log = logging.getLogger("follower.daemon")
@@ -80,6 +85,7 @@ class Daemon:
         clock,
         *,
         flight_log=None,
+        live=None,
         notifier=None,
         on_tick=None,
     ):
@@ -91,7 +97,11 @@ class Daemon:
         self.policies = policies
         self.active = config.policies.active
         self.clock = clock
-        self.flight_log = flight_log
+        # On a virtual clock waiting for the disk costs no flight time, so nothing is dropped there.
+        block = isinstance(clock, VirtualClock)
+        self.outlets = {name: Outlet(name, sink, block=block)
+                        for name, sink in (("flight log", flight_log), ("live view", live)) if sink is not None}
+        self.encode_errors = 0
         self.notifier = notifier
         self.on_tick = on_tick  # called with each TickRecord (the demo uses it)
         self.supervisor = Supervisor(config.supervisor)
@@ -183,6 +193,8 @@ class Daemon:
             "odometry_age": r.odometry_age if r else None,
             "link": self.link_health.as_dict() if self.link_health else None,
             "video": self.camera.health(self.clock.now()).as_dict(),
+            "flight_log": self.outlets["flight log"].status() if "flight log" in self.outlets else None,
+            "live": self.outlets["live view"].status() if "live view" in self.outlets else None,
         }
 
     def stop(self) -> None:
@@ -335,13 +347,9 @@ class Daemon:
         self.last_frame = frame
         self.stats.per_policy_ticks[record.policy] = self.stats.per_policy_ticks.get(record.policy, 0) + 1
         self.last = record
-        log_time_ns = int((record.time + self._wall_offset) * 1e9)
         for tr in decision.transitions:
             log.info("%s -> %s: %s", tr.source.value, tr.target.value, tr.reason)
-            if self.flight_log is not None:
-                self.flight_log.transition(tr, log_time_ns)
-        if self.flight_log is not None:
-            self.flight_log.tick(record.as_dict(), frame.image if frame is not None else None, log_time_ns)
+        self._publish(record, decision, frame)
         if self.notifier is not None and record.late_ms < 1000.0 * self.period and record.time >= self._next_watchdog:
             # Only a tick that ran on time proves the loop is healthy; ping at systemd's recommended
             # half interval (or 1 Hz without a watchdog) rather than on every tick.
@@ -350,14 +358,35 @@ class Daemon:
         if self.on_tick is not None:
             self.on_tick(record)
 
+    def _publish(self, record: TickRecord, decision: Decision, frame) -> None:
+        """Encode the tick's messages once (only those an open outlet wants) and queue them."""
+        outlets = [o for o in self.outlets.values() if o.open]
+        if not outlets:
+            return
+        t = int((record.time + self._wall_offset) * 1e9)
+        try:
+            wants_frames = frame is not None and any(o.wants(FRAME) for o in outlets)
+            messages = encode_tick_messages(record.as_dict(), frame.image if wants_frames else None, t,
+                                            transitions=decision.transitions)
+        except Exception:  # noqa: BLE001 - a record that cannot be encoded is not logged; the tick goes on
+            self.encode_errors += 1
+            if self.encode_errors <= 5:
+                log.exception("tick %d could not be encoded for the log", record.tick)
+            return
+        for outlet in outlets:
+            outlet.put(messages, t)
+
     def shutdown(self) -> None:
         """Hover if we were flying, flush the log, stop the inference thread."""
         if self.supervisor.state in FLYING:
             self.link.hover(self.clock.now())
         self._executor.shutdown(wait=True, cancel_futures=True)
-        if self.flight_log is not None:
-            self.flight_log.close()
-            self.flight_log = None
+        # All outlets finish in parallel, within one bound: a hung disk must not stretch the stop.
+        deadline = time.monotonic() + DEVICE_STOP_S
+        for outlet in self.outlets.values():
+            outlet.stop()
+        for outlet in self.outlets.values():
+            outlet.close(max(0.1, deadline - time.monotonic()))
 
 
 def link_faults(health: LinkHealth) -> dict:
