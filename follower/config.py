@@ -99,6 +99,9 @@ class StreamVideo(_Model):
     lost_after_ms: float = Field(500.0, gt=0.0, le=60000.0, description="no frame for this long: the video is lost")
     reconnect_min_ms: float = Field(100.0, gt=0.0, le=60000.0, description="first wait before reopening")
     reconnect_max_ms: float = Field(5000.0, gt=0.0, le=60000.0, description="the doubling wait stops here")
+    # Only for a camera on this host that paints its render time below the picture (the simulated
+    # vehicles' `--timecode`): the strip is cropped and the time read (follower/video/timecode.py).
+    timecode: bool = Field(False, description="frames carry their render time in a strip below the picture")
 
     @model_validator(mode="after")
     def _url_fits_kind(self) -> "StreamVideo":
@@ -232,6 +235,16 @@ class LogSection(_Model):
     frames: bool = Field(True, description="record the 108x60 frames (JPEG) for replay")
 
 
+class LiveSection(_Model):
+    """The live view: a Foxglove WebSocket server with the flight log's channels (follower.daemon.live)."""
+
+    enabled: bool = Field(False, description="stream the live view to Foxglove (or `follower run --live`)")
+    # Loopback by default: the server has no authentication, and anyone who reaches it sees the camera.
+    host: str = Field("127.0.0.1", min_length=1, max_length=253, pattern=r"^[A-Za-z0-9_.:-]+$",
+                      description="address to bind (0.0.0.0: every interface)")
+    port: int = Field(8765, ge=1, le=MAX_PORT, description="TCP port of the WebSocket server")
+
+
 class _PluginSection(BaseModel):
     """A [video] or [link] of a kind a third-party package adds (entry points `follower.video`,
     `follower.links`): its other keys are that adapter's to check."""
@@ -298,13 +311,15 @@ class Config(_Model):
     supervisor: SupervisorSection = SupervisorSection()
     console: ConsoleSection = ConsoleSection()
     log: LogSection = LogSection()
+    live: LiveSection = LiveSection()
 
 
 _TAGGED = ("video", "link")  # discriminated unions: pydantic puts the tag in the error's location
 _TAG_MODELS = {"video": {"sim": SimVideo, "rtsp": StreamVideo, "sdp": StreamVideo},
                "link": {"sim": SimLink, "mavlink": MavlinkLink, "bebop": BebopLink}}
 _SECTIONS = {"daemon": DaemonSection, "policies": PoliciesSection, "controller": ControllerParams, "fence": Fence,
-             "supervisor": SupervisorSection, "console": ConsoleSection, "log": LogSection}
+             "supervisor": SupervisorSection, "console": ConsoleSection, "log": LogSection,
+             "live": LiveSection}
 _UNIT_SUFFIXES = (("_ms", "ms"), ("_hz", "Hz"), ("_deg", "deg"), ("_mps", "m/s"), ("_s", "s"), ("_m", "m"))
 _NUMBER_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number", "float_type",
                   "float_parsing", "int_type", "int_parsing", "int_from_float", "bool_type", "bool_parsing"}

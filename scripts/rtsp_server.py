@@ -1,13 +1,18 @@
 #!/usr/bin/python3
-"""A GStreamer RTSP server on loopback, for the video tests, the benchmarks and the simulated vehicles.
+"""The simulated cameras' GStreamer senders on loopback, for the video tests, the benchmarks and the
+simulated vehicles: an RTSP server, or (--udp) an RTP sender to a UDP port, as the Bebop 2 streams.
 
     /usr/bin/python3 scripts/rtsp_server.py --port 8554 --path /front                 # test pattern
     producer | /usr/bin/python3 scripts/rtsp_server.py --stdin --size 640x480 --fps 30  # raw BGR frames
+    producer | /usr/bin/python3 scripts/rtsp_server.py --stdin --udp 55004              # RTP to 127.0.0.1:55004
 
 Run it with Debian's python3: python3-gi is not visible from a virtual environment. H.264 with x264's
-zero-latency tuning. Every client gets its own pipeline, so its encoder starts with a key frame and a
-reconnecting client sees a picture at once. Prints "ready rtsp://127.0.0.1:PORT/PATH" once listening
-(--port 0 picks a free port); exits on SIGTERM or SIGINT, and at the end of stdin with --stdin.
+zero-latency tuning, the same encoder for both. RTSP: every client gets its own pipeline, so its
+encoder starts with a key frame and a reconnecting client sees a picture at once. RTP: one pipeline
+that sends whether anyone listens or not (a receiver that joins waits for the next key frame, within a
+second; SPS/PPS come in band, none in the SDP, as from the Bebop). Prints "ready rtsp://127.0.0.1:PORT/PATH"
+(--port 0 picks a free port) or "ready rtp://127.0.0.1:PORT" once sending; exits on SIGTERM or SIGINT,
+and at the end of stdin with --stdin.
 """
 
 import argparse
@@ -86,9 +91,12 @@ def main():
     parser.add_argument("--fps", type=int, default=30, choices=range(1, 121), metavar="1..120")
     parser.add_argument("--stdin", action="store_true", help="serve raw BGR frames read from stdin")
     parser.add_argument("--pattern", default="ball", help="videotestsrc pattern without --stdin (default ball)")
+    parser.add_argument("--udp", type=int, metavar="PORT", help="send RTP to 127.0.0.1:PORT instead of serving RTSP")
     args = parser.parse_args()
     if not 0 <= args.port < 65536:
         parser.error(f"--port must be 0..65535, got {args.port}")
+    if args.udp is not None and not 0 < args.udp < 65536:
+        parser.error(f"--udp must be 1..65535, got {args.udp}")
     if not args.path.startswith("/"):
         parser.error(f"--path must start with '/', got {args.path!r}")
 
@@ -105,6 +113,10 @@ def main():
         source = f"videotestsrc is-live=true pattern={args.pattern} ! {raw} ! videoconvert"
 
     loop = GLib.MainLoop()
+    if args.udp is not None:
+        send_rtp(f"{source} ! {encoder(args.fps)} ! udpsink host={HOST} port={args.udp} sync=false async=false",
+                 args, width, height, loop)
+        return
     factory = GstRtspServer.RTSPMediaFactory()
     factory.set_launch(f"( {source} ! {encoder(args.fps)} )")
     if args.stdin:
@@ -119,6 +131,32 @@ def main():
     if server.attach(None) == 0:
         sys.exit(f"rtsp_server: cannot listen on {HOST}:{args.port}")
 
+    run_until_signal(loop, f"ready rtsp://{HOST}:{server.get_bound_port()}{args.path}")
+
+
+def send_rtp(launch, args, width, height, loop):
+    """One pipeline from the source to udpsink, playing until a signal, the end of stdin or an error."""
+    pipeline = Gst.parse_launch(launch)
+    if args.stdin:
+        feed = StdinFeed(width, height, on_eof=loop.quit)
+        feed.sources.add(pipeline.get_by_name("feed"))
+    bus = pipeline.get_bus()
+    bus.add_signal_watch()
+    failed = []
+
+    def on_error(_bus, message):
+        failed.append(message.parse_error()[0].message)
+        loop.quit()
+
+    bus.connect("message::error", on_error)
+    if pipeline.set_state(Gst.State.PLAYING) == Gst.StateChangeReturn.FAILURE:
+        sys.exit(f"rtsp_server: cannot start the RTP pipeline to {HOST}:{args.udp}")
+    if args.stdin:
+        threading.Thread(target=feed.read_forever, name="stdin", daemon=True).start()
+    run_until_signal(loop, f"ready rtp://{HOST}:{args.udp}", failed)
+
+
+def run_until_signal(loop, ready, failed=()):
     def stop():
         loop.quit()
         return GLib.SOURCE_REMOVE
@@ -126,12 +164,14 @@ def main():
     for signum in (signal.SIGTERM, signal.SIGINT):
         GLib.unix_signal_add(GLib.PRIORITY_HIGH, signum, stop)
 
-    print(f"ready rtsp://{HOST}:{server.get_bound_port()}{args.path}", flush=True)
+    print(ready, flush=True)
     loop.run()
+    if failed:
+        print(f"rtsp_server: {failed[0]}", file=sys.stderr, flush=True)
     # The stdin reader may be blocked in read(): interpreter shutdown would wait on (and abort over)
     # its buffer's lock, so leave without it.
     sys.stdout.flush()
-    os._exit(0)
+    os._exit(1 if failed else 0)
 
 
 if __name__ == "__main__":

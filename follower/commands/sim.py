@@ -11,7 +11,10 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import math
 from pathlib import Path
+
+from follower.commands.args import PORT, SEED, Endpoint, InputFile, Number, OutputDir, OutputFile, add_force, count, seconds
 
 
 def register(sub) -> None:
@@ -19,27 +22,30 @@ def register(sub) -> None:
     ssub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
 
     a = ssub.add_parser("acquire", help="record synthetic sessions into an HDF5 dataset")
-    a.add_argument("--users", type=int, default=15, help="sessions, one per simulated user")
-    a.add_argument("--minutes", type=float, default=3.0, help="minutes per session (30 frames/s)")
-    a.add_argument("--seed", type=int, default=0)
-    a.add_argument("--workers", type=int, default=2, help="processes, one renderer each")
-    a.add_argument("--test-sessions", type=int, default=3, help="whole sessions kept for test")
-    a.add_argument("--supersample", type=int, default=2, help="render at this multiple, then shrink")
-    a.add_argument("--out", required=True, help="output .h5 (written atomically)")
+    a.add_argument("--users", type=count(1, 10_000), default=15, help="sessions, one per simulated user")
+    a.add_argument("--minutes", type=MINUTES, default=3.0, help="minutes per session (30 frames/s)")
+    a.add_argument("--seed", type=SEED, default=0)
+    a.add_argument("--workers", type=count(1, 256), default=2, help="processes, one renderer each")
+    a.add_argument("--test-sessions", type=count(0, 10_000), default=3, help="whole sessions kept for test")
+    a.add_argument("--supersample", type=count(1, 8), default=2, help="render at this multiple, then shrink")
+    a.add_argument("--out", required=True, type=OutputFile(), help="output .h5 (written atomically)")
+    add_force(a, "--out")
     a.add_argument("--no-progress", action="store_true")
     a.set_defaults(handler=_acquire)
 
     v = ssub.add_parser("preview", help="contact sheet of frames with the head's projection and the labels")
-    v.add_argument("file")
-    v.add_argument("--out", required=True, help="output .png")
-    v.add_argument("--frames", type=int, default=24)
-    v.add_argument("--columns", type=int, default=6)
-    v.add_argument("--seed", type=int, default=0, help="which frames are picked")
+    v.add_argument("file", type=InputFile())
+    v.add_argument("--out", required=True, type=OutputFile(), help="output .png")
+    add_force(v, "--out")
+    v.add_argument("--frames", type=count(1, 1000), default=24)
+    v.add_argument("--columns", type=count(1, 100), default=6)
+    v.add_argument("--seed", type=SEED, default=0, help="which frames are picked")
     v.set_defaults(handler=_preview)
 
     c = ssub.add_parser("card", help="figures and statistics for the dataset card (docs/dataset.md)")
-    c.add_argument("file")
-    c.add_argument("--out", default="docs", help="folder; figures go to OUT/img/")
+    c.add_argument("file", type=InputFile())
+    c.add_argument("--out", default="docs", type=OutputDir(*CARD_OUTPUTS), help="folder; figures go to OUT/img/")
+    add_force(c, "the card's figures in --out")
     c.set_defaults(handler=_card)
 
     v = ssub.add_parser("vehicle", help="a simulated vehicle speaking its real protocol on loopback (for HIL tests)")
@@ -47,15 +53,28 @@ def register(sub) -> None:
     v.add_argument("--listen", required=True,
                    help="MAVLink: udpin:127.0.0.1:PORT (answer whoever sends) or udpout:127.0.0.1:PORT (send there); "
                         "bebop: HOST:PORT of its discovery socket")
-    v.add_argument("--seed", type=int, default=0, help="the simulated user and the drone's disturbances")
-    v.add_argument("--truth", metavar="ENDPOINT", help="ZMQ endpoint of the side channel: truth and the pilot")
-    v.add_argument("--camera-port", type=int, help="serve the front camera on rtsp://127.0.0.1:PORT/front")
-    v.add_argument("--ekf-origin-delay", type=float, metavar="S",
+    v.add_argument("--seed", type=SEED, default=0, help="the simulated user and the drone's disturbances")
+    v.add_argument("--truth", metavar="ENDPOINT", type=Endpoint(bind=True),
+                   help="ZMQ endpoint of the side channel: truth and the pilot")
+    v.add_argument("--camera-port", type=PORT,
+                   help="the front camera: ardupilot, px4: served on rtsp://127.0.0.1:PORT/front; "
+                        "bebop: sent as H.264 RTP to UDP 127.0.0.1:PORT (the real one's 55004), described by --sdp")
+    v.add_argument("--sdp", metavar="PATH", help="bebop: write the camera's SDP file here (the daemon's [video] url)")
+    v.add_argument("--timecode", action="store_true",
+                   help="paint each frame's render time below the picture (read it with [video] timecode = true)")
+    v.add_argument("--ekf-origin-delay", type=seconds(0, 600, above=False), metavar="S",
                    help="MAVLink: seconds before the vehicle has a position (SITL: about 40)")
     v.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="MAVLink: an autopilot parameter's value at boot (repeatable)")
     v.set_defaults(handler=_vehicle)
     v.error = _usage_error  # one line on stderr and exit 2, as the handler's own errors
+
+
+CARD_OUTPUTS = ("img/dataset_hist.png", "img/dataset_examples.png", "img/dataset_stats.json")
+
+
+# follower.sim.acquire.MAX_MINUTES (not imported here: it brings the renderer; a test checks they agree)
+MINUTES = Number(float, 0, 30.0, "min", above=True)
 
 
 # `follower sim vehicle --protocol NAME`: the protocol class, imported only when asked for.
@@ -97,22 +116,11 @@ def _acquire(args) -> int:
     from follower.learn.dataset import DatasetError
     from follower.sim.acquire import AcquireConfig, WorkerError, acquire
 
-    from follower.sim.acquire import MAX_MINUTES
-
-    if args.users < 1 or args.minutes <= 0 or args.workers < 1 or args.supersample < 1:
-        return _fail("--users, --minutes, --workers and --supersample must be positive")
-    if args.minutes > MAX_MINUTES:
-        return _fail(f"--minutes must be at most {MAX_MINUTES:g} per session (record more users instead)")
-    problem = writable_output(args.out)
-    if problem:
-        return _fail(problem)
-    config = AcquireConfig(
-        users=args.users,
-        minutes=args.minutes,
-        seed=args.seed,
-        test_sessions=args.test_sessions,
-        supersample=args.supersample,
-    )
+    try:
+        config = AcquireConfig(users=args.users, minutes=args.minutes, seed=args.seed,
+                               test_sessions=args.test_sessions, supersample=args.supersample)
+    except ValueError as exc:
+        return _fail(str(exc))
     signal.signal(signal.SIGTERM, _on_sigterm)
     import time
 
@@ -134,9 +142,6 @@ def _preview(args) -> int:
     from follower.learn.dataset import DatasetError
     from follower.sim.card import contact_sheet, save_png
 
-    problem = writable_output(args.out)
-    if problem:
-        return _fail(problem)
     try:
         sheet = contact_sheet(args.file, frames=args.frames, columns=args.columns, seed=args.seed)
         save_png(args.out, sheet)
@@ -177,9 +182,20 @@ def _vehicle(args) -> int:
                 params[name.strip()] = float(value)
             except ValueError:
                 return _fail(f"--param {item!r}: expected NAME=NUMBER")
+            if not name.strip() or not math.isfinite(params[name.strip()]):
+                return _fail(f"--param {item!r}: expected NAME=NUMBER with a finite number")
         options["params"] = params
     if args.camera_port is not None and not 0 < args.camera_port < 65536:
         return _fail(f"--camera-port {args.camera_port}: not a port number")
+    rtp = args.protocol == "bebop"  # the Bebop streams RTP to the ground station; the others serve RTSP
+    if args.sdp is not None and not (rtp and args.camera_port is not None):
+        return _fail("--sdp: only with --protocol bebop and --camera-port (the RTP stream it describes)")
+    if rtp and args.camera_port is not None and args.sdp is None:
+        return _fail("--camera-port: the bebop's RTP stream needs --sdp PATH, the SDP file the daemon reads")
+    if args.sdp is not None and (problem := writable_output(args.sdp)):
+        return _fail(f"--sdp {problem}")
+    if args.timecode and args.camera_port is None:
+        return _fail("--timecode: only with --camera-port")
     module, _, name = target.partition(":")
     cls = getattr(importlib.import_module(module), name)
     try:
@@ -211,7 +227,9 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
     try:
         protocol = cls(world, args.listen, **options)
         if renderer is not None:
-            camera = camera_module.CameraStream(world, args.camera_port)
+            camera = camera_module.CameraStream(
+                world, args.camera_port, transport="rtp" if args.protocol == "bebop" else "rtsp",
+                sdp=args.sdp, timecode=args.timecode)
     except (ValueError, OSError) as exc:
         return _fail(str(exc))
 

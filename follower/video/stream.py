@@ -23,6 +23,10 @@ Measured on loopback (bench/video_latency.py, shared/notes/MEASURED.md):
 - Pictures sent as several slices each (x264's sliced threads) arrive with parts of every picture
   stale, silently (no decoder error). The senders here use one slice per picture; a camera that slices
   its pictures must be checked (as tests/test_video.py's quadrant test does) before it flies.
+- With `timecode = true` (the simulated vehicles' cameras), each frame's render time is read from the
+  strip below its picture (follower/video/timecode.py), which is cropped before preprocessing, and is
+  the frame's capture time: frame ages are then measured from the glass. A frame whose strip does not
+  read (or reads a time after its arrival: not this host's clock) keeps the estimate and is counted.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ import cv2
 import numpy as np
 
 from follower.core.io import Connection, Frame, VideoHealth
+from follower.video import timecode
 from follower.video.preprocess import preprocess
 
 # The FFmpeg backend reads this variable when a capture opens: one open at a time sets it.
@@ -48,6 +53,9 @@ _FULL_PROBE = "fpsprobesize;0"
 
 _FPS_WINDOW = 30  # frames over which the reported rate is measured
 _TIMING_WINDOW_S = 2.0  # the fastest frame of this span anchors stream time to ours
+# A coded render time after the receive time (beyond rounding) is another clock's: not believed. An
+# old one is: the frame is then judged stale, the safe side.
+_TIMECODE_AHEAD_S = 0.005
 
 
 class _StreamTime:
@@ -97,6 +105,8 @@ class StreamSource:
         self.reconnect_min = config.reconnect_min_ms / 1000.0
         self.reconnect_max = config.reconnect_max_ms / 1000.0
         self._timing = _StreamTime(config.latency_ms / 1000.0)
+        self.timecode = config.timecode
+        self._timecode_misses = 0  # time-coded frames whose code did not read (or was not believable)
         self._probe_fully = config.kind == "sdp"  # or, for RTSP, once a quick probe found no picture size
 
         self._stop = threading.Event()
@@ -141,6 +151,7 @@ class StreamSource:
         with self._lock:
             frame, reason = self._frame, self._reason
             frames, dropped, reconnects = self._seq, self._dropped, self._reconnects
+            timecode_misses = self._timecode_misses
             times, size = tuple(self._receive_times), self._source_size
         last = frame.received if frame is not None else None
         if last is None:
@@ -158,6 +169,8 @@ class StreamSource:
         }
         if size is not None:
             detail["source_size"] = f"{size[0]}x{size[1]}"
+        if self.timecode:
+            detail["timecode_misses"] = timecode_misses
         return VideoHealth(connection, last, frames, dropped, reconnects, reason, detail)
 
     def close(self) -> None:
@@ -240,16 +253,26 @@ class StreamSource:
     def _accept(self, image, received: float, pts: float) -> bool:
         """Preprocess a decoded picture and make it the newest frame; drop and count one that is unusable."""
         usable = isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] == 3 and image.size > 0
+        usable = usable and (not self.timecode or image.shape[0] > timecode.STRIP_ROWS)
         if not usable or image.dtype != np.uint8:
             with self._lock:
                 self._dropped += 1
             return False
-        policy_image = preprocess(image, color="bgr")
         capture_time = self._timing.capture_time(pts, received)
+        size = (image.shape[1], image.shape[0])  # what the stream carries, strip included
+        if self.timecode:
+            image, ms = timecode.split(image)  # the policy never sees the strip
+            rendered = timecode.unwrap(ms, received) if ms is not None else None
+            if rendered is not None and rendered - received <= _TIMECODE_AHEAD_S:
+                capture_time = rendered
+            else:
+                with self._lock:
+                    self._timecode_misses += 1
+        policy_image = preprocess(image, color="bgr")
         with self._lock:
             self._frame = Frame(image=policy_image, time=capture_time, seq=self._seq, received=received)
             self._seq += 1
-            self._source_size = (image.shape[1], image.shape[0])
+            self._source_size = size
             self._receive_times.append(received)
         return True
 

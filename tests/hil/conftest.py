@@ -1,5 +1,7 @@
 """Hardware-in-the-loop fixtures: the daemon and a simulated vehicle, each its own process, talking over
-the vehicle's real protocol on loopback; the camera as a real RTSP stream from the vehicle's process;
+the vehicle's real protocol on loopback; the camera as a real H.264 stream from the vehicle's process
+(RTSP from the MAVLink vehicles; RTP to the daemon's UDP port, described by an SDP file, from the Bebop),
+each frame carrying its render time (`--timecode`, read with [video] timecode = true);
 the operator over the daemon's ZMQ console; the truth (and the simulated pilot) over the vehicle's
 side channel.
 """
@@ -84,7 +86,7 @@ class Vehicle:
     process: Process
     truth: TruthClient
     link_section: dict  # the daemon config's [link] for this vehicle
-    camera_url: str
+    video_section: dict  # the daemon config's [video] for this vehicle's camera
 
     def state(self) -> dict:
         return self.truth.truth()
@@ -94,21 +96,27 @@ def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: b
     """A simulated vehicle process. MAVLink: the vehicle listens (udpin) and the daemon sends to it, or
     with `daemon_listens` the other way round, as SITL's --out does."""
     truth_endpoint = f"tcp://127.0.0.1:{free_port()}"
-    camera_port = free_port()
     if protocol == "bebop":
         discovery, d2c = free_port(), free_port(socket.SOCK_DGRAM)
         listen = f"127.0.0.1:{discovery}"
         link = {"kind": "bebop", "host": "127.0.0.1", "discovery_port": discovery, "d2c_port": d2c}
+        camera_port = free_port(socket.SOCK_DGRAM)  # the daemon's: the vehicle streams RTP to it
+        sdp = log_dir / f"bebop-{camera_port}.sdp"
+        camera = ["--camera-port", str(camera_port), "--sdp", str(sdp)]
+        video = {"kind": "sdp", "url": str(sdp), "timecode": True}
     else:
+        camera_port = free_port()
+        camera = ["--camera-port", str(camera_port)]
+        video = {"kind": "rtsp", "url": f"rtsp://127.0.0.1:{camera_port}/front", "timecode": True}
         port = free_port(socket.SOCK_DGRAM)
         ours, theirs = ("udpin", "udpout") if daemon_listens else ("udpout", "udpin")
         listen = f"{theirs}:127.0.0.1:{port}"
         link = {"kind": "mavlink", "address": f"{ours}:127.0.0.1:{port}", "autopilot": protocol}
     process = Process(f"vehicle-{protocol}", FOLLOWER + [
         "sim", "vehicle", "--protocol", protocol, "--listen", listen, "--seed", str(seed),
-        "--truth", truth_endpoint, "--camera-port", str(camera_port)], log_dir)
+        "--truth", truth_endpoint, *camera, "--timecode"], log_dir)
     process.wait_line("ready", timeout=60)
-    return Vehicle(protocol, process, TruthClient(truth_endpoint), link, f"rtsp://127.0.0.1:{camera_port}/front")
+    return Vehicle(protocol, process, TruthClient(truth_endpoint), link, video)
 
 
 def _toml(value) -> str:
@@ -150,7 +158,7 @@ class Daemon:
 def start_daemon(vehicle: Vehicle, tmp_path: Path, policy: str = "a1") -> Daemon:
     command = f"tcp://127.0.0.1:{free_port()}"
     config = write_config(tmp_path / f"{vehicle.protocol}.toml", {
-        "video": {"kind": "rtsp", "url": vehicle.camera_url},
+        "video": vehicle.video_section,
         "link": vehicle.link_section,
         "policies": {"dir": str(ROOT / "policies"), "load": [policy], "active": policy},
         "console": {"command": command, "status": f"tcp://127.0.0.1:{free_port()}"},

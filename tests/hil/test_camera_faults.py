@@ -1,10 +1,11 @@
 """Faults on the camera path, injected in the simulated vehicle's camera (follower/sim/vehicles/camera.py)
 while the daemon flies it with A1, and what the vehicle then receives.
 
-One ArduPilot vehicle and one daemon serve all the faults (the camera path is the same for every
-protocol; starting and taking off is most of the time), each fault starting from ENGAGED with the
+One ArduPilot vehicle (RTSP) and one daemon serve all the faults (the Bebop's RTP camera gets its own
+in test_camera_faults_bebop.py; starting and taking off is most of the time). Each fault starts from ENGAGED with the
 policy's commands streaming. For each fault, from the vehicle's side: within the stale-frame limit
-(150 ms) plus a margin it receives only hover setpoints (a level attitude target with thrust 0.5),
+(150 ms, measured from the render time each frame carries) plus a margin it receives only hover
+setpoints (ArduPilot: a level attitude target with thrust 0.5; Bebop: PCMD with flag 0),
 until the video has been back for the hold-off (500 ms); the daemon's status meanwhile says HOLD with
 the fault. The measured figures are printed (pytest -s) and kept in FIGURES.
 """
@@ -45,6 +46,15 @@ def is_hover(setpoint: dict | None) -> bool:
     return abs(q[1]) < 1e-6 and abs(q[2]) < 1e-6 and abs(setpoint["thrust"] - 0.5) < 1e-6
 
 
+def last_setpoint(s: dict) -> tuple[float | None, bool, int]:
+    """(vehicle time, hover?, count) of the last movement command the vehicle received. The Bebop's
+    hover from the daemon is PCMD flag 0; the policy's commands always carry flag 1."""
+    if "bebop" in s:
+        b = s["bebop"]
+        return b["last_pcmd_time"], bool(b["last_pcmd"] and b["last_pcmd"]["flag"] == 0), b["pcmd_count"]
+    return s["setpoint_time"], is_hover(s["setpoint"]), s["received"].get("SET_ATTITUDE_TARGET", 0)
+
+
 class Recorder:
     """Samples, each in a thread of its own until stop(): the vehicle's last setpoint (as fast as its
     side channel answers, about 50 Hz, against setpoints at 30 Hz) and the daemon's status."""
@@ -52,7 +62,7 @@ class Recorder:
     def __init__(self, vehicle, daemon):
         self.vehicle = vehicle
         self.console = ConsoleClient(daemon.console.endpoint, timeout=2.0)
-        self.setpoints: dict[float, tuple[bool, int]] = {}  # vehicle time -> (hover, SET_ATTITUDE_TARGET count)
+        self.setpoints: dict[float, tuple[bool, int]] = {}  # vehicle time -> (hover, setpoints counted)
         self.status: list[tuple[float, str, tuple[str, ...]]] = []  # (our clock, state, faults)
         self.offset = float("inf")  # our clock minus the vehicle's (an upper bound, tight to a few ms)
         self.errors: list[str] = []
@@ -70,9 +80,9 @@ class Recorder:
                 self.errors.append(str(exc))
                 continue
             self.offset = min(self.offset, time.monotonic() - s["t"])
-            if s["setpoint_time"] is not None:
-                count = s["received"].get("SET_ATTITUDE_TARGET", 0)
-                self.setpoints.setdefault(s["setpoint_time"], (is_hover(s["setpoint"]), count))
+            at, hover, count = last_setpoint(s)
+            if at is not None:
+                self.setpoints.setdefault(at, (hover, count))
 
     def _daemon_loop(self):
         while not self._stop.is_set():
@@ -97,13 +107,19 @@ class Recorder:
 @pytest.fixture(scope="module")
 def flying(tmp_path_factory, request):
     """An ArduPilot vehicle flown by A1 through the daemon, for the whole module."""
-    tmp = tmp_path_factory.mktemp("camera_faults")
-    vehicle = start_vehicle("ardupilot", tmp)
+    yield from fly(tmp_path_factory, request, "ardupilot")
+
+
+def fly(tmp_path_factory, request, protocol: str):
+    tmp = tmp_path_factory.mktemp(f"camera_faults_{protocol}")
+    vehicle = start_vehicle(protocol, tmp)
     processes = [vehicle.process]
     try:
         daemon = start_daemon(vehicle, tmp, policy="a1")
         processes.append(daemon.process)
         take_off_and_engage(vehicle, daemon)
+        video = daemon.status()["video"]  # frames read with their render time, the strip cropped
+        assert video["source_size"] == "216x136" and video["timecode_misses"] == 0, video
         yield vehicle, daemon
     finally:
         if len(processes) > 1:
@@ -206,7 +222,7 @@ def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
         # Setpoints this test saw during the hold, over those the vehicle counted (SET_ATTITUDE_TARGET).
         "coverage": round(len(held) / (held[-1][2] - held[0][2] + 1), 2),
     }
-    FIGURES[fault if fault != "corrupt" else f"corrupt-{args['kind']}"] = figures
+    FIGURES[f"{vehicle.protocol} " + (fault if fault != "corrupt" else f"corrupt-{args['kind']}")] = figures
     print(f"\n{fault} {args}: {figures}")
 
     assert t_hover - t_pre <= FRAME_MAX_AGE + HOVER_MARGIN, f"{fault}: hover only after {figures['to_hover_ms']} ms"

@@ -2,12 +2,14 @@
 of that kind, and the console shows link health, mode and armed state.
 
 The MAVLink configs are used exactly as shipped (their addresses and ports are loopback). The Bebop's
-is used with its host moved to loopback: its shipped address is the real drone's access point, and
+is used with its host moved to loopback and its SDP file replaced by the one the simulated Bebop writes
+for its RTP stream to a free local port: its shipped addresses are the real drone's access point, and
 tests send nothing beyond this machine.
 """
 
 from __future__ import annotations
 
+import socket
 import tomllib
 
 import pytest
@@ -20,11 +22,12 @@ pytestmark = pytest.mark.slow
 
 
 def vehicle_for(config_path, tmp_path, protocol: str) -> Process:
-    """The simulated vehicle at the address the config expects, its camera at the config's RTSP port."""
+    """The simulated vehicle at the address the config expects, its camera at the config's RTSP port (the
+    Bebop's: RTP to a free port, described in the SDP file the config names)."""
     config = load_config(config_path)
     if protocol == "bebop":
         listen = f"127.0.0.1:{config.link.discovery_port}"
-        camera = []  # the Bebop streams RTP described by an SDP file: the video issue builds that
+        camera = ["--camera-port", str(free_port(socket.SOCK_DGRAM)), "--sdp", config.video.url]
     else:
         _, host, port = config.link.address.split(":")
         listen = f"udpout:{host}:{port}"  # the daemon listens (udpin): the vehicle sends to it, as SITL's --out
@@ -42,6 +45,7 @@ def test_follower_run_with_the_shipped_config_connects(protocol, tmp_path):
         data = tomllib.loads(path.read_text())
         data["link"].update(host="127.0.0.1", discovery_port=free_port())
         data["link"]["d2c_port"] = free_port()
+        data["video"]["url"] = str(tmp_path / "bebop.sdp")  # written by the simulated Bebop
         path = write_config(tmp_path / "bebop.toml", data)
     config = load_config(path)
     vehicle = vehicle_for(path, tmp_path, protocol)
@@ -55,8 +59,10 @@ def test_follower_run_with_the_shipped_config_connects(protocol, tmp_path):
                     link = console.request({"cmd": "status"})["link"]
                 except ConsoleTimeout:
                     return None
-                return link if link and link["connection"] == "connected" and link["mode"] else None
-            link = wait_for(connected, 30, f"the daemon with configs/{protocol}.toml to connect")
+                video = console.request({"cmd": "status"})["video"]
+                ready = link and link["connection"] == "connected" and link["mode"] and video["connection"] == "connected"
+                return link if ready else None
+            link = wait_for(connected, 30, f"the daemon with configs/{protocol}.toml to connect (link and video)")
         assert link["armed"] is False and link["accepts_commands"] is False
     finally:
         daemon.stop()

@@ -1,9 +1,13 @@
-"""A simulated vehicle's front camera as a real H.264 RTSP stream, with faults to inject.
+"""A simulated vehicle's front camera as a real H.264 stream, with faults to inject.
 
 The world's flight is rendered at 30 frames/s (what the camera saw `camera_latency` ago) at 216x120,
 twice the policy's input on each side, as the dataset's frames were rendered before the shared
 preprocessing shrank them; the frames go to scripts/rtsp_server.py (GStreamer, run by Debian's python3)
-on its standard input, and the daemon reads them back over RTSP like any network camera.
+on its standard input, which serves them over RTSP (the MAVLink vehicles) or sends them as RTP to a UDP
+port described by an SDP file that this writes (the Bebop 2's way: transport "rtp"). The daemon reads
+them back like any network camera. With `timecode`, each frame carries its render time (the host's
+monotonic clock when it was rendered) in a strip below the picture (follower/video/timecode.py), which
+the daemon reads with `[video] timecode = true`.
 
 Faults (`inject`, from the side channel's {"cmd": "fault", "target": "camera", ...}), each for
 `seconds` and then gone on their own:
@@ -11,8 +15,9 @@ Faults (`inject`, from the side channel's {"cmd": "fault", "target": "camera", .
 - black     every frame all black (the lights went out, a lens cap)
 - corrupt   `kind` "grey" or "green" (the default): every frame one flat colour, what a decoder that
             lost its stream shows; `kind` "noise": random pixels (garbage that still decodes)
-- freeze    the server is stopped (SIGSTOP) and continued (SIGCONT): no packets, connection kept
-- kill      the server is killed (SIGKILL), and restarted on the same port after `seconds`
+- freeze    the server (or RTP sender) is stopped (SIGSTOP) and continued (SIGCONT): no packets,
+            connection kept
+- kill      the server (or sender) is killed (SIGKILL), and restarted on the same port after `seconds`
 
 A wrong picture size cannot be injected here: the server's caps fix the size, and a size change
 mid-stream would reach the daemon rescaled anyway (follower/video/stream.py), then resized to the
@@ -23,12 +28,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import shutil
 import signal
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from follower.video import timecode as timecode_strip
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +49,13 @@ FAULTS = ("black", "corrupt", "freeze", "kill")
 FLAT_BGR = {"grey": (128, 128, 128), "green": (0, 160, 0)}  # green: a decoder with no reference picture
 CORRUPT_KINDS = (*FLAT_BGR, "noise")
 MAX_FAULT_S = 30.0
+TRANSPORTS = ("rtsp", "rtp")
+
+
+def sdp_text(port: int, host: str = "127.0.0.1") -> str:
+    """The SDP of an H.264 RTP stream to host:port, as the Bebop's: no sprop-parameter-sets (in band)."""
+    return (f"v=0\no=- 0 0 IN IP4 {host}\ns=simulated front camera\nc=IN IP4 {host}\nt=0 0\n"
+            f"m=video {port} RTP/AVP 96\na=rtpmap:96 H264/90000\n")
 
 
 def renderer():
@@ -50,17 +66,30 @@ def renderer():
 
 
 class CameraStream:
-    """Renders `world` (built with `renderer()`) and serves it on rtsp://127.0.0.1:PORT/front."""
+    """Renders `world` (built with `renderer()`) and serves it on rtsp://127.0.0.1:PORT/front, or (transport
+    "rtp") sends it as RTP to 127.0.0.1:PORT with the SDP file written at `sdp`."""
 
-    def __init__(self, world, port: int, fps: float = 30.0, path: str = "/front"):
+    def __init__(self, world, port: int, fps: float = 30.0, path: str = "/front", *, transport: str = "rtsp",
+                 sdp: str | Path | None = None, timecode: bool = False):
         if world.flight.renderer is None:
             raise ValueError("the world has no renderer: build it with renderer=camera.renderer()")
+        if transport not in TRANSPORTS:
+            raise ValueError(f"camera transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+        if transport == "rtp" and sdp is None:
+            raise ValueError("an RTP camera needs the path of the SDP file to write (--sdp PATH)")
         if not SERVER.exists() or not shutil.which(SYSTEM_PYTHON):
-            raise FileNotFoundError(f"the RTSP server needs {SERVER} and {SYSTEM_PYTHON} (make system-deps)")
+            raise FileNotFoundError(f"the camera's sender needs {SERVER} and {SYSTEM_PYTHON} (make system-deps)")
         self.world = world
         self.port = port
         self.fps = fps
         self.path = path
+        self.transport = transport
+        self.sdp = Path(sdp) if sdp is not None else None
+        self.timecode = timecode
+        self.size = (SIZE[0], SIZE[1] + (timecode_strip.STRIP_ROWS if timecode else 0))  # what is sent
+        self.what = "RTSP server" if transport == "rtsp" else "RTP sender"
+        if self.sdp is not None:
+            self._write_sdp()  # now, so that a bad path fails at start and the daemon can open it early
         self.url: str | None = None
         self.frames = 0  # frames handed to the server
         self.dropped = 0  # frames the server did not take in time
@@ -72,21 +101,27 @@ class CameraStream:
         self._restart_at: float | None = None  # loop time at which a killed server starts again
         self._rng = np.random.default_rng(0)
 
+    def _write_sdp(self) -> None:
+        partial = self.sdp.with_name(self.sdp.name + ".partial")
+        partial.write_text(sdp_text(self.port))
+        os.replace(partial, self.sdp)  # a reader never sees half a file
+
     # -- serving -------------------------------------------------------------------------------
 
     async def run(self) -> None:
         """Serve until cancelled. A server that exits on its own ends this with an error; one killed
         by the "kill" fault is started again on the same port."""
         loop = asyncio.get_running_loop()
+        where = ["--port", str(self.port), "--path", self.path] if self.transport == "rtsp" else ["--udp", str(self.port)]
         while True:
             proc = self._proc = await asyncio.create_subprocess_exec(
-                SYSTEM_PYTHON, str(SERVER), "--stdin", "--size", f"{SIZE[0]}x{SIZE[1]}",
-                "--fps", str(round(self.fps)), "--port", str(self.port), "--path", self.path,
+                SYSTEM_PYTHON, str(SERVER), "--stdin", "--size", f"{self.size[0]}x{self.size[1]}",
+                "--fps", str(round(self.fps)), *where,
                 stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
             try:
                 line = (await asyncio.wait_for(proc.stdout.readline(), timeout=20.0)).decode().split()
                 if len(line) != 2 or line[0] != "ready":
-                    raise RuntimeError(f"the RTSP server did not start (said {' '.join(line)!r})")
+                    raise RuntimeError(f"the {self.what} did not start (said {' '.join(line)!r})")
                 self.url = line[1]
                 self.starts += 1
                 self.ready.set()
@@ -94,7 +129,7 @@ class CameraStream:
             finally:
                 await self._stop(proc)
             if self._restart_at is None:
-                raise RuntimeError(f"the RTSP server exited on its own (status {proc.returncode})")
+                raise RuntimeError(f"the {self.what} exited on its own (status {proc.returncode})")
             await asyncio.sleep(max(0.0, self._restart_at - loop.time()))
             self._restart_at = None
 
@@ -117,6 +152,7 @@ class CameraStream:
         while proc.returncode is None:
             w = self.world
             w.step_to(w.now())
+            rendered = time.monotonic()  # the render time the strip carries: the host's clock, as the daemon's
             _, rgb = w.flight.render_delayed()
             if proc.stdin.transport.get_write_buffer_size() > 0:
                 # The server has not taken the last frame (frozen, or slow): drop this one rather than
@@ -124,7 +160,10 @@ class CameraStream:
                 self.dropped += 1
             else:
                 try:
-                    proc.stdin.write(self._picture(rgb).tobytes())
+                    picture = self._picture(rgb)
+                    if self.timecode:
+                        picture = timecode_strip.stamp(picture, rendered)
+                    proc.stdin.write(picture.tobytes())
                     await asyncio.wait_for(proc.stdin.drain(), timeout=period)
                     self.frames += 1
                 except asyncio.TimeoutError:
@@ -159,7 +198,7 @@ class CameraStream:
             return False, f"corrupt kind must be one of {', '.join(CORRUPT_KINDS)}, got {kind!r}"
         proc = self._proc
         if proc is None or proc.returncode is not None or not self.ready.is_set():
-            return False, "the camera's server is not running"
+            return False, f"the camera's {self.what} is not running"
         if self._fault_task is not None and not self._fault_task.done():
             return False, f"a camera fault is already in force: {self.fault}"
         name = f"corrupt {kind}" if fault == "corrupt" else fault
@@ -168,8 +207,8 @@ class CameraStream:
         what = {
             "black": "frames all black",
             "corrupt": f"corrupt frames ({kind})",
-            "freeze": f"RTSP server (pid {proc.pid}) stopped",
-            "kill": f"RTSP server (pid {proc.pid}) killed, restarting on port {self.port}",
+            "freeze": f"{self.what} (pid {proc.pid}) stopped",
+            "kill": f"{self.what} (pid {proc.pid}) killed, restarting on port {self.port}",
         }[fault]
         log.info("camera fault: %s for %g s", name, seconds)
         return True, f"{what} for {seconds:g} s"

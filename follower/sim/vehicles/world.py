@@ -15,6 +15,7 @@ part of any vehicle protocol.
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import math
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from follower.core.jsonable import dumps
 from follower.sim.drone import DroneParams
 from follower.sim.flight import ScriptedUser, SimFlight
 from follower.sim.person import sample_look
@@ -31,6 +33,7 @@ from follower.sim.state import PersonState
 log = logging.getLogger(__name__)
 
 PHYSICS_HZ = 120.0
+COMMAND_LOG = 4096  # movement commands whose receive times the side channel keeps (2 min at 30 Hz)
 GROUND_Z = 0.02  # m: at or below this the drone rests on the floor
 FALL_RATE = -3.0  # m/s: motors off in the air (emergency): it drops
 
@@ -73,6 +76,8 @@ class VehicleWorld:
         self.motors = not on_ground
         self._command = np.zeros(4)
         self._command_time: float | None = None
+        # (host monotonic time, message name) of each movement command received, for latency benches
+        self.received_commands: collections.deque[tuple[float, str]] = collections.deque(maxlen=COMMAND_LOG)
         self._t0 = time.monotonic()
         self._closed = asyncio.Event()
         self.flight.advance_to(0.0)  # anchors the flight's time 0 at the world's time 0
@@ -91,6 +96,11 @@ class VehicleWorld:
         u = np.asarray(u, dtype=np.float64).reshape(4)
         self._command = u.copy() if np.all(np.isfinite(u)) else np.zeros(4)
         self._command_time = self.now()
+
+    def received(self, name: str) -> None:
+        """A protocol got a movement command (`name`, e.g. SET_ATTITUDE_TARGET): log its receive time on
+        the host's monotonic clock, the clock the daemon's flight log and the camera's time code use."""
+        self.received_commands.append((time.monotonic(), name))
 
     @property
     def on_ground(self) -> bool:
@@ -164,6 +174,8 @@ class TruthServer:
     {"cmd": "fault", "target": "vehicle" | "camera", "fault": NAME, ...}
                                     -> {"ok": bool, "message": str} from target.inject(NAME, the request):
                                        fault injection for the hardware-in-the-loop tests
+    {"cmd": "commands"}             -> {"ok": true, "commands": [[t, name], ...]}: the receive times of the
+                                       last movement commands, on the host's CLOCK_MONOTONIC
     Anything else gets {"ok": false, "error": ...}; poll() never blocks and never raises.
     """
 
@@ -187,7 +199,7 @@ class TruthServer:
                 raw = self.socket.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            self.socket.send(json.dumps(self._answer(raw)).encode())
+            self.socket.send(dumps(self._answer(raw)))  # strict JSON: a NaN state is null
 
     def _answer(self, raw: bytes) -> dict:
         try:
@@ -195,6 +207,8 @@ class TruthServer:
             cmd = request.get("cmd") if isinstance(request, dict) else None
             if cmd == "truth":
                 return {**self.world.truth(), **self.protocol.truth_extra()}
+            if cmd == "commands":
+                return {"ok": True, "commands": [list(c) for c in self.world.received_commands]}
             if cmd == "pilot" and isinstance(request.get("mode"), str):
                 ok, message = self.protocol.pilot(request["mode"])
                 return {"ok": bool(ok), "message": str(message)}
@@ -204,7 +218,7 @@ class TruthServer:
                     return {"ok": False, "error": f"no fault injection for target {request.get('target')!r}"}
                 ok, message = target.inject(request["fault"], request)
                 return {"ok": bool(ok), "message": str(message)}
-            return {"ok": False, "error": "requests: truth, pilot (mode), fault (target, fault)"}
+            return {"ok": False, "error": "requests: truth, commands, pilot (mode), fault (target, fault)"}
         except Exception as exc:  # a test's bad request must not end the vehicle
             log.warning("truth request failed: %s", exc)
             return {"ok": False, "error": str(exc)}
@@ -254,3 +268,7 @@ class TruthClient:
 
     def fault(self, target: str, fault: str, **args) -> dict:
         return self.request({"cmd": "fault", "target": target, "fault": fault, **args})
+
+    def commands(self) -> list[tuple[float, str]]:
+        """(host monotonic receive time, message name) of the vehicle's last movement commands."""
+        return [(float(t), str(name)) for t, name in self.request({"cmd": "commands"})["commands"]]
