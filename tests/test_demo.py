@@ -121,6 +121,16 @@ def test_r2_experiment_through_the_policy_runtime(tmp_path):
         u = np.concatenate([policy.infer(ds.read(s, "image"), ds.read(s, "odom")).control for s in sessions])
     expected = 1 - ((y - u) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
     np.testing.assert_allclose([r2["A1"][v] for v in ("ax", "ay", "vz", "wz")], expected, rtol=1e-6, atol=1e-9)
+    # The spread over users: each session's R² on its own rows, in the details and the table.
+    details = json.loads((out / "r2-details.json").read_text())
+    by_session = details["per_session"]["A1"]
+    assert set(by_session) == set(sessions)
+    first = sessions[0]
+    n = len(y) // len(sessions)  # sessions of equal length, in order
+    y0, u0 = y[:n], u[:n]
+    expected0 = 1 - ((y0 - u0) ** 2).sum(0) / ((y0 - y0.mean(0)) ** 2).sum(0)
+    np.testing.assert_allclose([by_session[first][v] for v in ("ax", "ay", "vz", "wz")], expected0, rtol=1e-6, atol=1e-9)
+    assert len(sessions) == 2 and "Spread over the 2 sessions" in (out / "r2.md").read_text()
 
 
 def test_r2_refuses_a_file_without_test_sessions_unless_split_all(tmp_path, capsys):
@@ -141,3 +151,7 @@ def test_demo_holds_the_user_as_well_as_the_closed_loop_experiment_says(demo, tm
         assert flown["distance_error_median"] <= expected["distance_error_p90"], name
         assert flown["angle_error_median"] <= expected["angle_error_p90"], name
     assert (tmp_path / "trajectories.png").stat().st_size > 10_000
+    # One seed: its per-person figures are the pooled ones, and it is the worst person.
+    for a in results["approaches"].values():
+        assert a["per_seed"]["0"]["distance_error_median"] == a["distance_error_median"] and a["worst_seed"] == 0
+    assert "worst person" in (tmp_path / "closed_loop.md").read_text()

@@ -89,6 +89,19 @@ def test_export_command_a1_writes_the_controller(runs, tmp_path, capsys):
     assert "missing ['m3']" in capsys.readouterr().err
 
 
+def test_export_evaluates_on_a_file_of_unseen_users_with_the_spread(runs, tmp_path):
+    root, data, r = runs
+    users = write_toy_dataset(tmp_path / "users.h5", sessions=3, frames=16, test=0, seed=9)
+    manifest = E.export_policy("A1", {"m1": r["m1"]}, tmp_path / "a1", test_data=users, echo=lambda m: None)
+    mt = manifest.metrics
+    assert mt.split == "unseen users" and mt.users == 3 and mt.frames == 48 and mt.data == str(users)
+    for v in ("ax", "ay", "vz", "wz"):
+        assert mt.r2_worst[v] <= mt.r2_median[v]  # the worst user is no better than the median one
+    assert set(mt.pose_r2_worst) == {"x", "y", "z", "theta"}
+    card = (tmp_path / "a1" / "README.md").read_text()
+    assert "On 3 unseen users" in card and "worst user" in card
+
+
 def _copy(folder, tmp_path):
     dst = tmp_path / "p"
     shutil.copytree(folder, dst)

@@ -80,3 +80,23 @@ def test_r2_known_cases():
     assert metrics.r2([1, 2, 3, 4], [4, 3, 2, 1])[0] < 0
     assert np.isnan(metrics.r2([2, 2, 2], [2, 2, 2])[0])
     assert metrics.per_variable(metrics.r2(y, y)) == {"ax": 1.0, "ay": 1.0, "vz": 1.0, "wz": 1.0}
+
+
+def test_angle_r2_wraps_around():
+    rng = np.random.default_rng(1)
+    # Faces seen from behind: theta near +-pi, where plain R² takes a tiny miss across the seam for 2 pi.
+    theta = np.pi + rng.normal(0.0, 0.3, 500)
+    theta = (theta + np.pi) % (2 * np.pi) - np.pi
+    pred = theta + rng.normal(0.0, 0.05, 500)  # small errors; some cross the seam
+    pred = (pred + np.pi) % (2 * np.pi) - np.pi
+    wrapped = metrics.r2_angle(theta, pred)[0]
+    assert wrapped > 0.95 and metrics.r2(theta, pred)[0] < 0.9
+    # Away from the seam both agree; a constant at the circular mean scores about 0.
+    near = rng.normal(0.0, 0.3, 500)
+    np.testing.assert_allclose(metrics.r2_angle(near, near + 0.01), metrics.r2(near, near + 0.01), atol=1e-9)
+    assert abs(metrics.r2_angle(theta, np.full(500, np.pi))[0]) < 0.05
+    pose = np.column_stack([rng.normal(size=(500, 3)), theta])
+    est = np.column_stack([pose[:, :3] * 0.9, pred])
+    r = metrics.pose_r2(pose, est)
+    np.testing.assert_allclose(r[:3], metrics.r2(pose[:, :3], est[:, :3]))
+    assert r[3] == wrapped

@@ -47,6 +47,43 @@ def test_flip_negates_exactly_y_theta_vy_ay_wz_and_mirrors_the_image():
     assert T.FLIP_COLUMNS == {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
 
 
+def test_photometric_changes_colours_not_geometry_and_repeats_with_the_seed():
+    g = torch.Generator().manual_seed(1)
+    # A bright square on a mid-grey background: augmentation may recolour it but never move it.
+    image = torch.full((200, 60, 108, 3), 90, dtype=torch.uint8)
+    image[:, 20:40, 50:70] = torch.randint(150, 256, (200, 1, 1, 3), dtype=torch.uint8, generator=g)
+    out = T.photometric(image, np.random.default_rng(5), p=0.8)
+    again = T.photometric(image, np.random.default_rng(5), p=0.8)
+    assert out.dtype == torch.uint8 and out.shape == image.shape and torch.equal(out, again)
+    changed = (out.int() - image.int()).abs().amax(dim=(1, 2, 3)) > 2
+    assert 0.7 < changed.float().mean() < 0.9  # p = 0.8 of the images; the rest untouched
+    assert torch.equal(out[~changed], image[~changed])
+    for img in out[changed]:
+        inside, outside = img[22:38, 52:68].float().mean(), img[:, :45].float().mean()
+        assert inside > outside  # the square stays where it was, brighter than its background
+    brightness = out[changed].float().mean(dim=(1, 2, 3))
+    assert brightness.max() - brightness.min() > 40  # exposure varies a lot
+    assert not torch.equal(out, T.photometric(image, np.random.default_rng(6), p=0.8))
+
+
+def test_the_standard_test_set_is_never_trained_on(tmp_path):
+    from follower.learn.dataset import TEST_SEED, write_dataset
+    from follower.learn.toydata import toy_session
+
+    def made_with(seed):
+        attrs = {"generator": "follower.sim.acquire", "seed": seed, "test_sessions": "[]"}
+        return write_dataset(tmp_path / f"seed{seed}.h5", (toy_session(f"session_{i:02d}", 8, i) for i in range(3)), attrs)
+
+    def run(path):
+        cfg = T.TrainConfig(model="m3", data=str(path), out=str(tmp_path / path.stem), val_mode="sessions",
+                            val_sessions=1, epochs_max=1)
+        return T.train(cfg, progress=False, echo=lambda m: None)
+
+    with pytest.raises(T.TrainError, match="standard unseen-user test set"):
+        run(made_with(TEST_SEED))
+    assert run(made_with(TEST_SEED + 1)).epochs == 1  # any other seed trains
+
+
 def test_what_each_model_learns_from():
     assert T.INPUTS == {"m1": ("image",), "m2": ("image", "odom"), "m3": ("pose", "odom")}  # M3: true poses
     assert T.TARGET == {"m1": "pose", "m2": "control", "m3": "control"}

@@ -12,40 +12,60 @@ from __future__ import annotations
 
 import sys
 
+from follower.commands.args import SEED, InputDir, InputFile, Number, OutputDir, add_force, count, simple_name
+
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="train M1, M2 or M3 with the paper's procedure (resumable)")
     p.add_argument("--model", required=True, choices=["m1", "m2", "m3"])
-    p.add_argument("--data", required=True, help="dataset HDF5 file")
-    p.add_argument("--out", required=True, help="run folder (checkpoint, model.pt, logs)")
-    p.add_argument("--size", type=int, default=None, help="train on T frames drawn at random (seeded)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", required=True, type=InputFile(), help="dataset HDF5 file")
+    # No --force: an existing run folder is resumed, or refused if it holds another run (train.train).
+    p.add_argument("--out", required=True, type=OutputDir(), help="run folder (checkpoint, model.pt, logs)")
+    p.add_argument("--size", type=count(), default=None, help="train on T frames drawn at random (seeded)")
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--val-mode", choices=["frames", "sessions"], default="frames",
                    help="validation: random frames of the training sessions (paper) or whole sessions")
-    p.add_argument("--val-frames", type=int, default=13_000)
-    p.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+    p.add_argument("--val-frames", type=count(), default=13_000)
+    p.add_argument("--val-sessions", type=count(1, 10_000), default=2, help="--val-mode sessions: users held out")
+    p.add_argument("--augment", choices=["none", "photometric"], default="none",
+                   help="photometric: random exposure, contrast, white balance, gamma, saturation, noise (not the paper's)")
+    p.add_argument("--time-budget", type=Number(float, 0, 10080, "min", above=True), default=None, metavar="MIN",
                    help="stop before an epoch that would exceed MIN minutes of training in this folder")
-    p.add_argument("--epochs-max", type=int, default=200)
+    p.add_argument("--epochs-max", type=count(1, 100_000), default=200)
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                    help="auto: bf16 autocast for M1/M2 (measured fastest), fp32 for M3")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=count(1, 1024), default=2)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     p.set_defaults(handler=_train)
 
     e = sub.add_parser("export", help="export trained runs to a policy folder (ONNX + policy.toml + model card)")
-    e.add_argument("run", nargs="?", help="a run folder (its model decides the approach: m1 -> A1, m2 -> A2)")
+    e.add_argument("run", nargs="?", type=InputDir(), help="a run folder (its model decides the approach: m1 -> A1, m2 -> A2)")
     e.add_argument("--approach", choices=["A1", "A2", "A3"])
-    e.add_argument("--m1", help="run folder of M1 (A1, A3)")
-    e.add_argument("--m2", help="run folder of M2 (A2)")
-    e.add_argument("--m3", help="run folder of M3 (A3)")
-    e.add_argument("--out", required=True, help="policy folder, e.g. policies/a1")
-    e.add_argument("--name", help="policy name (default: the folder's name)")
+    e.add_argument("--m1", type=InputDir(), help="run folder of M1 (A1, A3)")
+    e.add_argument("--m2", type=InputDir(), help="run folder of M2 (A2)")
+    e.add_argument("--m3", type=InputDir(), help="run folder of M3 (A3)")
+    # "*": export replaces the folder whole, so an existing one (a policy or anything else) needs --force.
+    e.add_argument("--out", required=True, type=OutputDir("*"), help="policy folder, e.g. policies/a1")
+    add_force(e, "the --out folder")
+    e.add_argument("--name", type=simple_name, help="policy name (default: the folder's name)")
     e.add_argument("--description", help="one line for the manifest")
-    e.add_argument("--data", help="dataset for the parity check and metrics (default: the one trained on)")
-    e.add_argument("--parity-frames", type=int, default=64)
-    e.add_argument("--eval-max", type=int, default=None, help="evaluate R² on at most this many test frames")
+    e.add_argument("--data", type=InputFile(), help="dataset for the parity check and metrics (default: the one trained on)")
+    e.add_argument("--test-data", type=InputFile(),
+                   help="evaluate on every session of this file instead (the standard unseen-user test set)")
+    e.add_argument("--parity-frames", type=count(1, 100_000), default=64)
+    e.add_argument("--eval-max", type=count(), default=None, help="evaluate R² on at most this many test frames")
     e.add_argument("--no-metrics", action="store_true", help="skip the test-set R² evaluation")
     e.set_defaults(handler=_export)
+
+
+def warn_unchecked(path) -> None:
+    """A dataset written before checksums reads, but says once that corruption would go unseen."""
+    from follower.learn.dataset import Dataset
+
+    with Dataset(path) as ds:
+        note = ds.integrity_note()
+    if note:
+        print(f"warning: {note}", file=sys.stderr)
 
 
 def _train(args) -> int:
@@ -53,13 +73,14 @@ def _train(args) -> int:
     from follower.learn.train import TrainConfig, TrainError, train
 
     cfg = TrainConfig(
-        model=args.model, data=args.data, out=args.out, size=args.size, seed=args.seed, val_mode=args.val_mode,
-        val_frames=args.val_frames, time_budget_min=args.time_budget, epochs_max=args.epochs_max,
+        model=args.model, data=str(args.data), out=str(args.out), size=args.size, seed=args.seed, val_mode=args.val_mode,
+        val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment, time_budget_min=args.time_budget, epochs_max=args.epochs_max,
         precision=args.precision, threads=args.threads,
     )
     try:
         from tqdm import tqdm
 
+        warn_unchecked(args.data)
         result = train(cfg, progress=not args.no_progress, echo=tqdm.write)
     except (TrainError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -78,6 +99,7 @@ def _export(args) -> int:
         manifest = export_policy(
             approach, runs, args.out, name=args.name, description=args.description, data=args.data,
             parity_frames=args.parity_frames, metrics=not args.no_metrics, eval_max=args.eval_max,
+            test_data=args.test_data,
         )
     except (ExportError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -9,19 +9,20 @@ what A1 would do with a perfect M1, so the gap to it is what perception costs.
 from __future__ import annotations
 
 import asyncio
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from follower.config import parse_config
+from follower.core.jsonable import to_json
 from follower.daemon.clock import VirtualClock
 from follower.daemon.runtime import Daemon
 from follower.sim.devices import simulated_world
 from follower.sim.oracle import TruePosePolicy
 
 REFERENCE = "C(true pose)"
+ENGAGE_AT = 0.5  # s of flight before the operator engages: a flight must be longer to measure anything
 
 
 @dataclass
@@ -35,6 +36,9 @@ class Track:
 def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None) -> Track:
     """One flight on the virtual clock; policy_dir None flies the reference."""
     from follower.policy.registry import load_policy
+
+    if not seconds > ENGAGE_AT:  # the engage request would wait for a clock that has stopped
+        raise ValueError(f"a closed-loop flight must last more than {ENGAGE_AT:g} s (the engage delay), got {seconds:g}")
 
     clock = VirtualClock(0.0)
     flight, camera, link = simulated_world(seed, clock, renderer)
@@ -57,12 +61,17 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None)
 
     async def main():
         async def engage():
-            await clock.wait_until(0.5)
+            await clock.wait_until(ENGAGE_AT)
             daemon.request("engage")
 
         task = asyncio.ensure_future(engage())
-        await daemon.run(duration=seconds)
-        await task
+        try:
+            await daemon.run(duration=seconds)
+        finally:
+            if not task.done():
+                task.cancel()  # the flight ended first: it would wait for a clock that has stopped
+        if not task.cancelled():
+            task.result()  # the engage request's own error, if any
 
     asyncio.run(main())
     return track
@@ -103,10 +112,18 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
                 tracks.append(fly(folder, seed, seconds, renderer))
                 bar.update()
             results[name] = summarise(tracks, 1.0 / 30.0)
+            # Each seed draws another person: the spread over people, and who is hardest to follow.
+            per_seed = {str(seed): error_summary(tr.errors, 1.0 / 30.0) for seed, tr in zip(seeds, tracks)}
+            results[name]["per_seed"] = per_seed
+            flown = {k: v for k, v in per_seed.items() if v.get("seconds")}
+            if flown:
+                worst = max(flown, key=lambda k: flown[k]["distance_error_median"])
+                results[name]["worst_seed"] = int(worst)
+                results[name]["worst_distance_error_median"] = flown[worst]["distance_error_median"]
             first_tracks[name] = tracks[0]
     renderer.close()
     results = {"seconds_per_flight": seconds, "seeds": seeds, "approaches": results}
-    (out / "closed_loop.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "closed_loop.json").write_text(to_json(results, indent=2) + "\n")
     (out / "closed_loop.md").write_text(table(results))
     plot_tracks(first_tracks, out / "trajectories.png")
     return results
@@ -115,14 +132,16 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
 def table(results: dict) -> str:
     lines = [f"Closed loop: {len(results['seeds'])} flights of {results['seconds_per_flight']:g} s per approach "
              "(scripted user), engaged ticks only. Errors in m and rad.", "",
-             "| approach | seconds | distance error median | p90 | angle error median | p90 | facing error median |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| approach | seconds | distance error median | p90 | angle error median | p90 | facing error median "
+             "| worst person (seed): distance error median |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, a in results["approaches"].items():
         if not a.get("seconds"):
-            lines.append(f"| {name} | 0 | | | | | |")
+            lines.append(f"| {name} | 0 | | | | | | |")
             continue
+        worst = f"{a['worst_distance_error_median']:.3f} ({a['worst_seed']})" if "worst_seed" in a else ""
         lines.append(f"| {name} | {a['seconds']:.0f} | {a['distance_error_median']:.3f} | {a['distance_error_p90']:.3f} | "
-                     f"{a['angle_error_median']:.3f} | {a['angle_error_p90']:.3f} | {a['facing_error_median']:.3f} |")
+                     f"{a['angle_error_median']:.3f} | {a['angle_error_p90']:.3f} | {a['facing_error_median']:.3f} | {worst} |")
     return "\n".join(lines) + "\n"
 
 

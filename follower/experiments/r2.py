@@ -11,12 +11,12 @@ label of the training sessions (so its R² on the test sessions is close to, not
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from follower.core.jsonable import to_json
 from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
 from follower.learn import metrics as M
 from follower.learn.dataset import Dataset, split
@@ -31,7 +31,10 @@ class Evaluation:
     sessions: list[str]
     r2: dict[str, dict[str, float]] = field(default_factory=dict)  # approach -> variable -> R²
     rmse: dict[str, dict[str, float]] = field(default_factory=dict)
-    pose_r2: dict[str, dict[str, float]] = field(default_factory=dict)  # approach -> pose field -> R²
+    pose_r2: dict[str, dict[str, float]] = field(default_factory=dict)  # approach -> pose field -> R² (theta wrap-aware)
+    # Per session (one simulated user each): approach -> session -> variable -> R²; the spread over users.
+    per_session: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    pose_per_session: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     policies: dict[str, str] = field(default_factory=dict)  # approach -> policy folder
 
 
@@ -70,7 +73,9 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
         labels, poses, preds = [], [], {p.manifest.approach: [] for p in policies}
         est = {p.manifest.approach: [] for p in policies}
         bar = tqdm(total=-(-total // stride) * len(policies), desc="evaluate", unit="frame", disable=not progress)
-        for _, image, odom, pose, control in _rows(ds, sessions, stride):
+        owner = []  # the session of every evaluated row
+        for session, image, odom, pose, control in _rows(ds, sessions, stride):
+            owner += [session] * len(control)
             labels.append(control.astype(np.float64))
             poses.append(pose.astype(np.float64))
             for p in policies:
@@ -90,8 +95,20 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
         result.r2[a] = M.per_variable(M.r2(y, u))
         result.rmse[a] = M.per_variable(M.rmse(y, u))
         if est[a]:
-            result.pose_r2[a] = M.per_variable(M.r2(true_pose, np.concatenate(est[a])), POSE_FIELDS)
+            result.pose_r2[a] = M.per_variable(M.pose_r2(true_pose, np.concatenate(est[a])), POSE_FIELDS)
         result.policies[a] = str(p.folder)
+    owner = np.asarray(owner)
+    for a in result.policies:
+        u = np.concatenate(preds[a])
+        pose_est = np.concatenate(est[a]) if est[a] else None
+        result.per_session[a], pose_rows = {}, {}
+        for s in sessions:
+            rows = owner == s
+            result.per_session[a][s] = M.per_variable(M.r2(y[rows], u[rows]))
+            if pose_est is not None:
+                pose_rows[s] = M.per_variable(M.pose_r2(true_pose[rows], pose_est[rows]), POSE_FIELDS)
+        if pose_rows:
+            result.pose_per_session[a] = pose_rows
     mean = train_mean if train_mean is not None else y.mean(axis=0)
     result.r2["mean"] = M.per_variable(M.r2(y, mean))
     result.rmse["mean"] = M.per_variable(M.rmse(y, mean))
@@ -116,12 +133,29 @@ def table(ev: Evaluation) -> str:
         cells = [f"{ev.r2[a][v]:.3f} ({ev.rmse[a][v]:.3f})" for v in CONTROL_FIELDS]
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
     lines.append("| paper (real data, 50k) | " + " | ".join(f"{PAPER_R2[v]:.2f}" for v in CONTROL_FIELDS) + " |")
+    if len(ev.sessions) > 1 and ev.per_session:
+        lines += ["", f"Spread over the {len(ev.sessions)} sessions (one user each): median R² [worst, best].", "",
+                  head, "|" + " --- |" * (len(CONTROL_FIELDS) + 1)]
+        for a, by_session in ev.per_session.items():
+            lines.append(f"| {a} | " + " | ".join(spread(by_session, v) for v in CONTROL_FIELDS) + " |")
     if ev.pose_r2:
-        lines += ["", "M1's head-pose estimate, R² per pose field:", "",
+        lines += ["", "M1's head-pose estimate, R² per pose field (theta wrap-aware):", "",
                   "| approach | " + " | ".join(POSE_FIELDS) + " |", "|" + " --- |" * (len(POSE_FIELDS) + 1)]
         for a, r in ev.pose_r2.items():
             lines.append(f"| {a} | " + " | ".join(f"{r[f]:.3f}" for f in POSE_FIELDS) + " |")
+        for a, by_session in ev.pose_per_session.items():
+            if len(by_session) > 1:
+                lines.append(f"| {a}, per user | " + " | ".join(spread(by_session, f) for f in POSE_FIELDS) + " |")
     return "\n".join(lines) + "\n"
+
+
+def spread(by_session: dict[str, dict[str, float]], var: str) -> str:
+    """'median [min, max]' of one variable's R² over sessions."""
+    v = np.array([r[var] for r in by_session.values()], dtype=float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return "n/a"
+    return f"{np.median(v):.2f} [{v.min():.2f}, {v.max():.2f}]"
 
 
 def plot(ev: Evaluation, path: Path) -> None:
@@ -151,7 +185,8 @@ def plot(ev: Evaluation, path: Path) -> None:
 
 def write(ev: Evaluation, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "r2.json").write_text(json.dumps(ev.r2, indent=2) + "\n")
-    (out / "r2-details.json").write_text(json.dumps(ev.__dict__, indent=2) + "\n")
+    # Strict JSON: an R² that does not exist (a label without variance) is null, not NaN.
+    (out / "r2.json").write_text(to_json(ev.r2, indent=2) + "\n")
+    (out / "r2-details.json").write_text(to_json(ev.__dict__, indent=2) + "\n")
     (out / "r2.md").write_text(table(ev))
     plot(ev, out / "r2.png")

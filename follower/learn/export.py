@@ -177,18 +177,27 @@ def _sample_frames(ds: Dataset, n: int) -> dict[str, torch.Tensor]:
     return {k: v[:n] for k, v in arrays.items()}
 
 
-def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None) -> Metrics:
+def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None, split_name: str = "test") -> Metrics:
     """Test metrics of the policy in `folder`, loaded and run as the daemon runs it (follower
-    experiments r2 does the same evaluation)."""
+    experiments r2 does the same evaluation), with the spread over the sessions (users)."""
     from follower.experiments.r2 import evaluate
 
-    ev = evaluate(data, [folder], max_frames=eval_max, progress=False)
+    ev = evaluate(data, [folder], split_name=split_name, max_frames=eval_max, progress=False)
 
     def rounded(values: dict) -> dict:
         return {k: round(v, 4) for k, v in values.items()}
 
-    return Metrics(split="test", frames=ev.frames, r2=rounded(ev.r2[approach]), rmse=rounded(ev.rmse[approach]),
-                   pose_r2=rounded(ev.pose_r2.get(approach, {})), baseline_r2=rounded(ev.r2["mean"]))
+    def over_users(by_session: dict, how) -> dict:
+        fields = next(iter(by_session.values()), {})
+        return {f: round(float(how([r[f] for r in by_session.values()])), 4) for f in fields}
+
+    per_user = ev.per_session.get(approach, {})
+    pose_per_user = ev.pose_per_session.get(approach, {})
+    return Metrics(split="unseen users" if split_name == "all" else "test", frames=ev.frames,
+                   r2=rounded(ev.r2[approach]), rmse=rounded(ev.rmse[approach]),
+                   pose_r2=rounded(ev.pose_r2.get(approach, {})), baseline_r2=rounded(ev.r2["mean"]),
+                   users=len(ev.sessions), r2_median=over_users(per_user, np.median), r2_worst=over_users(per_user, np.min),
+                   pose_r2_worst=over_users(pose_per_user, np.min), data=str(data))
 
 
 def _io_entry(kind: str, path: Path, parameters: int) -> ModelEntry:
@@ -218,6 +227,7 @@ def export_policy(
     parity_frames: int = 64,
     metrics: bool = True,
     eval_max: int | None = None,
+    test_data: str | Path | None = None,
     tolerance: float = TOLERANCE,
     echo=print,
 ) -> Manifest:
@@ -271,7 +281,12 @@ def export_policy(
                                   training={r: _training_provenance(rec) for r, (_, rec) in trained.items()}),
         )
         write_manifest(manifest, tmp)
-        result = _metrics(tmp, data, approach, eval_max) if metrics and has_test else None
+        if not metrics:
+            result = None
+        elif test_data is not None:  # a file of unseen users (the standard test set): every session
+            result = _metrics(tmp, Path(test_data), approach, eval_max, split_name="all")
+        else:
+            result = _metrics(tmp, data, approach, eval_max) if has_test else None
         if result is not None:
             manifest = manifest.model_copy(update={"metrics": result})
             write_manifest(manifest, tmp)
@@ -318,15 +333,20 @@ def model_card(m: Manifest) -> str:
         lines += ["## Controller C", "", ", ".join(f"{k} = {v}" for k, v in c.model_dump().items()), ""]
     if m.metrics is not None:
         mt = m.metrics
+        where = (f"On {mt.users} unseen users (`{mt.data}`, {mt.frames} frames)" if mt.split == "unseen users"
+                 else f"On the dataset's {mt.split} sessions ({mt.frames} frames)")
         lines += ["## Test metrics", "",
-                  f"On the dataset's {mt.split} sessions ({mt.frames} frames), through ONNX Runtime, against the "
-                  "controller-C labels. Paper: the authors' real test set, trained on 50k frames.", "",
-                  "| variable | R² | RMSE | mean predictor R² | paper R² |", "|---|---|---|---|---|"]
+                  f"{where}, through ONNX Runtime, against the controller-C labels; median and worst R² over the "
+                  "users. Paper: the authors' real test set, trained on 50k frames.", "",
+                  "| variable | R² | median over users | worst user | RMSE | mean predictor R² | paper R² |",
+                  "|---|---|---|---|---|---|---|"]
         for f in CONTROL_FIELDS:
-            lines.append(f"| {f} | {_fmt(mt.r2.get(f))} | {_fmt(mt.rmse.get(f))} | {_fmt(mt.baseline_r2.get(f))} | "
-                         f"{_fmt(PAPER_R2.get(f))} |")
+            lines.append(f"| {f} | {_fmt(mt.r2.get(f))} | {_fmt(mt.r2_median.get(f))} | {_fmt(mt.r2_worst.get(f))} | "
+                         f"{_fmt(mt.rmse.get(f))} | {_fmt(mt.baseline_r2.get(f))} | {_fmt(PAPER_R2.get(f))} |")
         if mt.pose_r2:
-            lines += ["", "M1 pose estimate R²: " + ", ".join(f"{k} {_fmt(v)}" for k, v in mt.pose_r2.items())]
+            lines += ["", "M1 pose estimate R² (theta wrap-aware): " + ", ".join(f"{k} {_fmt(v)}" for k, v in mt.pose_r2.items())]
+            if mt.pose_r2_worst:
+                lines += ["", "worst user: " + ", ".join(f"{k} {_fmt(v)}" for k, v in mt.pose_r2_worst.items())]
         lines.append("")
     if m.provenance is not None:
         p = m.provenance
@@ -338,8 +358,14 @@ def model_card(m: Manifest) -> str:
                 f"(best {t.best_epoch}, restored; stopped by {t.stop_reason}), {t.training_seconds:.0f} s of training "
                 f"({t.precision}), commit `{t.commit}`, {t.date}")
         lines.append("")
+    training = m.provenance.training.values() if m.provenance is not None else []
+    extra = ""
+    if any(t.augment == "photometric" for t in training):
+        extra += " Photometric augmentation (exposure, contrast, white balance, gamma, saturation, noise; not the paper's)."
+    if any(t.val_mode == "sessions" for t in training):
+        extra += " Validation and early stopping on held-out users (val_mode sessions), not on random frames."
     lines += ["## Training", "",
               "Summed per-output MAE, Adam 1e-3, batch 64, LR x0.316 after 5 epochs without improvement, early "
               "stopping after 10, at most 200 epochs, horizontal flip p=0.5 (negating y, theta, vy, ay, wz), L2 1e-4 "
-              "on convolution kernels; the best validation epoch is restored. See docs/learning.md.", ""]
+              "on convolution kernels; the best validation epoch is restored." + extra + " See docs/learning.md.", ""]
     return "\n".join(lines)

@@ -34,6 +34,24 @@ def r2(y_true, y_pred) -> np.ndarray:
         return np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.nan)
 
 
+def r2_angle(y_true, y_pred) -> np.ndarray:
+    """R² of angles (rad), wrap-aware: residuals are wrapped to [-pi, pi), and the spread is taken about
+    the circular mean, so predicting pi - 0.01 for -pi + 0.01 is a small error, not a large one."""
+    y_true, y_pred = _pair(y_true, y_pred)
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    centre = np.arctan2(np.sin(y_true).mean(axis=0), np.cos(y_true).mean(axis=0))
+    ss_res = (wrap(y_true - y_pred) ** 2).sum(axis=0)
+    ss_tot = (wrap(y_true - centre) ** 2).sum(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.nan)
+
+
+def pose_r2(pose_true, pose_pred) -> np.ndarray:
+    """R² per pose field (x, y, z, theta), theta wrap-aware."""
+    out = r2(np.asarray(pose_true)[:, :3], np.asarray(pose_pred)[:, :3])
+    return np.concatenate([out, r2_angle(np.asarray(pose_true)[:, 3], np.asarray(pose_pred)[:, 3])])
+
+
 def rmse(y_true, y_pred) -> np.ndarray:
     y_true, y_pred = _pair(y_true, y_pred)
     return np.sqrt(((y_true - y_pred) ** 2).mean(axis=0))

@@ -7,6 +7,8 @@ Procedure (Mantegazza et al. 2019, and the authors' script):
 - L2 1e-4 (Keras `l2(1e-4)`, i.e. 1e-4 * sum w^2) on convolution kernels only, applied as Adam weight decay
   2e-4 on those tensors (the same gradient); no dropout;
 - horizontal flip with p = 0.5, which negates exactly y, theta (pose), vy (odometry), ay, wz (control);
+- optionally (`augment = "photometric"`, not the paper's) random exposure, contrast, white balance, gamma,
+  saturation and noise per image;
 - M3 learns from the TRUE poses (at test time A3 feeds it M1's predictions);
 - unlike the authors' script, which kept the last epoch's weights, the best validation epoch is restored.
 
@@ -25,7 +27,6 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import hashlib
-import json
 import math
 import os
 import subprocess
@@ -36,8 +37,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from follower.core.jsonable import to_json
 from follower.learn import models
-from follower.learn.dataset import Dataset, DatasetError, Index, split
+from follower.learn.dataset import TEST_SEED, Dataset, DatasetError, Index, split
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
 PRECISION = "bf16"
@@ -50,6 +52,7 @@ FLIP_COLUMNS = {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
 INPUTS = {"m1": ("image",), "m2": ("image", "odom"), "m3": ("pose", "odom")}
 TARGET = {"m1": "pose", "m2": "control", "m3": "control"}
 
+AUGMENTS = ("none", "photometric")
 CHECKPOINT = "checkpoint.pt"
 MODEL_FILE = "model.pt"
 
@@ -67,6 +70,7 @@ class TrainConfig:
     seed: int = 0
     val_mode: str = "frames"
     val_frames: int = 13_000
+    val_sessions: int = 2  # val_mode "sessions": whole users held out
     split_seed: int = 0  # fixed, so every replica of a sweep sees the same validation set
     time_budget_min: float | None = None
     epochs_max: int = 200
@@ -77,12 +81,15 @@ class TrainConfig:
     stop_patience: int = 10
     l2: float = 1e-4
     flip_p: float = 0.5
+    augment: str = "none"  # "photometric": see `photometric` (a deviation from the paper, off in its recipe)
     precision: str = "auto"  # "auto": PRECISION for the image models, fp32 for M3 (tiny; speed moot)
     channels_last: bool = CHANNELS_LAST
     threads: int | None = 2
     eval_batch: int = 256
 
     def __post_init__(self):
+        if self.augment not in AUGMENTS:
+            raise TrainError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
         if self.precision == "auto":
             self.precision = "fp32" if self.model == "m3" else PRECISION
 
@@ -129,6 +136,46 @@ def flip(batch: dict[str, torch.Tensor], mask: torch.Tensor) -> dict[str, torch.
             sign[cols] = -1
             value[mask] = value[mask] * sign
         out[key] = value
+    return out
+
+
+def photometric(image: torch.Tensor, rng: np.random.Generator, p: float = 0.8) -> torch.Tensor:
+    """Random exposure, contrast, white balance, gamma, saturation and sensor noise per image.
+
+    `image` is a uint8 (N, H, W, 3) batch; returns a new one. Each image is changed with probability p,
+    within what a camera's auto-exposure and white balance and a room's light do to a face (labels
+    are unchanged: nothing moves). The draws come from `rng`, so a resumed run repeats them.
+    """
+    n = len(image)
+    on = rng.random(n) < p
+    gain = np.exp(rng.uniform(np.log(0.6), np.log(1.5), n))
+    contrast = rng.uniform(0.7, 1.3, n)
+    balance = rng.uniform(0.85, 1.15, (n, 3))
+    gamma = np.exp(rng.uniform(np.log(0.8), np.log(1.25), n))
+    saturation = rng.uniform(0.6, 1.4, n)
+    noise = rng.uniform(0.0, 8.0, n) * (rng.random(n) < 0.5)
+    seed = int(rng.integers(2**31))
+    for name, v in (("gain", gain), ("contrast", contrast), ("gamma", gamma), ("saturation", saturation), ("noise", noise)):
+        v[~on] = 0.0 if name == "noise" else 1.0
+    balance[~on] = 1.0
+
+    def col(v):  # (N,) or (N, 3) -> broadcastable over (N, H, W, 3)
+        t = torch.as_tensor(v, dtype=torch.float32)
+        return t.view(n, 1, 1, -1)
+
+    x = image.float() / 255.0
+    x = x * col(gain) * col(balance)
+    grey = x.mean(dim=3, keepdim=True)
+    x = grey + (x - grey) * col(saturation)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = mean + (x - mean) * col(contrast)
+    x = x.clamp(0.0, 1.0) ** col(gamma)
+    out = x * 255.0
+    if noise.any():
+        g = torch.Generator().manual_seed(seed)
+        out = out + torch.randn(out.shape, generator=g) * col(noise)
+    out = out.round().clamp(0, 255).to(torch.uint8)
+    out[torch.from_numpy(~on)] = image[torch.from_numpy(~on)]
     return out
 
 
@@ -248,7 +295,7 @@ def _save_atomic(obj, path: Path) -> None:
 
 def _write_json(obj, path: Path) -> None:
     tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.write_text(to_json(obj, indent=2) + "\n")  # strict: a NaN loss is null
     os.replace(tmp, path)
 
 
@@ -318,7 +365,10 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
 
     # Data: the paper's split, then the training subsample; everything in memory.
     with Dataset(cfg.data) as ds:
-        sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, seed=cfg.split_seed)
+        if ds.attrs.get("generator") == "follower.sim.acquire" and int(ds.attrs.get("seed", -1)) == TEST_SEED:
+            raise TrainError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
+        sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
+                   seed=cfg.split_seed)
         train_index = subsample(sp.train, cfg.size, cfg.seed)
         keys = tuple(INPUTS[kind]) + (TARGET[kind],)
         keys = tuple(dict.fromkeys(keys))
@@ -395,6 +445,8 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             batch = {k: v[idx] for k, v in train_arrays.items()}
             mask = torch.from_numpy(rng.random(len(idx)) < cfg.flip_p)
             batch = flip(batch, mask)
+            if cfg.augment == "photometric" and "image" in batch:
+                batch["image"] = photometric(batch["image"], rng)
             with autocast(cfg.precision):
                 pred = forward(model, kind, batch)
             loss = summed_mae(pred, batch[target_key])
@@ -448,6 +500,7 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "train_size": n_train,
         "val_size": n_val,
         "val_mode": cfg.val_mode,
+        "augment": cfg.augment,
         "epochs": state["epoch"],
         "best_epoch": state["best_epoch"],
         "best_val_loss": state["best_val"],

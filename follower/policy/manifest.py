@@ -144,6 +144,7 @@ class TrainingProvenance(_Model):
     best_val_loss: float | None = None
     val_size: int | None = None
     val_mode: str | None = None
+    augment: str | None = None
     stop_reason: str | None = None
     precision: str | None = None
     dataset: str | None = None
@@ -165,6 +166,12 @@ class Metrics(_Model):
     rmse: dict[str, float] = Field(default_factory=dict)
     pose_r2: dict[str, float] = Field(default_factory=dict)  # M1's pose estimate, where there is one
     baseline_r2: dict[str, float] = Field(default_factory=dict)  # the mean predictor (train-set mean)
+    # The spread over the evaluated sessions (one user each): median and worst R² per variable.
+    users: int | None = Field(None, ge=0)
+    r2_median: dict[str, float] = Field(default_factory=dict)
+    r2_worst: dict[str, float] = Field(default_factory=dict)
+    pose_r2_worst: dict[str, float] = Field(default_factory=dict)
+    data: str | None = None  # the file evaluated on
 
 
 class Manifest(_Model):
