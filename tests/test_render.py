@@ -111,8 +111,8 @@ def test_head_is_where_project_predicts(renderer, look, cam, pos, crouch):
     assert 10 < u < 98 and 10 < v < 50, "test case must keep the head well inside the image"
     mask = person_mask(renderer, snap, without={0})
     f = focal_length_px()
-    # The top of the silhouette is the top of the hair (or the cap), 0.12-0.15 m above the centre.
-    _, v_top_pred = project(rel[:3] + np.array([0.0, 0.0, 0.135]))
+    # The top of the silhouette is the top of the hair (or the cap): it varies with the person's style.
+    _, v_top_pred = project(rel[:3] + np.array([0.0, 0.0, renderer.head_top(look)]))
     r_px = f * 0.1 / rel[0]
     top, u_top = head_top_and_u(mask, u, 1.5 * r_px + 2)
     # Measured errors are below 0.7 px; a 3 cm misplacement at 1.5 m is 1.3 px.
@@ -186,14 +186,14 @@ def test_several_people_each_where_predicted(renderer):
     for k, (look, state) in enumerate(people):
         rel = relative_pose(look, state, cam)
         u, _ = project(rel[:3])
-        _, v_top = project(rel[:3] + np.array([0.0, 0.0, 0.135]))
+        _, v_top = project(rel[:3] + np.array([0.0, 0.0, renderer.head_top(look)]))
         mask = person_mask(renderer, snap, without={k})
         r_px = focal_length_px() * 0.1 / rel[0]
         top, u_top = head_top_and_u(mask, u, 1.5 * r_px + 2)
         assert abs(u_top - u) < 1.0 and abs(top - v_top) < 1.2, k
 
 
-def test_headwear_and_facing_change_only_the_head(renderer):
+def test_headwear_facing_and_tilt_change_only_the_head(renderer):
     cam = CameraState(x=-1.2, y=0.0, z=1.66, yaw=0.0)
     capped = PersonLook(**{**LOOK.__dict__, "headwear": "cap"})
     # The same session draws (room, styles) with and without the cap: only the look differs.
@@ -202,9 +202,12 @@ def test_headwear_and_facing_change_only_the_head(renderer):
     renderer.new_session([LOOK], np.random.default_rng(11))
     bare = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.2, 0),))).astype(int)
     back = renderer.render(Snapshot(camera=cam, people=(facing(LOOK, 0, 0, -1.2, 0, turn=math.pi),))).astype(int)
+    look, upright = facing(LOOK, 0, 0, -1.2, 0)
+    nodding = PersonState(**{**upright.__dict__, "head_pitch": 0.45, "head_roll": 0.15})
+    tilted = renderer.render(Snapshot(camera=cam, people=((look, nodding),))).astype(int)
     u, v = project(relative_pose(LOOK, facing(LOOK, 0, 0, -1.2, 0)[1], cam)[:3])
     r_px = focal_length_px() * 0.12 / 1.2
-    for other in (with_cap, back):
+    for other in (with_cap, back, tilted):
         changed = np.abs(other - bare).sum(axis=2) > 24
         ys, xs = np.nonzero(changed)
         assert ys.size > 10  # the cap / the back of the head are visible

@@ -8,6 +8,7 @@ import numpy as np
 
 from follower.sim.person import (
     AGGRESSIVE,
+    HEADWEAR,
     ROOM_LIMIT,
     PersonMotion,
     nearest_first,
@@ -15,6 +16,7 @@ from follower.sim.person import (
     sample_look,
 )
 from follower.sim.acquire import session_seed
+from follower.sim.scene import HAIR_STYLES, PATTERNS, draw_style, pattern_texture
 from follower.sim.state import PersonState
 from follower.sim.world import World
 
@@ -25,13 +27,57 @@ def test_looks_cover_the_ranges():
     rng = np.random.default_rng(0)
     looks = [sample_look(rng) for _ in range(400)]
     heights = np.array([lk.height for lk in looks])
-    assert heights.min() >= 1.60 and heights.max() <= 1.97
-    assert heights.max() - heights.min() > 0.3
-    assert {lk.headwear for lk in looks} == {"none", "cap", "headband"}
+    assert heights.min() >= 1.55 and heights.max() <= 1.97
+    assert heights.max() - heights.min() > 0.35
+    assert {lk.headwear for lk in looks} == set(HEADWEAR)
+    # Skin and hair are continuous: hundreds of distinct tones, light to dark.
+    for attr in ("skin", "hair"):
+        lum = np.array([np.mean(getattr(lk, attr)) for lk in looks])
+        assert len(set(np.round(lum, 3))) > 250 and lum.max() - lum.min() > 0.5, attr
+    caps = [lk.headwear_color for lk in looks if lk.headwear == "cap"]
+    assert 0.2 < np.mean([max(c) < 0.1 for c in caps]) < 0.8  # black caps and coloured ones
     for lk in looks:
         for rgb in (lk.skin, lk.hair, lk.shirt, lk.trousers, lk.headwear_color):
             assert all(0.0 <= c <= 1.0 for c in rgb)
     assert len({lk.shirt for lk in looks}) == len(looks)
+
+
+def test_styles_vary_head_build_hair_accessories_and_patterns():
+    rng = np.random.default_rng(1)
+    styles = [draw_style(rng, ((0.1, 0.1, 0.1),)) for _ in range(600)]
+    heads = np.array([st["head"] for st in styles])
+    assert np.all(heads.max(axis=0) / heads.min(axis=0) > 1.25)  # head size and shape, continuous
+    assert {st["hair"] for st in styles} == set(HAIR_STYLES)
+    assert {st["top_pattern"]["kind"] for st in styles} == set(PATTERNS)
+    for key in ("scarf", "straps", "headphones", "jacket"):
+        share = np.mean([st[key] is not None for st in styles])
+        assert 0.02 < share < 0.5, key
+    assert {st["glasses"] for st in styles} == {"", "clear", "sun"}
+
+
+def test_pattern_textures():
+    base = (0.2, 0.4, 0.6)
+    solid = pattern_texture(base, {"kind": "solid", "period": 8, "phase": 0, "duty": 0.5, "accent": 0.45, "seed": 0})
+    assert np.all(solid == solid[0, 0]) and np.allclose(solid[0, 0] / 255.0, base, atol=0.01)
+    stripes = pattern_texture(base, {"kind": "hstripes", "period": 8, "phase": 0, "duty": 0.5, "accent": (1.0, 1.0, 0.0), "seed": 0})
+    assert np.all(stripes[:4] == stripes[0, 0]) and np.all(stripes[4:8] != stripes[0, 0])  # period 8, duty 0.5
+    assert np.all(stripes[:, 0] == stripes[:, 17])  # constant along each row
+    for kind in PATTERNS[1:]:
+        img = pattern_texture(base, {"kind": kind, "period": 6, "phase": 2, "duty": 0.4, "accent": 1.7, "seed": 3})
+        assert img.shape == (64, 64, 3) and img.dtype == np.uint8 and len(np.unique(img.reshape(-1, 3), axis=0)) == 2, kind
+
+
+def test_heads_nod_and_tilt_smoothly_within_limits():
+    m, _ = _run(4, 120.0)
+    pitch, roll = [], []
+    for _ in range(int(60 / DT)):
+        s = m.step(DT)
+        pitch.append(s.head_pitch)
+        roll.append(s.head_roll)
+    pitch, roll = np.array(pitch), np.array(roll)
+    assert np.abs(pitch).max() <= 0.6 and np.abs(roll).max() <= 0.2
+    assert pitch.std() > 0.03 and roll.std() > 0.01
+    assert np.abs(np.diff(pitch)).max() < 0.06 and np.abs(np.diff(roll)).max() < 0.06  # no jumps at 30 Hz
 
 
 def _run(seed: int, seconds: float) -> tuple[PersonMotion, np.ndarray]:

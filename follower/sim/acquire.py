@@ -35,7 +35,7 @@ from follower.sim.state import project, projected_radius_px, relative_pose
 from follower.sim.world import World
 
 GENERATOR = "follower.sim.acquire"
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: richer people (head and build, hair styles, patterns, accessories, head tilt)
 FPS = 30.0
 MAX_PEOPLE = 4
 ACTIVITIES = list(TARGET.weights)  # the user's activities, in the order frame_activity indexes them
@@ -94,8 +94,11 @@ def record_session(
 ) -> Session:
     """Simulate and render one session. `progress(n)` is called with frame counts as they are done."""
     ss = session_seed(config.seed, index)
-    # Headwear cycles with the session index so that every kind is well represented (5 each of 15).
-    world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)])
+    # Headwear cycles with the session index so that every kind is well represented. Users are
+    # cautious early in a session; in sessions shorter than 3 min that phase shrinks in proportion,
+    # so short sessions keep the share of bold and aggressive motion of long ones.
+    caution = TARGET.caution_time * min(1.0, config.minutes / 3.0)
+    world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)], caution_time=caution)
     renderer.new_session(world.looks, np.random.default_rng(world.render_seed))
     artifacts = Artifacts(np.random.default_rng(world.artifact_seed))
     n = config.frames

@@ -26,11 +26,16 @@ from follower.sim.state import PersonLook, PersonState
 ROOM_LIMIT = 4.0  # m: people stay within +-ROOM_LIMIT on x and y (the room is 10 x 10 m)
 WAYPOINT_LIMIT = 3.3  # m: where walks aim, leaving room to sidestep and dash near the walls
 
-HEADWEAR = ("none", "cap", "headband")
+HEADWEAR = ("none", "cap", "headband", "beanie")
 
-# (r, g, b) anchors; samples are drawn around them so every session differs.
-_SKIN = ((0.96, 0.80, 0.69), (0.87, 0.67, 0.52), (0.76, 0.57, 0.42), (0.55, 0.38, 0.26), (0.36, 0.24, 0.16))
-_HAIR = ((0.08, 0.06, 0.05), (0.25, 0.15, 0.08), (0.45, 0.30, 0.15), (0.75, 0.60, 0.35), (0.55, 0.55, 0.55))
+# (r, g, b) anchors, ordered so that neighbours blend into plausible tones: a person's skin and hair
+# are drawn anywhere between two neighbouring anchors, then jittered, so no two sessions match.
+_SKIN = ((0.98, 0.84, 0.74), (0.96, 0.80, 0.69), (0.87, 0.67, 0.52), (0.76, 0.57, 0.42), (0.62, 0.44, 0.31),
+         (0.55, 0.38, 0.26), (0.36, 0.24, 0.16), (0.25, 0.16, 0.11))
+_HAIR = ((0.04, 0.03, 0.03), (0.08, 0.06, 0.05), (0.25, 0.15, 0.08), (0.45, 0.30, 0.15), (0.62, 0.45, 0.25),
+         (0.75, 0.60, 0.35), (0.88, 0.78, 0.55))
+_HAIR_OTHER = ((0.55, 0.22, 0.08), (0.55, 0.55, 0.55), (0.85, 0.85, 0.83))  # red, grey, white
+_HAIR_DYED = ((0.6, 0.1, 0.3), (0.15, 0.25, 0.6), (0.45, 0.15, 0.55), (0.2, 0.5, 0.35), (0.9, 0.5, 0.7))
 
 
 def _jitter(rng: np.random.Generator, rgb, amount: float) -> tuple[float, float, float]:
@@ -56,22 +61,41 @@ def _clothing(rng: np.random.Generator) -> tuple[float, float, float]:
     return (float(rgb[0]), float(rgb[1]), float(rgb[2]))
 
 
+def _blend(rng: np.random.Generator, anchors) -> tuple[float, float, float]:
+    """A colour anywhere on the polyline through `anchors`."""
+    t = float(rng.uniform(0.0, len(anchors) - 1))
+    i = min(int(t), len(anchors) - 2)
+    c = np.asarray(anchors[i]) * (1 - (t - i)) + np.asarray(anchors[i + 1]) * (t - i)
+    return (float(c[0]), float(c[1]), float(c[2]))
+
+
+def _hair(rng: np.random.Generator) -> tuple[float, float, float]:
+    r = rng.random()
+    if r < 0.82:
+        base = _blend(rng, _HAIR)
+    elif r < 0.95:
+        base = _HAIR_OTHER[int(rng.integers(len(_HAIR_OTHER)))]
+    else:
+        base = _HAIR_DYED[int(rng.integers(len(_HAIR_DYED)))]
+    return _jitter(rng, base, 0.03)
+
+
 def sample_look(rng: np.random.Generator, *, headwear: str | None = None) -> PersonLook:
-    """A random person: height 1.60-1.97 m, body width, skin, hair, clothes, headwear."""
-    headwear = headwear if headwear is not None else str(rng.choice(HEADWEAR, p=(0.5, 0.25, 0.25)))
+    """A random person: height 1.55-1.97 m, body width, skin, hair, clothes, headwear."""
+    headwear = headwear if headwear is not None else str(rng.choice(HEADWEAR, p=(0.5, 0.2, 0.15, 0.15)))
     if headwear not in HEADWEAR:
         raise ValueError(f"headwear must be one of {HEADWEAR}, got {headwear!r}")
-    if headwear == "cap":
-        hw_color = (0.04, 0.04, 0.04)  # the paper's users wore a black cap
-    elif headwear == "headband":
+    if headwear == "cap" and rng.random() < 0.5:
+        hw_color = (0.04, 0.04, 0.04)  # the paper's users wore a black cap; other people wear any
+    elif headwear != "none":
         hw_color = _clothing(rng)
     else:
         hw_color = (0.05, 0.05, 0.05)
     return PersonLook(
-        height=float(rng.uniform(1.60, 1.97)),
-        width=float(rng.uniform(0.36, 0.52)),
-        skin=_jitter(rng, _SKIN[rng.integers(len(_SKIN))], 0.03),
-        hair=_jitter(rng, _HAIR[rng.integers(len(_HAIR))], 0.03),
+        height=float(rng.uniform(1.55, 1.97)),
+        width=float(rng.uniform(0.34, 0.54)),
+        skin=_jitter(rng, _blend(rng, _SKIN), 0.025),
+        hair=_hair(rng),
         shirt=_clothing(rng),
         trousers=_clothing(rng),
         headwear=headwear,
@@ -141,6 +165,8 @@ class PersonMotion:
         self.vel = np.zeros(2)
         self.body_yaw = float(yaw)
         self.neck = 0.0  # head yaw relative to body
+        self.pitch = 0.0  # head pitch and roll (drawn only), following slow goals
+        self.roll = 0.0
         self.crouch = 0.0
         # Current goals, set by the activity.
         self.activity = "stand"
@@ -156,6 +182,7 @@ class PersonMotion:
         self._feint: list[tuple[float, float]] = []  # (time, yaw) turns still to do
         # The neck moves independently of the body's activity.
         self._goal_neck = 0.0
+        self._goal_tilt = (0.0, 0.0)  # pitch, roll
         self._neck_until = 0.0
         self._neck_rate = 2.0
         self.history: list[str] = []
@@ -170,6 +197,8 @@ class PersonMotion:
             body_yaw=float(wrap_angle(self.body_yaw)),
             head_yaw=float(wrap_angle(self.body_yaw + self.neck)),
             crouch=float(self.crouch),
+            head_pitch=float(self.pitch),
+            head_roll=float(self.roll),
         )
 
     @property
@@ -222,6 +251,9 @@ class PersonMotion:
         if self.t >= self._neck_until:
             self._next_neck()
         self.neck += float(np.clip(self._goal_neck - self.neck, -self._neck_rate * dt, self._neck_rate * dt))
+        tilt_step = 0.4 * self._neck_rate * dt
+        self.pitch += float(np.clip(self._goal_tilt[0] - self.pitch, -tilt_step, tilt_step))
+        self.roll += float(np.clip(self._goal_tilt[1] - self.roll, -tilt_step, tilt_step))
         self.t += dt
         return self.state
 
@@ -352,6 +384,9 @@ class PersonMotion:
             self._goal_neck = float(rng.choice([-1, 1]) * rng.uniform(0.6, 1.3))  # looking over the shoulder
         self._neck_rate = float(rng.uniform(1.0, 3.5)) * (0.5 + 0.5 * c)
         self._neck_until = self.t + float(rng.uniform(0.7, 4.0))
+        # Heads nod and tilt too; now and then a look down (at a phone, at the floor).
+        pitch = float(rng.uniform(0.35, 0.6)) if rng.random() < 0.06 else float(np.clip(rng.normal(0.0, 0.12), -0.3, 0.3))
+        self._goal_tilt = (pitch, float(np.clip(rng.normal(0.0, 0.07), -0.2, 0.2)))
 
 
 def place_bystanders(

@@ -41,8 +41,12 @@ from follower.sim.scene import (  # noqa: E402
     SHADOW_Z,
     WALL_ITEM_QUAT,
     ceiling_texture,
+    draw_style,
     floor_texture,
+    head_top,
+    pattern_texture,
     person_layout,
+    quat_head,
     quat_mul,
     quat_yaw,
     rgb_jitter,
@@ -132,6 +136,8 @@ class Renderer:
             for bg, hg in self._person_geoms
         ]
         self._shadow_geoms = [bg["shadow"] for bg, _ in self._person_geoms]
+        self._skin_mat = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, "skin")
+        self._top_mat = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, f"p{p}_top") for p in range(self.max_people)]
         self._glow_geoms = [self._gid(f"window{i}_glass") for i in range(N_WINDOWS)]
         self._lamp_geoms = [self._gid(f"lamp{i}_panel") for i in range(2)]
         self._screen_geoms = [self._gid(f"desk{i}_screen") for i in range(N_DESKS)]
@@ -178,21 +184,7 @@ class Renderer:
         looks = list(looks)
         if len(looks) > self.max_people:
             raise ValueError(f"{len(looks)} looks but the renderer's pool has {self.max_people} people")
-        self._styles = [
-            {
-                "depth": float(rng.uniform(0.10, 0.14)),
-                "girth": float(rng.uniform(0.9, 1.15)),
-                "arm_spread": float(rng.uniform(0.0, 0.08)),
-                "hair_front": float(rng.uniform(-0.02, 0.03)),
-                "hair": str(rng.choice(["short", "long", "bun"], p=[0.6, 0.28, 0.12])),
-                "beard": bool(rng.random() < 0.15),
-                "glasses": bool(rng.random() < 0.25),
-                "sleeves": bool(rng.random() < 0.7),
-                "jacket": rgb_jitter(rng, JACKETS[int(rng.integers(len(JACKETS)))], 0.04) if rng.random() < 0.3 else None,
-                "shoes": tuple(float(v) for v in rng.uniform(0.05, 0.35, 3)),
-            }
-            for _ in range(self.max_people)
-        ]
+        self._styles = [draw_style(rng, JACKETS) for _ in range(self.max_people)]
         self._slot_look = [None] * self.max_people
         self._look_slot = {}
         for slot, look in enumerate(looks):
@@ -216,24 +208,41 @@ class Renderer:
         groups[:] = [HIDDEN_GROUP if layout[name][0][2] == HIDDEN_Z else 0
                      for layout, names in ((body, body_geoms), (head, head_geoms)) for name in names]
         top = style["jacket"] or look.shirt
-        sleeve = top if style["sleeves"] or style["jacket"] else look.skin
+        # Garments carry their colour and pattern in the slot's texture; their rgba stays white.
+        self._set_texture(f"tex_p{slot}_top", pattern_texture(top, style["top_pattern"]))
+        self._set_texture(f"tex_p{slot}_bottom", pattern_texture(look.trousers, style["bottom_pattern"]))
+        white = (1.0, 1.0, 1.0)
+        bare_arms = not (style["sleeves"] or style["jacket"])
+        for arm in ("arm_l", "arm_r"):
+            m.geom_matid[body_geoms[arm]] = self._skin_mat if bare_arms else self._top_mat[slot]
+        sleeve = look.skin if bare_arms else white
         colours = {
-            "torso": top, "shoulders": top, "chest": look.shirt, "pelvis": look.trousers,
+            "torso": white, "shoulders": white, "chest": look.shirt, "pelvis": white,
             "arm_l": sleeve, "arm_r": sleeve, "hand_l": look.skin, "hand_r": look.skin,
-            "leg_l": look.trousers, "leg_r": look.trousers, "shoe_l": style["shoes"], "shoe_r": style["shoes"],
+            "leg_l": white, "leg_r": white, "shoe_l": style["shoes"], "shoe_r": style["shoes"],
             "neck": look.skin, "shadow": (0.0, 0.0, 0.0),
-            "head": look.skin, "hair": look.hair, "hair_long": look.hair, "bun": look.hair,
+            "scarf": style["scarf"] or white, "strap_l": style["straps"] or white, "strap_r": style["straps"] or white,
+            "head": look.skin, "hair": look.hair, "hair_long": look.hair, "bun": look.hair, "ponytail": look.hair,
             "beard": shade(look.hair, 0.9), "glasses": (0.05, 0.05, 0.06),
             "ear_l": shade(look.skin, 0.92), "ear_r": shade(look.skin, 0.92),
             "eye_l": (0.08, 0.06, 0.05), "eye_r": (0.08, 0.06, 0.05),
             "brow_l": shade(look.hair, 0.8), "brow_r": shade(look.hair, 0.8),
             "nose": shade(look.skin, 0.93), "mouth": (0.55 * look.skin[0], 0.25 * look.skin[1], 0.25 * look.skin[2]),
             "cap": look.headwear_color, "visor": look.headwear_color, "band": look.headwear_color,
+            "beanie": look.headwear_color,
+            "phones": style["headphones"] or white, "cup_l": style["headphones"] or white, "cup_r": style["headphones"] or white,
         }
         for geoms in (body_geoms, head_geoms):
             for name, g in geoms.items():
                 m.geom_rgba[g] = rgba(colours[name], SHADOW_ALPHA if name == "shadow" else 1.0)
         self._slot_look[slot] = look
+
+    def head_top(self, look: PersonLook) -> float:
+        """How far the top of `look`'s silhouette is above their head's centre in this session, m."""
+        slot = self._look_slot.get(look)
+        if slot is None:
+            raise KeyError("this look has no slot in the session")
+        return head_top(self._styles[slot], look.headwear)
 
     def _randomise_room(self, rng: np.random.Generator) -> None:
         m = self.model
@@ -355,7 +364,7 @@ class Renderer:
                 m.geom_pos[self._shadow_geoms[slot], 2] = SHADOW_Z + drop
                 d.mocap_quat[mb] = quat_yaw(state.body_yaw)
                 d.mocap_pos[mh] = head_centre(look, state)
-                d.mocap_quat[mh] = quat_yaw(state.head_yaw)
+                d.mocap_quat[mh] = quat_head(state.head_yaw, state.head_pitch, state.head_roll)
                 ids, groups = self._slot_geoms[slot]
                 m.geom_group[ids] = groups
             else:

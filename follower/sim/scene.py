@@ -33,7 +33,10 @@ N_BOXES = 3
 SHADOW_Z = 0.003  # m above the floor
 SHADOW_ALPHA = 0.35
 TEX_SIZE = 128
-HEADWEAR = ("none", "cap", "headband")
+HEADWEAR = ("none", "cap", "headband", "beanie")
+PATTERNS = ("solid", "hstripes", "vstripes", "checks", "dots", "heather")
+HAIR_STYLES = ("short", "long", "bun", "ponytail", "curly", "buzz", "bald")
+PATTERN_SIZE = 64  # px, each person slot's clothing textures (top, bottom)
 
 # Person geoms: name -> MuJoCo geom type. Placement and size come from `person_layout`.
 BODY_PARTS = {
@@ -50,13 +53,20 @@ BODY_PARTS = {
     "shoe_l": "box",
     "shoe_r": "box",
     "neck": "capsule",
+    "scarf": "ellipsoid",
+    "strap_l": "box",
+    "strap_r": "box",
     "shadow": "cylinder",
 }
+# Garment geoms take their slot's patterned material (`p{p}_top`, `p{p}_bottom`); arms only in sleeves.
+TOP_PARTS = ("torso", "shoulders", "arm_l", "arm_r")
+BOTTOM_PARTS = ("pelvis", "leg_l", "leg_r")
 HEAD_PARTS = {
     "head": "ellipsoid",
     "hair": "ellipsoid",
     "hair_long": "ellipsoid",
     "bun": "sphere",
+    "ponytail": "capsule",
     "beard": "ellipsoid",
     "glasses": "box",
     "ear_l": "ellipsoid",
@@ -70,6 +80,10 @@ HEAD_PARTS = {
     "cap": "ellipsoid",
     "visor": "ellipsoid",
     "band": "ellipsoid",
+    "beanie": "ellipsoid",
+    "phones": "box",
+    "cup_l": "ellipsoid",
+    "cup_r": "ellipsoid",
 }
 
 
@@ -79,6 +93,14 @@ def _fmt(values) -> str:
 
 def quat_yaw(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
+
+
+def quat_head(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """The head's orientation: yaw about z, then pitch about the head's y (> 0 looks down), then roll
+    about its x (> 0 tilts towards its right shoulder)."""
+    qp = np.array([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+    qr = np.array([math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0])
+    return quat_mul(quat_mul(quat_yaw(yaw), qp), qr)
 
 
 def quat_from_z(direction) -> np.ndarray:
@@ -230,8 +252,21 @@ def scene_xml(max_people: int, width: int, height: int) -> str:
     )
     # The pool of people.
     for p in range(max_people):
+        for part in ("top", "bottom"):
+            textures.append(
+                f'<texture name="tex_p{p}_{part}" type="2d" builtin="flat" width="{PATTERN_SIZE}" height="{PATTERN_SIZE}" rgb1="0.6 0.6 0.6"/>'
+            )
+            mats.append(f'<material name="p{p}_{part}" texture="tex_p{p}_{part}" specular="0.05" shininess="0.1"/>')
+
+        def body_material(n: str) -> str:
+            if n in TOP_PARTS:
+                return f"p{p}_top"
+            if n in BOTTOM_PARTS:
+                return f"p{p}_bottom"
+            return "skin" if n in ("hand_l", "hand_r", "neck") else "matte"
+
         parts = "".join(
-            f'<geom name="p{p}_{n}" type="{t}" size="0.05 0.05 0.05" material="{"matte" if n not in ("hand_l", "hand_r", "neck") else "skin"}"/>'
+            f'<geom name="p{p}_{n}" type="{t}" size="0.05 0.05 0.05" material="{body_material(n)}"/>'
             for n, t in BODY_PARTS.items()
         )
         head = "".join(
@@ -270,7 +305,8 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     """Placement (pos, quat, size) of every body and head geom for a standing person of `look`.
 
     Body geoms are in the body frame (origin on the floor under the head, x forward); head geoms are
-    in the head frame (origin at the head's centre).
+    in the head frame (origin at the head's centre). `style` holds what the renderer draws per person
+    and session (`draw_style`): head size and shape, build, hair, accessories.
     """
     if look.headwear not in HEADWEAR:
         raise ValueError(f"headwear must be one of {HEADWEAR}, got {look.headwear!r}")
@@ -278,21 +314,23 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     half_w = look.width / 2.0
     depth = style["depth"]
     hc = float(head_centre(look, _STANDING)[2])
-    shoulder_z = 0.818 * H
-    hip_z = 0.52 * H
+    a, b, c = style.get("head", HEAD_SEMI)
+    shoulder_z = style.get("shoulder", 0.818) * H
+    hip_z = style.get("hip", 0.52) * H
     arm_r = 0.042 * style["girth"]
     leg_r = 0.07 * style["girth"]
     unit = np.array([1.0, 0.0, 0.0, 0.0])
+    hidden = ((0, 0, HIDDEN_Z), unit, (0.01, 0.01, 0.01))
     body = {}
     torso_top = shoulder_z - 0.02
     torso_bot = hip_z + 0.05
     torso_half = (torso_top - torso_bot) / 2 + 0.05
-    body["torso"] = ((0, 0, (torso_top + torso_bot) / 2), unit, (depth, half_w - 0.03, torso_half))
+    torso_z = (torso_top + torso_bot) / 2
+    body["torso"] = ((0, 0, torso_z), unit, (depth, half_w - 0.03, torso_half))
     if style["jacket"] is not None:  # the shirt shows between the open jacket's fronts
-        body["chest"] = ((0.6 * depth, 0, (torso_top + torso_bot) / 2 + 0.03), unit,
-                         (0.45 * depth, 0.3 * (half_w - 0.03), 0.85 * torso_half))
+        body["chest"] = ((0.6 * depth, 0, torso_z + 0.03), unit, (0.45 * depth, 0.3 * (half_w - 0.03), 0.85 * torso_half))
     else:
-        body["chest"] = ((0, 0, HIDDEN_Z), unit, (0.01, 0.01, 0.01))
+        body["chest"] = hidden
     body["shoulders"] = capsule((0, half_w - 0.06, shoulder_z - 0.05), (0, -(half_w - 0.06), shoulder_z - 0.05), 0.06 * style["girth"])
     body["pelvis"] = ((0, 0, hip_z + 0.03), unit, (depth * 0.9, half_w * 0.78, 0.1))
     hand_z = 0.39 * H
@@ -305,33 +343,47 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
         foot_y = sgn * 0.1 * style["girth"]
         body[f"leg_{side}"] = capsule((0, foot_y, hip_z), (0, foot_y, 0.08), leg_r)
         body[f"shoe_{side}"] = ((0.05, foot_y, 0.04), unit, (0.13, 0.055, 0.045))
+        # Backpack straps: two bands over the chest, from the shoulders down to the waist.
+        if style.get("straps") is not None:
+            sy = sgn * 0.5 * (half_w - 0.03)
+            body[f"strap_{side}"] = ((depth * 0.98, sy, torso_z + 0.04), unit, (0.012, 0.022, torso_half * 0.8))
+        else:
+            body[f"strap_{side}"] = hidden
     neck_bot = shoulder_z - 0.04
-    neck_top = hc - 0.07
+    neck_top = hc - 0.7 * c
     body["neck"] = capsule((0, 0, neck_bot), (-0.01, 0, neck_top), 0.05)
+    body["scarf"] = (((0.01, 0, neck_bot + 0.02), unit, (0.085, 0.1, 0.05)) if style.get("scarf") is not None
+                     else hidden)
     # A soft dark patch on the floor stands in for the shadow (shadow maps cost 5-20x); render()
     # keeps it on the floor when the body drops in a crouch.
     body["shadow"] = ((0.02, 0, SHADOW_Z), unit, (half_w + 0.08, 0.001, 0))
 
-    a, b, c = HEAD_SEMI
     head = {}
-    hidden = ((0, 0, HIDDEN_Z), unit, (0.01, 0.01, 0.01))
-    head["head"] = ((0, 0, 0), unit, HEAD_SEMI)
+    head["head"] = ((0, 0, 0), unit, (a, b, c))
     # Hair covers the back and the top; the face is the front part of the head left uncovered.
+    hair = style["hair"]
     hair_front = style["hair_front"]
     hx = (a + hair_front) / 2.0 + 0.01
-    head["hair"] = ((-(hx - hair_front), 0, 0.018), unit, (hx, b + 0.008, c + 0.008))
-    hair = style["hair"]
+    if hair == "bald":
+        head["hair"] = hidden
+    elif hair == "buzz":  # a thin layer close to the scalp
+        head["hair"] = ((-(hx - hair_front) - 0.01, 0, 0.02), unit, (hx, b + 0.002, c + 0.002))
+    elif hair == "curly":  # volume all round
+        head["hair"] = ((-(hx - hair_front) + 0.005, 0, 0.03), unit, (hx + 0.02, b + 0.03, c + 0.03))
+    else:
+        head["hair"] = ((-(hx - hair_front), 0, 0.018), unit, (hx, b + 0.008, c + 0.008))
     head["hair_long"] = ((-0.05, 0, -0.1), unit, (0.07, b + 0.01, 0.16)) if hair == "long" else hidden
     head["bun"] = ((-0.1, 0, 0.06), unit, (0.045, 0, 0)) if hair == "bun" else hidden
-    # A beard wraps the chin and jaw (it must stand out of the head's surface there: x = 0.08 at z = -0.07).
-    head["beard"] = ((0.042, 0, -0.072), unit, (0.052, b - 0.012, 0.05)) if style["beard"] else hidden
+    head["ponytail"] = capsule((-a - 0.01, 0, 0.02), (-a - 0.05, 0, -0.14), 0.03) if hair == "ponytail" else hidden
+    # A beard wraps the chin and jaw (it must stand out of the head's surface there).
+    head["beard"] = ((0.42 * a, 0, -0.61 * c), unit, (0.52 * a, b - 0.012, 0.42 * c)) if style["beard"] else hidden
     head["ear_l"] = ((-0.005, b - 0.005, 0.0), unit, (0.02, 0.012, 0.032))
     head["ear_r"] = ((-0.005, -(b - 0.005), 0.0), unit, (0.02, 0.012, 0.032))
 
     def on_surface(y, z):  # x of the ellipsoid's front surface at (y, z)
         return a * math.sqrt(max(1.0 - (y / b) ** 2 - (z / c) ** 2, 0.0))
 
-    eye_y, eye_z = 0.032, 0.022
+    eye_y, eye_z = 0.39 * b, 0.19 * c
     ex = on_surface(eye_y, eye_z) - 0.006
     head["eye_l"] = ((ex + 0.002, eye_y, eye_z), unit, (0.011, 0.012, 0.01))
     head["eye_r"] = ((ex + 0.002, -eye_y, eye_z), unit, (0.011, 0.012, 0.01))
@@ -340,28 +392,118 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     head["brow_r"] = bar((bx, -(eye_y + 0.015), eye_z + 0.026), (bx, -(eye_y - 0.017), eye_z + 0.03), 0.006)
     nx = on_surface(0.0, -0.01)
     head["nose"] = ((nx + 0.002, 0, -0.01), quat_from_z((0.3, 0, 1)), (0.014, 0.016, 0.03))
-    mz = -0.058
+    mz = -0.49 * c
     mx = on_surface(0.0, mz) - 0.004
     head["mouth"] = bar((mx, 0.022, mz), (mx, -0.022, mz), 0.008)
-    if style["glasses"]:
+    glasses = style["glasses"]
+    if glasses:
         gx = ex + 0.014
-        head["glasses"] = bar((gx - 0.004, eye_y + 0.03, eye_z + 0.004), (gx - 0.004, -(eye_y + 0.03), eye_z + 0.004), 0.007)
+        half = 0.014 if glasses == "sun" else 0.007  # sunglasses: a wide dark band
+        head["glasses"] = bar((gx - 0.004, eye_y + 0.03, eye_z + 0.004), (gx - 0.004, -(eye_y + 0.03), eye_z + 0.004), half)
     else:
         head["glasses"] = hidden
+    # Headwear encloses the hair's top (up to hair centre + semi-axis, about c + 0.03 above the centre).
+    hair_top = _hair_top(style)
     if look.headwear == "cap":
-        # The crown must enclose the hair's top (centre 0.018 + semi 0.126 = 0.144 above the centre).
-        head["cap"] = ((-0.008, 0, 0.06), unit, (a + 0.012, b + 0.014, 0.092))
+        head["cap"] = ((-0.008, 0, 0.51 * c), unit, (a + 0.012, b + 0.014, hair_top + 0.008 - 0.51 * c))
         # The visor dips towards its front edge, so that from the front its dark top shows.
-        head["visor"] = ((a + 0.035, 0, 0.048), quat_from_z((0.3, 0, 1)), (0.06, 0.072, 0.008))
+        head["visor"] = ((a + 0.035, 0, 0.41 * c), quat_from_z((0.3, 0, 1)), (0.06, 0.072, 0.008))
     else:
         head["cap"] = hidden
         head["visor"] = hidden
-    if look.headwear == "headband":
-        head["band"] = ((-0.012, 0, 0.05), unit, (a + 0.02, b + 0.018, 0.016))
+    head["band"] = ((-0.012, 0, 0.42 * c), unit, (a + 0.02, b + 0.018, 0.016)) if look.headwear == "headband" else hidden
+    # A knitted hat: covers the forehead to the brows and the ears' tops.
+    head["beanie"] = (((-0.012, 0, 0.55 * c), unit, (a + 0.016, b + 0.018, hair_top + 0.012 - 0.55 * c))
+                      if look.headwear == "beanie" else hidden)
+    if style.get("headphones") is not None:
+        head["phones"] = ((-0.01, 0, hair_top + 0.004), unit, (0.012, b + 0.012, 0.006))
+        head["cup_l"] = ((-0.005, b + 0.012, 0.0), unit, (0.035, 0.018, 0.042))
+        head["cup_r"] = ((-0.005, -(b + 0.012), 0.0), unit, (0.035, 0.018, 0.042))
     else:
-        head["band"] = hidden
+        head["phones"] = head["cup_l"] = head["cup_r"] = hidden
     return body, head
 
+
+def _hair_top(style: dict) -> float:
+    """Height of the hair's top above the head's centre, m."""
+    c = style.get("head", HEAD_SEMI)[2]
+    return c + {"curly": 0.06, "buzz": 0.022, "bald": 0.0}.get(style["hair"], 0.026)
+
+
+def head_top(style: dict, headwear: str) -> float:
+    """Height of the silhouette's top (hair, headwear, headphones) above the head's centre, m."""
+    top = _hair_top(style) + {"cap": 0.008, "beanie": 0.012}.get(headwear, 0.0)
+    return top + (0.01 if style.get("headphones") is not None and headwear not in ("cap", "beanie") else 0.0)
+
+
+def draw_style(rng: np.random.Generator, jackets) -> dict:
+    """What a person looks like beyond their `PersonLook`, drawn per person slot and session: head size
+    and shape, build, hair style, accessories, clothing patterns. Continuous where people are."""
+    s = float(rng.uniform(0.9, 1.1))  # head size
+    head = tuple(float(v * s * rng.uniform(0.94, 1.06)) for v in HEAD_SEMI)
+    glasses = rng.random()
+    return {
+        "head": head,
+        "shoulder": float(rng.uniform(0.80, 0.835)),  # shoulder and hip heights, fractions of the height
+        "hip": float(rng.uniform(0.495, 0.545)),
+        "depth": float(rng.uniform(0.09, 0.16)),
+        "girth": float(rng.uniform(0.85, 1.25)),
+        "arm_spread": float(rng.uniform(0.0, 0.12)),
+        "hair_front": float(rng.uniform(-0.03, 0.05)),  # > 0: a fringe over the forehead
+        "hair": str(rng.choice(HAIR_STYLES, p=[0.36, 0.2, 0.08, 0.1, 0.12, 0.09, 0.05])),
+        "beard": bool(rng.random() < 0.15),
+        "glasses": "sun" if glasses < 0.05 else "clear" if glasses < 0.27 else "",
+        "sleeves": bool(rng.random() < 0.7),
+        "jacket": rgb_jitter(rng, jackets[int(rng.integers(len(jackets)))], 0.04) if rng.random() < 0.3 else None,
+        "shoes": tuple(float(v) for v in rng.uniform(0.05, 0.35, 3)),
+        "scarf": tuple(float(v) for v in rng.uniform(0.05, 0.9, 3)) if rng.random() < 0.1 else None,
+        "straps": tuple(float(v) for v in rng.uniform(0.03, 0.5, 3)) if rng.random() < 0.18 else None,
+        "headphones": tuple(float(v) for v in rng.uniform(0.03, 0.4, 3)) if rng.random() < 0.07 else None,
+        "top_pattern": pattern_params(rng, top=True),
+        "bottom_pattern": pattern_params(rng, top=False),
+    }
+
+
+def pattern_params(rng: np.random.Generator, top: bool) -> dict:
+    """A garment's pattern: its kind, scale, phase, and the accent colour's offset from the garment's."""
+    p = (0.42, 0.14, 0.1, 0.12, 0.07, 0.15) if top else (0.6, 0.03, 0.06, 0.06, 0.0, 0.25)
+    kind = str(rng.choice(PATTERNS, p=p))
+    return {
+        "kind": kind,
+        "period": int(rng.integers(4, 17)),  # px of the 64 px texture
+        "phase": int(rng.integers(0, 16)),
+        "duty": float(rng.uniform(0.25, 0.6)),
+        # Accent: mostly a lighter or darker shade, sometimes a contrasting colour.
+        "accent": tuple(float(v) for v in rng.uniform(0.05, 0.95, 3)) if rng.random() < 0.4 else float(rng.choice([0.45, 1.7])),
+        "seed": int(rng.integers(2**31)),
+    }
+
+
+def pattern_texture(base, params: dict, size: int = PATTERN_SIZE) -> np.ndarray:
+    """RGB uint8 (size, size, 3) of a garment of colour `base` with pattern `params` (pure)."""
+    base = np.asarray(base, dtype=np.float32)[:3]
+    acc = params["accent"]
+    accent = np.clip(base * acc, 0, 1) if isinstance(acc, float) else np.asarray(acc, dtype=np.float32)
+    if isinstance(acc, float) and acc > 1:
+        accent = np.clip(base + (1 - base) * 0.5, 0, 1)  # a lighter shade even of a dark colour
+    n, per, ph, duty = size, params["period"], params["phase"], params["duty"]
+    i = (np.arange(n) + ph) % per < duty * per
+    kind = params["kind"]
+    if kind == "solid":
+        mask = np.zeros((n, n), bool)
+    elif kind == "hstripes":
+        mask = np.repeat(i[:, None], n, 1)
+    elif kind == "vstripes":
+        mask = np.repeat(i[None, :], n, 0)
+    elif kind == "checks":
+        mask = i[:, None] ^ i[None, :]
+    elif kind == "dots":
+        yy, xx = np.mgrid[0:n, 0:n]
+        mask = ((yy + ph) % per - per / 2) ** 2 + ((xx + ph) % per - per / 2) ** 2 < (duty * per / 2) ** 2
+    else:  # heather: fine two-tone noise (knits, denim)
+        mask = np.random.default_rng(params["seed"]).random((n, n)) < duty * 0.6
+    img = np.where(mask[..., None], accent, base)
+    return _to_u8(img)
 
 
 def rgba(rgb, alpha: float = 1.0) -> np.ndarray:

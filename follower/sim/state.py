@@ -34,7 +34,7 @@ class PersonLook:
     hair: RGB
     shirt: RGB
     trousers: RGB
-    headwear: str = "none"  # "none" | "cap" | "headband"
+    headwear: str = "none"  # "none" | "cap" | "headband" | "beanie"
     headwear_color: RGB = (0.05, 0.05, 0.05)
 
 
@@ -47,6 +47,8 @@ class PersonState:
     body_yaw: float  # rad, world facing of the torso
     head_yaw: float  # rad, world facing of the face (torso + neck turn)
     crouch: float = 0.0  # 0 standing .. 1 full crouch
+    head_pitch: float = 0.0  # rad, > 0 looking down (drawn only: the pose label is the head's centre and yaw)
+    head_roll: float = 0.0  # rad, > 0 tilted towards the right shoulder
 
 
 def head_centre(look: PersonLook, state: PersonState) -> np.ndarray:

@@ -11,7 +11,7 @@ draws does not reshuffle the others.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -212,6 +212,7 @@ class World:
         look: PersonLook | None = None,
         headwear: str | None = None,
         drone_params: DroneParams = DroneParams(),
+        caution_time: float = TARGET.caution_time,
     ):
         (s_look, s_motion, s_by, s_light, s_drone, s_acq, self.render_seed, self.artifact_seed) = seed_seq.spawn(8)
         rng_look = np.random.default_rng(s_look)
@@ -220,7 +221,8 @@ class World:
         motion_rng = np.random.default_rng(s_motion)
         x, y = motion_rng.uniform(-2.5, 2.5, 2)
         yaw = float(motion_rng.uniform(-math.pi, math.pi))
-        self.person = PersonMotion(motion_rng, x=float(x), y=float(y), yaw=yaw, profile=TARGET)
+        profile = TARGET if caution_time == TARGET.caution_time else replace(TARGET, caution_time=caution_time)
+        self.person = PersonMotion(motion_rng, x=float(x), y=float(y), yaw=yaw, profile=profile)
         head = head_centre(self.look, self.person.state)
         # The drone starts in front of the face at about 1.5 m, facing it (as after take-off).
         start = head[:2] + 1.5 * np.array([math.cos(yaw), math.sin(yaw)])
