@@ -36,6 +36,7 @@ FREE_TEXT = {
     ("console", "set"): {"param", "value"},  # the daemon checks the parameter and its range
     ("replay",): {"policy"},  # a name under --policies or a folder; load_policy names what is wrong
     ("export",): {"description"},
+    ("experiments", "sweep"): {"ray_address"},  # Ray parses it; a failed connection is a one-line error
     ("data", "import-bags"): {"test_sessions"},  # numbers or names; unknown ones are warned about
     ("sim", "vehicle"): {"protocol", "listen", "param", "sdp"},  # the protocol parses its own address
 }
@@ -275,8 +276,11 @@ BASE = {
     ("sim", "preview"): lambda i: [i["data"], "--out", "OUT"],
     ("sim", "card"): lambda i: [i["data"], "--out", "OUT"],
     ("export",): lambda i: [i["run"], "--out", "OUT"],
+    ("quantize",): lambda i: [str(POLICIES / "a1"), "--calibration", i["data"], "--out", "OUT"],
     ("experiments", "r2"): lambda i: ["--data", i["data"], "--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "closed-loop"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
+    ("experiments", "sweep-plot"): lambda i: [str(i["root"]), "--out", "OUT"],
+    ("experiments", "approach"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
 }
 REPLACING = [(w, a) for w, p in LEAVES.items() for a in A.output_actions(p)
              if isinstance(a.type, A.OutputFile) or a.type.writes]

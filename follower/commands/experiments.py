@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import sys
 
-from follower.commands.args import SEED, InputDir, InputFile, OutputDir, add_force, seconds
+from follower.commands.args import SEED, InputDir, InputFile, OutputDir, Number, add_force, count, seconds
 
 
 R2_OUTPUTS = ("r2.md", "r2.json", "r2-details.json", "r2.png")
 CLOSED_LOOP_OUTPUTS = ("closed_loop.md", "closed_loop.json", "trajectories.png")
+SWEEP_PLOT_OUTPUTS = ("sweep.md", "r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png")
+APPROACH_OUTPUTS = ("approach.md", "approach.json", "approach.png", "approach-90.png")
 
 
 def register(sub) -> None:
@@ -32,6 +34,49 @@ def register(sub) -> None:
                     help="folder for closed_loop.md/.json, trajectories.png")
     add_force(cl, "outputs in --out")
     cl.set_defaults(handler=_closed_loop)
+
+    sw = esub.add_parser("sweep", help="R² versus training-set size: train M1, M2, M3 on T frames, evaluate A1, A2, A3")
+    sw.add_argument("--data", required=True, type=InputFile(), help="training dataset (e.g. data/synth-60.h5)")
+    sw.add_argument("--test-data", required=True, type=InputFile(),
+                    help="test file, every session evaluated (e.g. data/test-users.h5)")
+    sw.add_argument("--out", required=True, type=OutputDir(),
+                    help="results folder; the same command again resumes the sweep in it")
+    sw.add_argument("--preset", choices=["paper", "quick"], default="quick")
+    sw.add_argument("--sizes", nargs="+", type=count(1), help="training sizes T (default: the paper's eight)")
+    sw.add_argument("--replicas", nargs="+", type=count(1),
+                    help="replicas per size, one value for all or one per size (default: the preset's)")
+    sw.add_argument("--seed", type=SEED, default=0, help="the sweep's seed: fixes every replica's subset and weights")
+    sw.add_argument("--epochs-max", type=count(1, 10_000), help="epoch cap (default: the preset's)")
+    sw.add_argument("--val-mode", choices=["frames", "sessions"], default="sessions")
+    sw.add_argument("--val-sessions", type=count(1, 10_000), help="users held out for validation (default: the preset's)")
+    sw.add_argument("--val-frames", type=count(1), default=13_000, help="validation frames (--val-mode frames)")
+    sw.add_argument("--augment", choices=["none", "photometric"], default="photometric", help="for M1 and M2")
+    sw.add_argument("--test-frames", type=count(1), help="evenly spaced test frames evaluated (default: the preset's)")
+    sw.add_argument("--ray-address", help="an existing Ray cluster (default: a local Ray sized to this machine)")
+    sw.add_argument("--no-ray", action="store_true", help="run the runs one after the other in this process")
+    sw.add_argument("--workers", type=count(1, 4096), help="local Ray's cores (default: all of this machine's)")
+    sw.set_defaults(handler=_sweep)
+
+    sp = esub.add_parser("sweep-plot", help="figures of a sweep: R² vs T, a time series, scatter plots, frames")
+    sp.add_argument("results", type=InputDir(), help="the sweep's results folder")
+    sp.add_argument("--policies", nargs=3, type=InputDir(), metavar=("A1", "A2", "A3"),
+                    help="policies for the time series, scatter and frames (default: the sweep's largest T, replica 0)")
+    sp.add_argument("--test-data", type=InputFile(), help="default: the sweep's test file")
+    sp.add_argument("--seed", type=SEED, default=0, help="chooses the aggressive segment and the frames")
+    sp.add_argument("--out", type=OutputDir(*SWEEP_PLOT_OUTPUTS), help="default: the results folder")
+    add_force(sp, "figures in --out")
+    sp.set_defaults(handler=_sweep_plot)
+
+    ap = esub.add_parser("approach", help="the paper's Figures 6 and 7: approach a still user from 90, 45, 0 degrees")
+    ap.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders (A1 A2 A3)")
+    ap.add_argument("--angles", nargs="+", type=Number(float, -180.0, 180.0, "deg"), default=[90.0, 45.0, 0.0],
+                    help="start angles from the user's facing direction")
+    ap.add_argument("--runs", type=count(1, 100), default=5, help="flights at the first angle (1 at the others)")
+    ap.add_argument("--seconds", type=seconds(1.0, 600.0, above=False), default=20.0, help="per flight")
+    ap.add_argument("--user-seed", type=SEED, default=1_000_001, help="draws the user's look (not a dataset's)")
+    ap.add_argument("--out", type=OutputDir(*APPROACH_OUTPUTS), required=True)
+    add_force(ap, "outputs in --out")
+    ap.set_defaults(handler=_approach)
 
 
 def _r2(args) -> int:
@@ -67,4 +112,67 @@ def _closed_loop(args) -> int:
         return 2
     print(table(results), end="")
     print(f"wrote {args.out / 'closed_loop.md'}, {args.out / 'closed_loop.json'}, {args.out / 'trajectories.png'}")
+    return 0
+
+
+def _sweep(args) -> int:
+    from follower.experiments.sweep import PRESETS, SIZES, SweepConfig, SweepError, sweep, table_md
+    from follower.learn.dataset import DatasetError
+    from follower.learn.export import ExportError
+    from follower.learn.train import TrainError
+
+    preset = PRESETS[args.preset]
+    sizes = tuple(args.sizes or SIZES)
+    if args.replicas:
+        replicas = tuple(args.replicas) * (len(sizes) if len(args.replicas) == 1 else 1)
+    elif args.sizes:  # the preset's count for each of the paper's sizes; 1 for others
+        replicas = tuple(dict(zip(SIZES, preset.replicas)).get(t, 1) for t in sizes)
+    else:
+        replicas = preset.replicas
+    if len(replicas) != len(sizes):
+        print(f"error: {len(args.replicas)} replica counts for {len(sizes)} sizes: give one, or one per size",
+              file=sys.stderr)
+        return 2
+    cfg = SweepConfig(data=str(args.data), test_data=str(args.test_data), out=str(args.out), sizes=sizes,
+                      replicas=replicas, seed=args.seed, epochs_max=args.epochs_max or preset.epochs_max,
+                      val_mode=args.val_mode, val_sessions=args.val_sessions or preset.val_sessions,
+                      val_frames=args.val_frames, augment=args.augment,
+                      test_frames=args.test_frames or preset.test_frames)
+    try:
+        results = sweep(cfg, ray_address=args.ray_address, use_ray=not args.no_ray, workers=args.workers,
+                        progress=sys.stderr.isatty())
+    except (SweepError, DatasetError, TrainError, ExportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(table_md(results), end="")
+    print(f"results in {args.out}; figures: follower experiments sweep-plot {args.out}")
+    return 0
+
+
+def _sweep_plot(args) -> int:
+    from follower.experiments.figures import FigureError, sweep_figures
+
+    try:
+        written = sweep_figures(args.results, args.out or args.results, policies=args.policies,
+                                test_data=args.test_data, seed=args.seed)
+    except FigureError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _approach(args) -> int:
+    from follower.experiments.closed_loop import approach_table, run_approach
+    from follower.policy.base import PolicyError
+    from follower.policy.onnx import ModelError
+
+    try:
+        results = run_approach(args.policies, args.angles, args.runs, args.seconds, args.out,
+                               user_seed=args.user_seed, progress=sys.stderr.isatty())
+    except (PolicyError, ModelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(approach_table(results), end="")
+    print(f"wrote {', '.join(str(args.out / n) for n in APPROACH_OUTPUTS)}")
     return 0
