@@ -4,6 +4,7 @@
     follower export runs/m1 --out policies/a1                      # A1 = M1 + controller C
     follower export runs/m2 --out policies/a2                      # A2 = M2
     follower export --approach A3 --m1 runs/m1 --m3 runs/m3 --out policies/a3
+    follower quantize policies/a1 --calibration data/synth-60.h5 --out policies/a1-int8   # int8 M1/M2
 
 Running the same `train` command again resumes from DIR/checkpoint.pt.
 """
@@ -57,6 +58,18 @@ def register(sub) -> None:
     e.add_argument("--no-metrics", action="store_true", help="skip the test-set R² evaluation")
     e.set_defaults(handler=_export)
 
+    q = sub.add_parser("quantize", help="an int8 policy folder from an fp32 one (static QDQ, calibrated on training frames)")
+    q.add_argument("policy", type=InputDir(), help="the fp32 policy folder, e.g. policies/a1")
+    q.add_argument("--calibration", required=True, type=InputFile(),
+                   help="dataset whose training sessions calibrate the activations (never the test set)")
+    q.add_argument("--out", required=True, type=OutputDir("*"), help="the int8 policy folder, e.g. policies/a1-int8")
+    add_force(q, "the --out folder")
+    q.add_argument("--frames", type=count(1, 100_000), default=1024, help="calibration frames, spread over the sessions")
+    q.add_argument("--method", choices=["auto", "minmax", "percentile", "entropy"], default="auto",
+                   help="how activation ranges are chosen (auto: minmax or percentile, whichever is closer to fp32)")
+    q.add_argument("--name", type=simple_name, help="policy name (default: the folder's name)")
+    q.set_defaults(handler=_quantize)
+
 
 def warn_unchecked(path) -> None:
     """A dataset written before checksums reads, but says once that corruption would go unseen."""
@@ -105,4 +118,23 @@ def _export(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{args.out}: policy {manifest.name!r} ({manifest.approach}) exported")
+    return 0
+
+
+def _quantize(args) -> int:
+    import logging
+
+    from follower.learn.dataset import DatasetError
+    from follower.learn.quantize import QuantizeError, quantize_policy
+
+    logging.getLogger().setLevel(logging.ERROR)  # the quantizer warns per tensor about BatchNorm axes
+    try:
+        manifest = quantize_policy(args.policy, args.out, calibration=args.calibration, frames=args.frames,
+                                   method=args.method, name=args.name)
+    except (QuantizeError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    c = manifest.quantization.calibration
+    print(f"{args.out}: policy {manifest.name!r} ({manifest.approach}, int8 {sorted(manifest.quantization.source_sha256)}) "
+          f"calibrated on {c.frames} frames of {c.sessions} training sessions of {c.dataset}")
     return 0

@@ -316,8 +316,12 @@ class Daemon:
         t0 = time.perf_counter()
         self._busy = self._executor.submit(policy.step, image, odom)
         try:
-            outputs = await asyncio.wait_for(asyncio.wrap_future(self._busy), timeout=self.deadline)
-        except asyncio.TimeoutError:
+            # Waited for in the loop's thread: the worker's result wakes it directly, where awaiting the
+            # future adds a self-pipe write, an epoll wake-up and a task switch (median hand-off 0.07 ms
+            # against 0.17 ms, bench/loop.py). The tick has nothing else to do meanwhile, the wait ends
+            # at the deadline, and the worker thread keeps a hung policy from holding the loop past it.
+            outputs = self._busy.result(timeout=self.deadline)
+        except TimeoutError:
             self.stats.late_inferences += 1
             return None, None, True
         except Exception as exc:  # a policy that raises is treated like one that returns NaN

@@ -138,11 +138,9 @@ def export_onnx(model: torch.nn.Module, kind: str, path: str | Path) -> Path:
 
 
 def _session(path: Path):
-    import onnxruntime as ort
+    from follower.policy.onnx import session
 
-    options = ort.SessionOptions()
-    options.log_severity_level = 3
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return session(path, threads=0)  # 0: ORT's default, every core (a one-off check, not the loop)
 
 
 def _run(session, kind: str, arrays: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
@@ -348,6 +346,16 @@ def model_card(m: Manifest) -> str:
             if mt.pose_r2_worst:
                 lines += ["", "worst user: " + ", ".join(f"{k} {_fmt(v)}" for k, v in mt.pose_r2_worst.items())]
         lines.append("")
+    if m.quantization is not None:  # an int8 policy (follower.learn.quantize)
+        q, c = m.quantization, m.quantization.calibration
+        lines += ["## Quantization", "",
+                  f"int8 ({q.format}: weights {q.weights}, activations {q.activations}) for "
+                  f"{', '.join(sorted(q.source_sha256))}, made {q.date} from `{q.source}`; activation ranges "
+                  f"({c.method}{f' {c.percentile}' if c.percentile else ''}) from {c.frames} frames of the "
+                  f"{c.sessions} training sessions of `{c.dataset}` (sha256 `{c.dataset_sha256}`)"
+                  + (f"; on {c.check_frames} other training frames its RMS difference to fp32 is {c.rms_difference} of "
+                     "the outputs' spread" if c.rms_difference is not None else "")
+                  + ". Measure its R² with `follower experiments r2`.", ""]
     if m.provenance is not None:
         p = m.provenance
         lines += ["## Provenance", "", f"- dataset: `{p.dataset}` (sha256 `{p.dataset_sha256}`)",

@@ -51,11 +51,18 @@ Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]
     frames = 11035
     r2 = { ax = 0.6, ay = 0.55, vz = 0.8, wz = 0.9 }
 
+    [quantization]                  # int8 policies only (models.<role>.precision = "int8")
+    source = "policies/a1"          # the fp32 policy it was made from, and its files' sha256
+    source_sha256 = { m1 = "b4b9..." }
+    calibration = { dataset = "data/synth-60.h5", dataset_sha256 = "...", frames = 1024, sessions = 60,
+                    method = "percentile", percentile = 99.9, check_frames = 256, rms_difference = 0.18 }
+
 Shape entries are integers or a name for a dynamic dimension ("N", the batch). `load_manifest(folder)`
 validates the file (unknown keys are refused), the roles the approach needs (A1 {m1}, A2 {m2},
 A3 {m1, m3}), the role contracts (input and output names, shapes, dtypes the runtime feeds), and every
-ONNX file: present, sha256 equal, and its graph's inputs and outputs equal to what the manifest declares
-(read with ONNX Runtime). Any mismatch raises PolicyError naming the file and the mismatch.
+ONNX file: present, sha256 equal, its graph's inputs and outputs equal to what the manifest declares
+(read with ONNX Runtime), and its precision (int8 exactly when the graph holds quantization operators).
+Any mismatch raises PolicyError naming the file and the mismatch.
 """
 
 from __future__ import annotations
@@ -127,6 +134,8 @@ class ModelEntry(_Model):
     file: str = Field(min_length=1)
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     parameters: int | None = Field(None, ge=0)
+    # int8: a statically quantized (QDQ) graph, described by the manifest's [quantization]
+    precision: Literal["fp32", "int8"] = "fp32"
     inputs: dict[str, TensorSpec] = Field(min_length=1)
     outputs: dict[str, TensorSpec] = Field(min_length=1)
 
@@ -174,6 +183,32 @@ class Metrics(_Model):
     data: str | None = None  # the file evaluated on
 
 
+class Calibration(_Model):
+    """The frames the int8 activation ranges were measured on: training frames, never test frames."""
+
+    dataset: str
+    dataset_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    frames: int = Field(gt=0)
+    sessions: int = Field(gt=0)
+    method: Literal["minmax", "percentile", "entropy"]
+    percentile: float | None = Field(None, gt=0, le=100)  # method percentile: the range's percentile
+    # int8 against fp32 on other training frames: RMS difference over fp32's spread, mean over outputs
+    check_frames: int | None = Field(None, gt=0)
+    rms_difference: float | None = Field(None, ge=0)
+
+
+class Quantization(_Model):
+    """How the int8 models of this folder were made from an fp32 policy (follower.learn.quantize)."""
+
+    format: Literal["QDQ"] = "QDQ"
+    weights: Literal["int8 per-channel"] = "int8 per-channel"
+    activations: Literal["uint8 per-tensor"] = "uint8 per-tensor"
+    source: str  # the fp32 policy folder
+    source_sha256: dict[str, str]  # role -> sha256 of the fp32 ONNX file it was made from
+    calibration: Calibration
+    date: str
+
+
 class Manifest(_Model):
     name: str = Field(min_length=1)
     approach: str = Field(min_length=1, description="A1, A2, A3 or a plugin's kind")
@@ -183,6 +218,7 @@ class Manifest(_Model):
     controller: ControllerParams | None = None
     provenance: Provenance | None = None
     metrics: Metrics | None = None
+    quantization: Quantization | None = None
 
     _folder: Path | None = PrivateAttr(default=None)
 
@@ -196,6 +232,12 @@ class Manifest(_Model):
                 )
             if (self.approach == "A1") != (self.controller is not None):
                 raise ValueError("[controller] is required for A1 and only for A1")
+        int8 = sorted(r for r, e in self.models.items() if e.precision == "int8")
+        if bool(int8) != (self.quantization is not None):
+            raise ValueError(f"int8 models {int8} need [quantization], and [quantization] needs int8 models")
+        if self.quantization is not None and set(self.quantization.source_sha256) != set(int8):
+            raise ValueError(f"quantization.source_sha256 names {sorted(self.quantization.source_sha256)}, "
+                             f"the int8 models are {int8}")
         return self
 
     @property
@@ -289,16 +331,26 @@ def _check_contract(source: str, role: str, entry: ModelEntry, input_spec: Input
                               f"{input_spec.layout} {input_spec.dtype})")
 
 
-def check_onnx(path: Path, entry: ModelEntry, *, session=None) -> None:
-    """The ONNX graph's inputs and outputs against the manifest entry (names, shapes, dtypes)."""
-    if session is None:
-        import onnxruntime as ort
+QUANTIZED_OPS = ("QuantizeLinear", "DequantizeLinear", "QLinearConv", "QLinearMatMul", "ConvInteger", "MatMulInteger")
+# How a node's op_type is serialised (NodeProto field 4, length-delimited: tag 0x22, then the length).
+# Read from the bytes because the `onnx` package is not a runtime dependency of the daemon.
+_OP_TYPE_FIELDS = tuple(b"\x22" + bytes([len(op)]) + op.encode() for op in QUANTIZED_OPS)
 
-        options = ort.SessionOptions()
-        options.log_severity_level = 3
-        options.intra_op_num_threads = 1
+
+def graph_precision(path: Path) -> str:
+    """int8 if the graph holds quantization operators (QDQ or QOperator), else fp32."""
+    data = Path(path).read_bytes()
+    return "int8" if any(field in data for field in _OP_TYPE_FIELDS) else "fp32"
+
+
+def check_onnx(path: Path, entry: ModelEntry, *, session=None) -> None:
+    """The ONNX graph's inputs and outputs against the manifest entry (names, shapes, dtypes), and its
+    precision (quantization operators present exactly when the entry says int8)."""
+    if session is None:
+        from follower.policy.onnx import session as make_session
+
         try:
-            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            session = make_session(path)
         except Exception as exc:  # onnxruntime raises its own exception types
             raise PolicyError(f"{path}: not a loadable ONNX model: {exc}") from None
     for kind, values in (("inputs", session.get_inputs()), ("outputs", session.get_outputs())):
@@ -316,6 +368,9 @@ def check_onnx(path: Path, entry: ModelEntry, *, session=None) -> None:
             if dtype != spec.dtype:
                 raise PolicyError(f"{path}: {kind[:-1]} {name!r} has dtype {dtype} in the graph, "
                                   f"the manifest declares {spec.dtype}")
+    precision = graph_precision(path)
+    if precision != entry.precision:
+        raise PolicyError(f"{path}: the graph is {precision}, the manifest declares precision {entry.precision}")
 
 
 def load_manifest(folder: str | Path, *, check_files: bool = True) -> Manifest:

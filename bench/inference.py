@@ -1,0 +1,238 @@
+"""The whole policy step at batch 1 on one thread: ONNX fp32 vs ONNX int8 vs PyTorch eager, interleaved.
+
+    nice -n 5 .venv/bin/python bench/inference.py --policies policies/a1 policies/a2 policies/a3 \\
+        --int8 runs/perf/a1-int8 runs/perf/a2-int8 runs/perf/a3-int8 [--iterations 300]
+
+For each policy, one step is what the daemon does with a camera frame: preprocess a 640x480 BGR frame
+(follower.video.preprocess), run the model(s), and controller C (A1) or M3 (A3). The variants run the same
+step on the same frame in turn, one iteration each round, so a change of load on this machine hits all of
+them alike. PyTorch eager runs follower.learn.models with the weights read back from the fp32 ONNX file
+(the export folded two BatchNorms into their convolutions; those become identities), and its largest
+difference to ONNX is printed. Prints p50/p99 of the whole step and of the model alone, the ratios to
+PyTorch, and multiply-adds per frame over the model's p50 time as a fraction of one core's peak
+(fp32: 2 AVX-512 FMA ports x 16 lanes per cycle; int8: 2 VNNI ports x 64 per cycle; at --ghz).
+OpenCV, PyTorch and ONNX Runtime each get one thread.
+
+First, the session settings for the first policy's CNN, interleaved the same way at batch 1 and at the
+batch of offline evaluation (256): ORT's default (ORT_ENABLE_ALL, with the NCHWc layout transformer),
+the project's session (follower.policy.onnx.session: NCHWc off), and ORT_ENABLE_EXTENDED; and the same
+at batch 1 for the first int8 folder's CNN.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import cv2
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import numpy_helper
+
+from follower.core.controller import control
+from follower.learn import models
+from follower.policy.onnx import session as project_session
+from follower.policy.registry import load_policy
+from follower.video.preprocess import preprocess
+
+PEAK_MACS_PER_CYCLE = {"fp32": 32, "int8": 128}
+
+
+def torch_from_onnx(path, kind: str) -> torch.nn.Module:
+    """follower.learn.models' `kind` holding the weights of the exported ONNX file at `path`."""
+    graph = onnx.load(str(path)).graph
+    weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer}
+    model = models.build(kind).eval()
+    modules = dict(model.named_modules())
+    loaded = set()
+    for node in graph.node:
+        if node.op_type not in ("Conv", "Gemm", "BatchNormalization"):
+            continue
+        name = node.name.strip("/").rsplit("/", 1)[0].replace("/", ".").replace("head.head.", "head.")
+        module = modules[name]
+        if node.op_type == "BatchNormalization":
+            for attr, i in (("weight", 1), ("bias", 2), ("running_mean", 3), ("running_var", 4)):
+                getattr(module, attr).data.copy_(weights[node.input[i]])
+        else:
+            module.weight.data.copy_(weights[node.input[1]])
+            module.bias.data.copy_(weights[node.input[2]])
+        loaded.add(name)
+    for name, module in modules.items():
+        if isinstance(module, torch.nn.BatchNorm2d) and name not in loaded:  # folded into the conv before it
+            module.weight.data.fill_(1.0)
+            module.bias.data.zero_()
+            module.running_mean.zero_()
+            module.running_var.fill_(1.0 - module.eps)
+    return model
+
+
+def multiply_adds(model: torch.nn.Module, *inputs) -> int:
+    """Multiply-adds of one forward pass at batch 1 (convolutions and dense layers)."""
+    total = 0
+
+    def hook(module, args, out):
+        nonlocal total
+        if isinstance(module, torch.nn.Conv2d):
+            kh, kw = module.kernel_size
+            total += out.numel() * (module.in_channels // module.groups) * kh * kw
+        elif isinstance(module, torch.nn.Linear):
+            total += out.numel() * module.in_features
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    with torch.no_grad():
+        model(*inputs)
+    for h in handles:
+        h.remove()
+    return total
+
+
+class TorchStep:
+    """The policy's step in PyTorch eager: the same preprocessing and controller as the runtime."""
+
+    def __init__(self, policy):
+        self.approach = policy.manifest.approach
+        self.params = policy.controller_params()
+        self.nets = {role: torch_from_onnx(policy.folder / e.file, role) for role, e in policy.manifest.models.items()}
+
+    @torch.no_grad()
+    def model(self, image: np.ndarray, odom: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(image[None])
+        o = torch.from_numpy(odom[None])
+        if self.approach == "A2":
+            return self.nets["m2"](x, o)[0].numpy()
+        pose = self.nets["m1"](x)
+        return (self.nets["m3"](pose, o) if self.approach == "A3" else pose)[0].numpy()
+
+    def step(self, frame: np.ndarray, odom: np.ndarray):
+        out = self.model(preprocess(frame), odom)
+        return control(out.astype(np.float64), odom.astype(np.float64), **self.params) if self.approach == "A1" else out
+
+
+def session_settings(path, batch: int, rounds: int) -> None:
+    """p50/p99 of one run at `batch` for each session setting, interleaved."""
+    def plain(level=None):
+        o = ort.SessionOptions()
+        o.intra_op_num_threads, o.inter_op_num_threads, o.log_severity_level = 1, 1, 3
+        if level is not None:
+            o.graph_optimization_level = level
+        return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+
+    sessions = {"ORT default (ALL, NCHWc on)": plain(), "project (ALL, NCHWc off)": project_session(path),
+                "ORT_ENABLE_EXTENDED": plain(ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)}
+    rng = np.random.default_rng(1)
+    feeds = {i.name: (rng.integers(0, 256, (batch, 60, 108, 3), dtype=np.uint8) if i.name == "image"
+                      else rng.normal(size=(batch, *i.shape[1:])).astype(np.float32)) for i in plain().get_inputs()}
+    ref = next(iter(sessions.values())).run(None, feeds)[0]
+    times = {name: [] for name in sessions}
+    for s in sessions.values():
+        s.run(None, feeds)
+    for i in range(rounds):
+        names = list(sessions)[i % len(sessions):] + list(sessions)[: i % len(sessions)]
+        for name in names:
+            t0 = time.perf_counter()
+            sessions[name].run(None, feeds)
+            times[name].append(1000 * (time.perf_counter() - t0))
+    base = pct(times["ORT default (ALL, NCHWc on)"], 50)
+    print(f"\n{path} at batch {batch}, {rounds} interleaved rounds (one thread)")
+    for name, t in times.items():
+        diff = float(np.max(np.abs(sessions[name].run(None, feeds)[0] - ref)))
+        print(f"  {name:28s} p50 {pct(t, 50):8.2f} ms  p99 {pct(t, 99):8.2f} ms  per frame {pct(t, 50) / batch:6.3f} ms  "
+              f"default/this {base / pct(t, 50):4.2f}x  max |diff| {diff:.1g}")
+
+
+def pct(a, q) -> float:
+    return float(np.percentile(a, q))
+
+
+def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndarray, odom: np.ndarray) -> None:
+    fp32, int8 = load_policy(fp32_dir), load_policy(int8_dir) if int8_dir else None
+    eager = TorchStep(fp32)
+    image = preprocess(frame)
+    cnn = "m2" if fp32.manifest.approach == "A2" else "m1"
+    macs = multiply_adds(eager.nets[cnn], torch.from_numpy(image[None]), *([torch.from_numpy(odom[None])] if cnn == "m2" else []))
+    onnx_raw = lambda p: (lambda: p.infer(image[None], odom[None]))  # noqa: E731 - the model(s) alone
+    variants = {"onnx fp32": (lambda: fp32.step(preprocess(frame), odom), onnx_raw(fp32)),
+                "pytorch eager": (lambda: eager.step(frame, odom), lambda: eager.model(image, odom))}
+    variants["preprocess only"] = (lambda: preprocess(frame), lambda: None)
+    if int8 is not None:
+        variants["onnx int8"] = (lambda: int8.step(preprocess(frame), odom), onnx_raw(int8))
+    ref = fp32.infer(image[None], odom[None])
+    ref = ref.pose if fp32.manifest.approach == "A1" else ref.control
+    diff = float(np.max(np.abs(eager.model(image, odom) - ref)))
+    times = {name: ([], []) for name in variants}
+    for step, model in variants.values():  # warm-up
+        for _ in range(10):
+            step(), model()
+    for i in range(iterations):
+        names = list(variants)
+        names = names[i % len(names):] + names[: i % len(names)]  # rotate the order each round
+        for name in names:
+            step, model = variants[name]
+            t0 = time.perf_counter()
+            step()
+            t1 = time.perf_counter()
+            model()
+            t2 = time.perf_counter()
+            times[name][0].append(1000 * (t1 - t0))
+            times[name][1].append(1000 * (t2 - t1))
+    base = times["pytorch eager"]
+    print(f"\n{fp32.name} ({fp32.manifest.approach}) vs {int8.name if int8 else '-'}: {macs / 1e6:.1f} M multiply-adds "
+          f"per frame ({cnn}); PyTorch vs ONNX fp32 max |diff| {diff:.2g}; {iterations} interleaved rounds")
+    print(f"  {'variant':14s} {'step p50':>9s} {'step p99':>9s} {'model p50':>10s} {'model p99':>10s} "
+          f"{'eager/this p50':>15s} {'p99':>6s} {'% peak':>7s}")
+    for name, (step, model) in times.items():
+        if name == "preprocess only":
+            print(f"  {name:14s} {pct(step, 50):7.2f}ms {pct(step, 99):7.2f}ms   (640x480 BGR -> 108x60 RGB, INTER_AREA)")
+            continue
+        precision = "int8" if "int8" in name else "fp32"
+        peak = PEAK_MACS_PER_CYCLE[precision] * ghz * 1e9
+        fraction = macs / (pct(model, 50) / 1000) / peak
+        print(f"  {name:14s} {pct(step, 50):7.2f}ms {pct(step, 99):7.2f}ms {pct(model, 50):8.2f}ms {pct(model, 99):8.2f}ms "
+              f"{pct(base[0], 50) / pct(step, 50):14.2f}x {pct(base[0], 99) / pct(step, 99):5.2f}x "
+              f"{100 * fraction:6.1f}% ({precision})")
+
+
+def cpu_ghz() -> float:
+    try:
+        mhz = [float(line.split(":")[1]) for line in open("/proc/cpuinfo") if line.startswith("cpu MHz")]
+    except OSError:
+        mhz = []
+    return round(max(mhz) / 1000, 2) if mhz else 2.5
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policies", nargs="+", default=["policies/a1", "policies/a2", "policies/a3"])
+    parser.add_argument("--int8", nargs="*", default=[], help="the int8 folders, in the order of --policies")
+    parser.add_argument("--iterations", type=int, default=300)
+    parser.add_argument("--ghz", type=float, default=cpu_ghz(), help="core clock for the peak figures (/proc/cpuinfo)")
+    parser.add_argument("--settings-rounds", type=int, default=200, help="batch-1 rounds of the settings comparison")
+    parser.add_argument("--batch-rounds", type=int, default=6, help="batch-256 rounds (0: skip)")
+    args = parser.parse_args()
+    if args.int8 and len(args.int8) != len(args.policies):
+        parser.error("give one --int8 folder per --policies folder")
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    frame = np.ascontiguousarray(np.repeat(np.repeat(frame[::8, ::8], 8, 0), 8, 1))  # some spatial structure
+    odom = np.array([0.3, -0.2], dtype=np.float32)
+    print(f"torch {torch.__version__}, onnxruntime {ort.__version__}, 1 thread, peak at {args.ghz} GHz; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; "
+          f"{os.cpu_count()} CPUs")
+    first = load_policy(args.policies[0]).manifest
+    cnn = first.folder / first.models["m2" if "m2" in first.models else "m1"].file
+    session_settings(cnn, 1, args.settings_rounds)
+    if args.int8:  # the quantized graph under the same settings
+        q = load_policy(args.int8[0]).manifest
+        session_settings(q.folder / q.models["m2" if "m2" in q.models else "m1"].file, 1, args.settings_rounds)
+    if args.batch_rounds:
+        session_settings(cnn, 256, args.batch_rounds)
+    for i, folder in enumerate(args.policies):
+        bench_policy(folder, args.int8[i] if args.int8 else None, args.iterations, args.ghz, frame, odom)
+    print(f"\nload average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,180 @@
+"""The daemon at 30 Hz in process, flying the simulated world on the wall clock, with and without a competing load.
+
+    nice -n 5 .venv/bin/python bench/loop.py --policy policies/a1 [--seconds 20] [--handoff-rounds 200]
+
+For each condition (no added load; one busy process pinned to the last CPU) prints, over the engaged ticks:
+- tick period jitter |actual period - 1/30 s| p50/p99 (absolute deadlines: no drift);
+- frame-to-command latency (capture to sent; includes the simulated camera's 60 ms pipeline latency) and
+  tick-to-command (the daemon's own part) p50/p99;
+- inference as the tick sees it p50/p99/max, the policy step alone in the inference thread p50/p99, and
+  late inferences (past the deadline);
+- CPU per tick and in % of one core, the whole process and without the simulated world (its physics and
+  MuJoCo rendering run in this process, in the loop's thread, and are timed apart);
+- the process's peak RSS.
+Then the inference thread hand-off on its own: the same policy step sent to a worker thread and
+(a) awaited as an asyncio future (the daemon before issue 12) or (b) waited for in the loop's thread
+(the daemon now), interleaved: time seen by the caller minus the step's own time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import resource
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from follower.config import parse_config
+from follower.core.types import IMAGE_SHAPE
+from follower.daemon.clock import MonotonicClock
+from follower.daemon.runtime import Daemon
+from follower.policy.registry import load_policy
+from follower.sim.devices import simulated_world
+
+
+def pct(a, q) -> float:
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+class Timed:
+    """Wraps a policy: records the duration of each step inside the inference thread."""
+
+    def __init__(self, policy):
+        self.policy, self.own = policy, []
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def step(self, image, odom):
+        t0 = time.perf_counter()
+        out = self.policy.step(image, odom)
+        self.own.append(1000 * (time.perf_counter() - t0))
+        return out
+
+
+def cpu_timed(obj, name: str, acc: list) -> None:
+    """Accumulate the thread CPU time of obj.name() calls into acc[0] (the simulated world's share)."""
+    real = getattr(obj, name)
+
+    def wrapper(*a, **kw):
+        t0 = time.thread_time()
+        try:
+            return real(*a, **kw)
+        finally:
+            acc[0] += time.thread_time() - t0
+
+    setattr(obj, name, wrapper)
+
+
+def fly(folder: Path, seconds: float) -> None:
+    policy = load_policy(folder)
+    policy.warm_up()
+    timed = Timed(policy)
+    name = policy.name
+    config = parse_config({"policies": {"dir": str(folder.parent), "load": [name], "active": name}})
+    clock = MonotonicClock()
+    flight, camera, link = simulated_world(0, clock)
+    sim_cpu = [0.0]
+    for method in ("advance_to", "render_delayed"):
+        cpu_timed(flight, method, sim_cpu)
+    records = []
+    daemon = Daemon(config, camera, link, {name: timed}, clock, on_tick=records.append)
+
+    async def run():
+        async def operator():
+            await asyncio.sleep(0.5)
+            daemon.request("engage")
+
+        task = asyncio.ensure_future(operator())
+        await daemon.run(duration=seconds)
+        await task
+
+    cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    asyncio.run(run())
+    cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
+    engaged = [r for r in records if r.state == "engaged"]
+    t = np.array([r.time for r in records])
+    jitter = np.abs(np.diff(t) - daemon.period) * 1000
+    latency = [(r.sent_time - r.frame_time) * 1000 for r in engaged]
+    own_part = [(r.sent_time - r.time) * 1000 for r in engaged]
+    seen = [r.inference_ms for r in engaged if r.inference_ms is not None]
+    ticks, wall = len(records), wall1 - wall0
+    print(f"  {ticks} ticks in {wall:.1f} s ({len(engaged)} engaged), deadline misses {daemon.stats.deadline_misses}, "
+          f"late inferences {daemon.stats.late_inferences}")
+    print(f"  tick period jitter    p50 {pct(jitter, 50):6.2f} ms  p99 {pct(jitter, 99):6.2f} ms")
+    print(f"  frame-to-command      p50 {pct(latency, 50):6.2f} ms  p99 {pct(latency, 99):6.2f} ms  (includes 60 ms simulated camera latency)")
+    print(f"  tick-to-command       p50 {pct(own_part, 50):6.2f} ms  p99 {pct(own_part, 99):6.2f} ms")
+    print(f"  inference (tick)      p50 {pct(seen, 50):6.2f} ms  p99 {pct(seen, 99):6.2f} ms  max {max(seen, default=float('nan')):6.2f} ms")
+    print(f"  policy step (thread)  p50 {pct(timed.own, 50):6.2f} ms  p99 {pct(timed.own, 99):6.2f} ms")
+    print(f"  CPU per tick {1000 * cpu / ticks:.2f} ms ({100 * cpu / wall:.1f}% of one core); without the simulated "
+          f"world {1000 * (cpu - sim_cpu[0]) / ticks:.2f} ms ({100 * (cpu - sim_cpu[0]) / wall:.1f}%)")
+    print(f"  peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+
+
+def handoff(folder: Path, rounds: int) -> None:
+    policy = load_policy(folder)
+    policy.warm_up()
+    image = np.full(IMAGE_SHAPE, 128, dtype=np.uint8)
+    executor = ThreadPoolExecutor(max_workers=1)
+
+    def step():
+        t0 = time.perf_counter()
+        policy.step(image, (0.0, 0.0))
+        return time.perf_counter() - t0
+
+    async def run():
+        extra = {"awaited future": [], "blocking wait": []}
+        for i in range(rounds):
+            for name in (list(extra) if i % 2 else list(extra)[::-1]):
+                t0 = time.perf_counter()
+                future = executor.submit(step)
+                if name == "awaited future":
+                    own = await asyncio.wait_for(asyncio.wrap_future(future), timeout=1.0)
+                else:
+                    own = future.result(timeout=1.0)
+                extra[name].append(1000 * (time.perf_counter() - t0 - own))
+                await asyncio.sleep(0.005)  # the loop idles between ticks, as in the daemon
+        return extra
+
+    extra = asyncio.run(run())
+    executor.shutdown()
+    for name, values in extra.items():
+        print(f"  {name:15s} hand-off p50 {pct(values, 50):6.3f} ms  p99 {pct(values, 99):6.3f} ms  max {max(values):6.3f} ms")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", type=Path, default=Path("policies/a1"), help="a policy folder")
+    parser.add_argument("--seconds", type=float, default=20.0, help="per condition")
+    parser.add_argument("--handoff-rounds", type=int, default=200)
+    args = parser.parse_args()
+    if not (args.policy / "policy.toml").is_file():
+        parser.error(f"{args.policy}: not a policy folder (no policy.toml)")
+    load = lambda: " ".join(f"{x:.2f}" for x in os.getloadavg())  # noqa: E731
+    print(f"policy {args.policy}, {os.cpu_count()} CPUs, load average {load()}")
+    for label, competing in (("no added load", False), ("one busy process on the last CPU", True)):
+        spinner = None
+        if competing:
+            last = max(os.sched_getaffinity(0))
+            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                                       preexec_fn=lambda: os.sched_setaffinity(0, {last}))
+        try:
+            print(f"\n{label} (load average {load()})")
+            fly(args.policy, args.seconds)
+        finally:
+            if spinner is not None:
+                spinner.kill()
+                spinner.wait()
+    print(f"\nhand-off, {args.handoff_rounds} rounds each, interleaved (load average {load()})")
+    handoff(args.policy, args.handoff_rounds)
+
+
+if __name__ == "__main__":
+    main()
