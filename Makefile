@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[sim,train,dev]'
+	$(PY) -m pip install -q -e '.[sim,train,dev,ray]'
 	touch $(STAMP)
 
 # Debian packages (headless rendering, RTSP server for the tests); installs only what is missing.

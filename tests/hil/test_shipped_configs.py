@@ -1,5 +1,5 @@
-"""`follower run --config configs/ardupilot.toml | px4.toml | bebop.toml` connects to a simulated vehicle
-of that kind, and the console shows link health, mode and armed state.
+"""`follower run --config configs/ardupilot.toml | px4.toml | bebop.toml | sim-bebop.toml` flies a simulated
+vehicle of that kind end to end, with video, as the README shows: connect, take off, guided, engage.
 
 The MAVLink configs are used exactly as shipped (their addresses and ports are loopback). The Bebop's
 is used with its host moved to loopback and its SDP file replaced by the one the simulated Bebop writes
@@ -10,18 +10,22 @@ tests send nothing beyond this machine.
 from __future__ import annotations
 
 import socket
+import time
 import tomllib
 
+import numpy as np
 import pytest
 
 from follower.config import load_config
 from follower.daemon.console import ConsoleClient, ConsoleTimeout
-from tests.hil.conftest import FOLLOWER, ROOT, Process, free_port, wait_for, write_config
+from follower.sim.vehicles.world import TruthClient
+from tests.hil.conftest import FOLLOWER, ROOT, Daemon, Process, Vehicle, free_port, wait_for, write_config
+from tests.hil.test_vehicles import take_off_and_engage
 
 pytestmark = pytest.mark.slow
 
 
-def vehicle_for(config_path, tmp_path, protocol: str) -> Process:
+def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
     """The simulated vehicle at the address the config expects, its camera at the config's RTSP port (the
     Bebop's: RTP to a free port, described in the SDP file the config names)."""
     config = load_config(config_path)
@@ -33,38 +37,52 @@ def vehicle_for(config_path, tmp_path, protocol: str) -> Process:
         listen = f"udpout:{host}:{port}"  # the daemon listens (udpin): the vehicle sends to it, as SITL's --out
         camera = ["--camera-port", config.video.url.split(":")[2].split("/")[0]]
     vehicle = Process(f"vehicle-{protocol}", FOLLOWER + ["sim", "vehicle", "--protocol", protocol, "--listen", listen,
-                                                         *camera], tmp_path)
+                                                         "--truth", truth, *camera], tmp_path)
     vehicle.wait_line("ready", timeout=60)
     return vehicle
 
 
-@pytest.mark.parametrize("protocol", ["ardupilot", "px4", "bebop"])
-def test_follower_run_with_the_shipped_config_connects(protocol, tmp_path):
-    path = ROOT / "configs" / f"{protocol}.toml"
-    if protocol == "bebop":
+@pytest.mark.parametrize("name,protocol", [("ardupilot", "ardupilot"), ("px4", "px4"), ("bebop", "bebop"),
+                                           ("sim-bebop", "bebop")])
+def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, protocol, tmp_path):
+    """The README's walkthrough: the vehicle, `follower run --config configs/NAME.toml`, then the operator's
+    take-off, guided and engage; the vehicle (its truth, not the daemon's account) follows the user."""
+    path = ROOT / "configs" / f"{name}.toml"
+    if name == "bebop":
         data = tomllib.loads(path.read_text())
         data["link"].update(host="127.0.0.1", discovery_port=free_port())
         data["link"]["d2c_port"] = free_port()
         data["video"]["url"] = str(tmp_path / "bebop.sdp")  # written by the simulated Bebop
         path = write_config(tmp_path / "bebop.toml", data)
     config = load_config(path)
-    vehicle = vehicle_for(path, tmp_path, protocol)
-    daemon = Process(f"daemon-{protocol}", FOLLOWER + ["run", "--config", str(path)], tmp_path)
+    truth = f"tcp://127.0.0.1:{free_port()}"
+    process = vehicle_for(path, tmp_path, protocol, truth)
+    daemon_process = Process(f"daemon-{name}", FOLLOWER + ["run", "--config", str(path)], tmp_path)
     try:
         with ConsoleClient(config.console.command, timeout=2.0) as console:
             def connected():
-                if daemon.proc.poll() is not None:
-                    pytest.fail(f"the daemon exited with {daemon.proc.returncode}:\n{daemon.tail()}")
+                if daemon_process.proc.poll() is not None:
+                    pytest.fail(f"the daemon exited with {daemon_process.proc.returncode}:\n{daemon_process.tail()}")
                 try:
-                    link = console.request({"cmd": "status"})["link"]
+                    status = console.request({"cmd": "status"})
                 except ConsoleTimeout:
                     return None
-                video = console.request({"cmd": "status"})["video"]
+                link, video = status["link"], status["video"]
                 ready = link and link["connection"] == "connected" and link["mode"] and video["connection"] == "connected"
                 return link if ready else None
-            link = wait_for(connected, 30, f"the daemon with configs/{protocol}.toml to connect (link and video)")
-        assert link["armed"] is False and link["accepts_commands"] is False
+            link = wait_for(connected, 30, f"the daemon with configs/{name}.toml to connect (link and video)")
+            assert link["armed"] is False and link["accepts_commands"] is False
+            vehicle = Vehicle(protocol, process, TruthClient(truth), {}, {})
+            daemon = Daemon(daemon_process, console, path)
+            take_off_and_engage(vehicle, daemon)
+            errors = []
+            for _ in range(40):  # 4 s of flight
+                errors.append(vehicle.state()["errors"]["distance"])
+                time.sleep(0.1)
+            assert daemon.status()["state"] == "engaged"
+            assert np.median(errors) < 0.6, f"median distance error {np.median(errors):.2f} m"
+            vehicle.truth.close()
     finally:
-        daemon.stop()
-        vehicle.stop()
-        print(daemon.tail())
+        daemon_process.stop()
+        process.stop()
+        print(daemon_process.tail())

@@ -8,6 +8,7 @@ truth side channel, not from the daemon's own account.
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import socket
@@ -16,6 +17,7 @@ import time
 
 import numpy as np
 import pytest
+import zmq
 
 from tests.hil.conftest import FOLLOWER, PROTOCOLS, ROOT, wait_for
 
@@ -173,3 +175,68 @@ def test_a_flood_of_malformed_packets_at_the_daemon_leaves_the_tick_and_the_flig
     codec = after["link"]["codec"]
     dropped = codec["malformed_frames"] if protocol == "bebop" else codec["dropped"]
     assert dropped >= 500, f"the link's codec counted too little dropped: {codec}"
+
+
+def console_garbage(count: int, seed: int = 1) -> list[bytes]:
+    """Requests a hostile or broken console client sends: random bytes, invalid UTF-8, bracket bombs,
+    JSON of the wrong shape, every command with absurd arguments."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        kind = i % 6
+        if kind == 0:
+            out.append(rng.integers(0, 256, int(rng.integers(1, 2000)), dtype=np.uint8).tobytes())
+        elif kind == 1:
+            out.append(b"[" * int(rng.integers(100, 4000)))
+        elif kind == 2:
+            out.append(b'{"cmd": "\xff\xfe' + bytes([0xC3, 0x28, 0xED, 0xA0, 0x80]) + b'"}')
+        elif kind == 3:
+            out.append(json.dumps([1, {"cmd": None}, "engage"]).encode())
+        elif kind == 4:
+            cmd = ["set", "use", "vehicle", "engage", "land", "release", "status"][i % 7]
+            out.append(json.dumps({"cmd": cmd, "key": "fence.x", "value": [1e308, -1e308], "policy": "../../etc",
+                                   "action": "arm" * 50}).encode())
+        else:
+            out.append(json.dumps({"cmd": "set", "key": "controller.distance", "value": "NaN"}).encode())
+    return out
+
+
+def test_a_console_flood_of_garbage_leaves_the_commands_streaming(hil):
+    """Asserted on the vehicle: movement commands keep arriving at 30 Hz while hostile clients flood the
+    console, and the daemon still engaged and answering afterwards."""
+    vehicle = hil.vehicle("ardupilot")
+    daemon = hil.daemon(vehicle, policy="a1")
+    take_off_and_engage(vehicle, daemon)
+    endpoint = daemon.console.endpoint
+    context = zmq.Context()
+    requests = console_garbage(1200)
+    t0 = time.monotonic()
+    sent = answered = 0
+    try:
+        sockets = []
+        for _ in range(8):
+            sock = context.socket(zmq.REQ)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.RCVTIMEO, 2000)
+            sock.connect(endpoint)
+            sockets.append(sock)
+        for batch in np.array_split(np.arange(1200), 150):
+            for sock, k in zip(sockets, batch):
+                sock.send(requests[int(k)])
+                sent += 1
+            for sock, _ in zip(sockets, batch):
+                reply = json.loads(sock.recv())  # every request gets a JSON answer
+                assert reply["ok"] in (True, False)
+                answered += 1
+        for sock in sockets:
+            sock.close()
+    finally:
+        context.term()
+    t1 = time.monotonic()
+    received = [t for t, _ in vehicle.truth.commands() if t0 <= t <= t1]
+    gaps = np.diff(received)
+    assert answered == sent and t1 - t0 > 1.0
+    assert len(received) >= 27 * (t1 - t0), f"{len(received)} commands in {t1 - t0:.1f} s of flood"
+    assert gaps.max() < 0.2, f"the vehicle went {gaps.max():.3f} s without a command during the flood"
+    status = daemon.status()
+    assert status["state"] == "engaged", status["reason"]

@@ -1,0 +1,208 @@
+"""Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
+
+    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1] [--out runs/soak]
+
+The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
+render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
+steps towards the drone in a 24 s cycle. Every second it samples the daemon's console status, the
+vehicle's truth and both processes' resident memory. At the end it reads the daemon's flight log and
+prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png):
+
+- ticks, deadline misses, late inferences, and every supervisor transition (time, from, to, why);
+- tick jitter (how late each tick started after its 30 Hz deadline), inference time, frame age at the tick, and glass-to-command
+  latency (the frame's render time, decoded from its time code, to the command leaving the daemon; both
+  on this host's monotonic clock) as p50 / p99 / max;
+- memory: the daemon's and the vehicle's RSS at the start, the end and its peak, and the daemon's growth
+  per hour fitted over the second half of the flight (after caches have warmed);
+- flight quality: the distance and azimuth errors of the user from the vehicle's truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from follower.core.jsonable import to_json  # noqa: E402
+from follower.daemon.flightlog import read_flight  # noqa: E402
+from tests.hil.conftest import start_daemon, start_vehicle  # noqa: E402
+from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def percentiles(values) -> dict:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if not len(v):
+        return {"n": 0}
+    return {"n": int(len(v)), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+def read_log(folder: Path) -> tuple[list[dict], list[dict]]:
+    logs = sorted(folder.glob("**/*.mcap"), key=lambda p: p.stat().st_mtime)
+    if not logs:
+        raise SystemExit(f"no flight log under {folder}")
+    ticks, transitions = [], []
+    for topic, _, message in read_flight(logs[-1], decode_frames=False):
+        if topic == "/tick":
+            ticks.append(message)
+        elif topic == "/transition":
+            transitions.append(message)
+    return ticks, transitions
+
+
+def growth_per_hour(samples: list[tuple[float, float]]) -> float | None:
+    """MB per hour, a line fitted to the second half of (seconds, MB) samples."""
+    half = [(t, m) for t, m in samples[len(samples) // 2:] if m is not None]
+    if len(half) < 10:
+        return None
+    t, m = np.array(half).T
+    return float(np.polyfit(t, m, 1)[0] * 3600.0)
+
+
+def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> dict:
+    vehicle = start_vehicle(protocol, tmp)
+    daemon = start_daemon(vehicle, tmp, policy)
+    samples = []  # (t, daemon MB, vehicle MB, distance error, azimuth error, state)
+    try:
+        take_off_and_engage(vehicle, daemon)
+        start = daemon.status()
+        t0 = time.monotonic()
+        end = t0 + minutes * 60.0
+        next_report = t0 + 60.0
+        while time.monotonic() < end:
+            truth = vehicle.state()
+            status = daemon.status()
+            samples.append((time.monotonic() - t0, rss_mb(daemon.process.proc.pid), rss_mb(vehicle.process.proc.pid),
+                            truth["errors"]["distance"], truth["errors"]["azimuth"], status["state"]))
+            if time.monotonic() >= next_report:
+                print(f"  {(time.monotonic() - t0) / 60:5.1f} min: {status['ticks'] - start['ticks']} ticks, "
+                      f"state {status['state']}, daemon {samples[-1][1]:.0f} MB", flush=True)
+                next_report += 60.0
+            time.sleep(1.0)
+        final = daemon.status()
+    finally:
+        daemon.process.stop()
+        vehicle.process.stop()
+    ticks, transitions = read_log(tmp / "flights")
+    engaged = [t for t in ticks if t["state"] == "engaged"]
+    daemon_mb = [(s[0], s[1]) for s in samples]
+    vehicle_mb = [(s[0], s[2]) for s in samples]
+    err = np.array([(s[3], s[4]) for s in samples if s[5] == "engaged"], dtype=float)
+    report = {
+        "protocol": protocol,
+        "policy": policy,
+        "minutes": minutes,
+        "ticks": final["ticks"] - start["ticks"],
+        "deadline_misses": final["deadline_misses"] - start["deadline_misses"],
+        "late_inferences": final["late_inferences"] - start["late_inferences"],
+        "engaged_fraction": float(np.mean([s[5] == "engaged" for s in samples])) if samples else 0.0,
+        "tick_jitter_ms": percentiles(t["late_ms"] for t in ticks),  # start after the deadline
+        "inference_ms": percentiles(t["inference_ms"] for t in engaged),
+        "frame_age_ms": percentiles(1000.0 * t["frame_age"] for t in engaged if t["frame_age"] is not None),
+        "glass_to_command_ms": percentiles(1000.0 * (t["sent_time"] - t["frame_time"]) for t in engaged
+                                           if t["command"] is not None and t["frame_time"] is not None),
+        "rss_mb": {
+            "daemon": {"start": daemon_mb[0][1], "end": daemon_mb[-1][1], "max": max(m for _, m in daemon_mb if m),
+                       "growth_mb_per_hour": growth_per_hour(daemon_mb)},
+            "vehicle": {"start": vehicle_mb[0][1], "end": vehicle_mb[-1][1], "max": max(m for _, m in vehicle_mb if m)},
+        } if samples else {},
+        "distance_error_m": percentiles(err[:, 0]) if len(err) else {"n": 0},
+        "azimuth_error_deg": percentiles(np.degrees(err[:, 1])) if len(err) else {"n": 0},
+        # Transition times from the flight log's first tick (the daemon's clock is the host's monotonic one).
+        "transitions": [{"time": t.get("time") - ticks[0]["time"], "from": t.get("source"), "to": t.get("target"),
+                         "reason": t.get("reason")} for t in transitions],
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "soak.json").write_text(to_json(report, indent=2) + "\n")
+    (out / "soak.md").write_text(markdown(report))
+    plot(samples, out / "soak.png", protocol)
+    return report
+
+
+def _p(d: dict, unit: str) -> str:
+    return "n/a" if not d.get("n") else f"{d['p50']:.1f} / {d['p99']:.1f} / {d['max']:.1f} {unit}"
+
+
+def markdown(r: dict) -> str:
+    rss = r["rss_mb"]
+    growth = rss["daemon"]["growth_mb_per_hour"] if rss else None
+    lines = [
+        f"Soak: {r['minutes']:g} min of {r['protocol']} HIL flight with policy {r['policy']}, moving user.", "",
+        "| figure | value |", "| --- | --- |",
+        f"| ticks | {r['ticks']} |",
+        f"| deadline misses | {r['deadline_misses']} |",
+        f"| late inferences | {r['late_inferences']} |",
+        f"| engaged (share of samples) | {100 * r['engaged_fraction']:.1f} % |",
+        f"| tick jitter p50 / p99 / max | {_p(r['tick_jitter_ms'], 'ms')} |",
+        f"| inference p50 / p99 / max | {_p(r['inference_ms'], 'ms')} |",
+        f"| frame age at the tick p50 / p99 / max | {_p(r['frame_age_ms'], 'ms')} |",
+        f"| glass to command p50 / p99 / max | {_p(r['glass_to_command_ms'], 'ms')} |",
+    ]
+    if rss:
+        d, v = rss["daemon"], rss["vehicle"]
+        lines += [f"| daemon RSS start / end / max | {d['start']:.0f} / {d['end']:.0f} / {d['max']:.0f} MB |",
+                  f"| daemon RSS growth (second half) | {'n/a' if growth is None else f'{growth:+.1f} MB/h'} |",
+                  f"| vehicle RSS start / end / max | {v['start']:.0f} / {v['end']:.0f} / {v['max']:.0f} MB |"]
+    lines += [f"| distance error p50 / p99 / max | {_p(r['distance_error_m'], 'm')} |",
+              f"| azimuth error p50 / p99 / max | {_p(r['azimuth_error_deg'], 'deg')} |", "",
+              f"Supervisor transitions ({len(r['transitions'])}):", ""]
+    lines += [f"- {t['time']:.2f} s: {t['from']} -> {t['to']} ({t['reason']})" for t in r["transitions"]]
+    return "\n".join(lines) + "\n"
+
+
+def plot(samples, path: Path, protocol: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not samples:
+        return
+    t = np.array([s[0] for s in samples]) / 60.0
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 4.5), dpi=110, sharex=True)
+    a.plot(t, [s[1] for s in samples], label="daemon")
+    a.plot(t, [s[2] for s in samples], label="vehicle (renderer, encoder)")
+    a.set_ylabel("RSS (MB)")
+    a.legend(fontsize=7)
+    b.plot(t, [s[3] for s in samples], lw=0.6)
+    b.set_ylabel("distance error (m)")
+    b.set_xlabel("minutes")
+    fig.suptitle(f"Soak, {protocol}: memory and station keeping", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--protocol", default="ardupilot", choices=["ardupilot", "px4", "bebop"])
+    parser.add_argument("--minutes", type=float, default=30.0)
+    parser.add_argument("--policy", default="a1")
+    parser.add_argument("--out", type=Path, default=Path("runs/soak"))
+    args = parser.parse_args()
+    if not (math.isfinite(args.minutes) and args.minutes > 0):
+        parser.error("--minutes must be a positive number")
+    with tempfile.TemporaryDirectory() as tmp:
+        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp))
+    print(markdown(report))
+    print(json.dumps({k: report[k] for k in ("ticks", "deadline_misses", "late_inferences")}))
+
+
+if __name__ == "__main__":
+    main()
