@@ -54,6 +54,9 @@ def register(sub) -> None:
                    help="MAVLink: udpin:127.0.0.1:PORT (answer whoever sends) or udpout:127.0.0.1:PORT (send there); "
                         "bebop: HOST:PORT of its discovery socket")
     v.add_argument("--seed", type=SEED, default=0, help="the simulated user and the drone's disturbances")
+    v.add_argument("--user", choices=["scripted", "still"], default="scripted",
+                   help="scripted: the demo's 24 s cycle of standing, sidestepping, turning, stepping; "
+                        "still: standing 1.5 m in front of the drone's start, facing it")
     v.add_argument("--truth", metavar="ENDPOINT", type=Endpoint(bind=True),
                    help="ZMQ endpoint of the side channel: truth and the pilot")
     v.add_argument("--camera-port", type=PORT,
@@ -212,7 +215,7 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
     import asyncio
 
     from follower.sim.drone import DroneParams
-    from follower.sim.vehicles.world import VehicleWorld, serve_truth
+    from follower.sim.vehicles.world import StillUser, VehicleWorld, serve_truth
 
     params = getattr(cls, "drone_params", DroneParams())  # the airframe the autopilot flies
     camera = renderer = None
@@ -223,7 +226,8 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
             renderer = camera_module.renderer()
         except (ImportError, RuntimeError, OSError) as exc:
             return _fail(f"--camera-port: cannot render the camera ({exc}); it needs the sim extra (mujoco)")
-    world = VehicleWorld(args.seed, params=params, renderer=renderer)
+    user = StillUser() if args.user == "still" else None
+    world = VehicleWorld(args.seed, params=params, renderer=renderer, user=user)
     try:
         protocol = cls(world, args.listen, **options)
         if renderer is not None:

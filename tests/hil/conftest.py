@@ -92,7 +92,8 @@ class Vehicle:
         return self.truth.truth()
 
 
-def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False) -> Vehicle:
+def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False,
+                  user: str = "scripted") -> Vehicle:
     """A simulated vehicle process. MAVLink: the vehicle listens (udpin) and the daemon sends to it, or
     with `daemon_listens` the other way round, as SITL's --out does."""
     truth_endpoint = f"tcp://127.0.0.1:{free_port()}"
@@ -114,7 +115,7 @@ def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: b
         link = {"kind": "mavlink", "address": f"{ours}:127.0.0.1:{port}", "autopilot": protocol}
     process = Process(f"vehicle-{protocol}", FOLLOWER + [
         "sim", "vehicle", "--protocol", protocol, "--listen", listen, "--seed", str(seed),
-        "--truth", truth_endpoint, *camera, "--timecode"], log_dir)
+        "--truth", truth_endpoint, *camera, "--timecode", "--user", user], log_dir)
     process.wait_line("ready", timeout=60)
     return Vehicle(protocol, process, TruthClient(truth_endpoint), link, video)
 
@@ -186,8 +187,8 @@ def hil(tmp_path, request):
     daemons: list[Daemon] = []
 
     class Hil:
-        def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False) -> Vehicle:
-            v = start_vehicle(protocol, tmp_path, seed, daemon_listens)
+        def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False, user: str = "scripted") -> Vehicle:
+            v = start_vehicle(protocol, tmp_path, seed, daemon_listens, user)
             started.append(v.process)
             return v
 

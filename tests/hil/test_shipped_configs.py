@@ -81,7 +81,6 @@ def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, 
                 time.sleep(0.1)
             assert daemon.status()["state"] == "engaged"
             assert np.median(errors) < 0.6, f"median distance error {np.median(errors):.2f} m"
-            vehicle.truth.close()
     finally:
         daemon_process.stop()
         process.stop()

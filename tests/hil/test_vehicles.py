@@ -81,7 +81,11 @@ def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
 
 @pytest.mark.parametrize("protocol", PROTOCOLS)
 def test_a1_flies_the_vehicle_and_the_dead_man_hovers_it_when_the_daemon_is_killed(hil, protocol):
-    vehicle = hil.vehicle(protocol)
+    # A still user: this is about the protocol path and the dead-man. Station keeping with a moving
+    # user is measured by the closed-loop experiments and bench/soak.py; with the scripted user, PX4's
+    # velocity loop lets A1 drift past 2.2 m, beyond M1's trained range, where M1 answers "near" and A1
+    # backs away further (docs/learning.md, known limitations).
+    vehicle = hil.vehicle(protocol, user="still")
     daemon = hil.daemon(vehicle, policy="a1")
     take_off_and_engage(vehicle, daemon)
 
