@@ -512,10 +512,11 @@ def test_judge_frame_good():
 
 
 def test_judge_frame_black_threshold_just_below_and_above():
-    f = np.full((60, 108, 3), 8, np.uint8)
-    f[0, 0, 0] = 7  # mean 8 - 1/19440
+    f = np.full((60, 108, 3), 4, np.uint8)
+    f[:, 54:] = 12  # a dim picture (two halves, not one flat colour) of mean exactly 8
+    f[0, 0, 0] = 3  # mean 8 - 1/19440
     assert judge_frame(f, 8.0).black
-    f[0, 0, 0] = 9  # mean 8 + 1/19440
+    f[0, 0, 0] = 5  # mean 8 + 1/19440
     assert judge_frame(f, 8.0) == (False, False, None)
 
 
@@ -528,8 +529,10 @@ def test_judge_frame_black_frame_with_noise():
 @pytest.mark.parametrize(
     "frame, words",
     [
-        (np.full((60, 108, 3), 128, np.uint8), "every pixel"),
-        (np.broadcast_to(np.array([0, 158, 0], np.uint8), (60, 108, 3)).copy(), "every pixel is (0, 158, 0)"),
+        (np.full((60, 108, 3), 128, np.uint8), "one flat colour"),
+        (np.broadcast_to(np.array([0, 158, 0], np.uint8), (60, 108, 3)).copy(), "about (0, 158, 0)"),
+        # grey through an encoder: flat give or take compression noise
+        ((128 + np.random.default_rng(2).integers(-3, 4, (60, 108, 3))).astype(np.uint8), "one flat colour"),
         (np.random.default_rng(1).integers(0, 256, (60, 108, 3), dtype=np.uint8), "noise"),
         (np.zeros((108, 60, 3), np.uint8), "shape"),
         (np.zeros((60, 108), np.uint8), "shape"),

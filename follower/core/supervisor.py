@@ -315,6 +315,7 @@ class Supervisor:
 
 # A picture has structure: neighbouring pixels differ far less than pixels differ from the frame's mean
 # (rendered frames: at most 0.25; white noise: about 1.4). Above this, the frame is noise.
+FLAT_STD = 3.0  # grey levels: a frame whose pixels spread less than this is one flat colour
 NOISE_ROUGHNESS = 0.8
 
 
@@ -348,8 +349,13 @@ def judge_frame(frame, black_level: float, shape: tuple[int, ...] = IMAGE_SHAPE)
     mean = total / frame.size
     if mean < black_level:
         return FrameVerdict(True, False, f"frame mean level {mean:.1f} below {black_level:g}")
-    if (frame == frame[0, 0]).all():
-        return FrameVerdict(False, True, f"every pixel is {tuple(int(v) for v in frame[0, 0])}")
+    # One flat colour, give or take compression noise: a grey or green picture that went through an
+    # encoder decodes only nearly flat until the next key frame (up to a second), and no scene the
+    # policy can fly from is this uniform.
+    spread = float(frame[::2, ::2].reshape(-1, 3).std(axis=0).max())  # per channel: green is flat too
+    if spread < FLAT_STD:
+        return FrameVerdict(False, True, f"frame is one flat colour (level spread {spread:.1f}, about "
+                                         f"{tuple(int(v) for v in frame[0, 0])})")
     ratio = _roughness(frame[::2, :, 1])  # every other row of one channel is plenty
     if ratio > NOISE_ROUGHNESS:
         return FrameVerdict(False, True, f"frame is noise, not a picture (roughness {ratio:.2f})")
