@@ -176,3 +176,77 @@ def test_resume_refuses_a_dataset_that_changed(tmp_path):
     cfg.epochs_max = 2
     with pytest.raises(T.TrainError, match="changed since the run"):
         T.train(cfg, progress=False, echo=None)
+
+
+def test_the_polar_pose_head_returns_cartesian_poses_with_theta_wrapped():
+    from follower.learn import models
+
+    m = models.build("m1", "polar").eval()
+    assert models.count_parameters(m) == models.PARAMETER_COUNTS["m1"]  # the same network, read differently
+    raw = torch.tensor([[2.0, 0.5, 0.3, 4.0], [1.0, -3.0, -0.2, -3.5]])
+    m.head[-1].weight.data.zero_()
+    m.head[-1].bias.data.copy_(raw[0])
+    image = torch.zeros(1, 60, 108, 3, dtype=torch.uint8)
+    pose = m(image)[0]
+    torch.testing.assert_close(pose, torch.tensor([2 * np.cos(0.5), 2 * np.sin(0.5), 0.3, 4.0 - 2 * np.pi], dtype=torch.float32))
+    torch.testing.assert_close(models.wrap(raw[:, 3]), torch.tensor([4.0 - 2 * np.pi, -3.5 + 2 * np.pi], dtype=torch.float32))
+    back = models.to_polar(pose[None])[0]
+    torch.testing.assert_close(back, torch.tensor([2.0, 0.5, 0.3, 4.0 - 2 * np.pi], dtype=torch.float32))
+    with pytest.raises(ValueError, match="pose_head"):
+        models.build("m2", "polar")
+    with pytest.raises(T.TrainError, match="m1 only"):
+        T.TrainConfig(model="m3", data="d.h5", out="o", pose_head="polar")
+
+
+def test_the_polar_loss_counts_the_lateral_error_and_wraps_theta():
+    pose = torch.tensor([[2.0, 0.0, 0.1, np.pi - 0.05]], dtype=torch.float32)
+    # range right, bearing off by 0.1 rad at 2 m (0.2 m sideways), theta just across the +-pi seam
+    raw = torch.tensor([[2.0, 0.1, 0.1, -np.pi + 0.05]], dtype=torch.float32)
+    errors = T.polar_pose_errors(raw, pose)[0]
+    torch.testing.assert_close(errors, torch.tensor([0.0, 0.2, 0.0, 0.1]), atol=1e-5, rtol=0)
+    # the same head seen from behind, answered with +pi or -pi, costs the same
+    a = T.polar_pose_errors(torch.tensor([[2.0, 0.0, 0.1, np.pi]], dtype=torch.float32), pose)
+    b = T.polar_pose_errors(torch.tensor([[2.0, 0.0, 0.1, -np.pi]], dtype=torch.float32), pose)
+    torch.testing.assert_close(a, b)
+
+
+def test_a_polar_m1_trains_exports_and_warm_starts(data, tmp_path):
+    from follower.learn.export import export_policy
+    from follower.policy.onnx import session
+
+    cfg = T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "p"), epochs_max=2, batch_size=16, pose_head="polar")
+    r = T.train(cfg, progress=False, echo=None)
+    model, record = T.load_trained(tmp_path / "p")
+    assert model.pose_head == "polar" and record["provenance"]["pose_head"] == "polar"
+    # the warm start begins from the best weights (a learning rate of 1e-9 leaves them where they were)
+    T.train(T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "w"), epochs_max=1, batch_size=16,
+                          pose_head="polar", init=str(tmp_path / "p"), lr=1e-9), progress=False, echo=None)
+    warm, _ = T.load_trained(tmp_path / "w")
+    for name in ("backbone.stem.weight", "head.4.weight"):
+        torch.testing.assert_close(warm.state_dict()[name], model.state_dict()[name], atol=1e-6, rtol=0)
+    assert not torch.allclose(T.models.build("m1", "polar").state_dict()["head.4.weight"], model.state_dict()["head.4.weight"])
+    assert "weights from" in (tmp_path / "w" / "train.log").read_text()
+    with pytest.raises(T.TrainError, match="holds m1, not m3"):
+        T.train(T.TrainConfig(model="m3", data=str(data), out=str(tmp_path / "x"), epochs_max=1, init=str(tmp_path / "p")),
+                progress=False, echo=None)
+    manifest = export_policy("A1", {"m1": tmp_path / "p"}, tmp_path / "a1", metrics=False, echo=lambda line: None)
+    assert manifest.provenance.training["m1"].pose_head == "polar"
+    assert "polar pose head" in (tmp_path / "a1" / "README.md").read_text()
+    with Dataset(data) as ds:
+        image = ds.read(ds.sessions[0], "image")[:8]
+    onnx_pose = session(tmp_path / "a1" / "m1.onnx").run(None, {"image": image})[0]
+    with torch.no_grad():
+        torch_pose = model(torch.from_numpy(image)).numpy()
+    np.testing.assert_allclose(onnx_pose, torch_pose, atol=1e-4)
+    assert np.all(np.abs(onnx_pose[:, 3]) <= np.pi + 1e-6)
+
+
+def test_a_checkpoint_from_before_a_config_key_existed_resumes(data, tmp_path):
+    base = dict(model="m3", data=str(data), out=str(tmp_path / "old"), batch_size=8)
+    T.train(T.TrainConfig(epochs_max=1, **base), progress=False, echo=None)
+    ckpt = tmp_path / "old" / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=False)
+    for key in ("pose_head", "init"):  # as written by the code before these options
+        del state["identity"][key]
+    torch.save(state, ckpt)
+    assert T.train(T.TrainConfig(epochs_max=2, **base), progress=False, echo=None).epochs == 2

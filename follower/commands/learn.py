@@ -30,6 +30,10 @@ def register(sub) -> None:
     p.add_argument("--val-sessions", type=count(1, 10_000), default=2, help="--val-mode sessions: users held out")
     p.add_argument("--augment", choices=["none", "photometric"], default="none",
                    help="photometric: random exposure, contrast, white balance, gamma, saturation, noise (not the paper's)")
+    p.add_argument("--pose-head", choices=["cartesian", "polar"], default="cartesian",
+                   help="M1's outputs: x, y, z, theta (paper) or range, bearing, z, theta with a wrap-aware loss")
+    p.add_argument("--init", type=InputDir(), default=None, metavar="RUN",
+                   help="start from the best weights of this finished run of the same model (a warm start)")
     p.add_argument("--time-budget", type=Number(float, 0, 10080, "min", above=True), default=None, metavar="MIN",
                    help="stop before an epoch that would exceed MIN minutes of training in this folder")
     p.add_argument("--epochs-max", type=count(1, 100_000), default=200)
@@ -87,7 +91,8 @@ def _train(args) -> int:
 
     cfg = TrainConfig(
         model=args.model, data=str(args.data), out=str(args.out), size=args.size, seed=args.seed, val_mode=args.val_mode,
-        val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment, time_budget_min=args.time_budget, epochs_max=args.epochs_max,
+        val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment, pose_head=args.pose_head,
+        init=str(args.init) if args.init else None, time_budget_min=args.time_budget, epochs_max=args.epochs_max,
         precision=args.precision, threads=args.threads,
     )
     try:

@@ -372,6 +372,11 @@ def model_card(m: Manifest) -> str:
         extra += " Photometric augmentation (exposure, contrast, white balance, gamma, saturation, noise; not the paper's)."
     if any(t.val_mode == "sessions" for t in training):
         extra += " Validation and early stopping on held-out users (val_mode sessions), not on random frames."
+    if any(t.pose_head == "polar" for t in training):
+        extra += (" M1 learnt range, bearing, z and theta (polar pose head, wrap-aware theta loss; not the paper's);"
+                  " the graph turns them into x, y, z, theta.")
+    if any(t.init for t in training):
+        extra += " Warm start: " + ", ".join(f"{r} from `{t.init}`" for r, t in m.provenance.training.items() if t.init) + "."
     lines += ["## Training", "",
               "Summed per-output MAE, Adam 1e-3, batch 64, LR x0.316 after 5 epochs without improvement, early "
               "stopping after 10, at most 200 epochs, horizontal flip p=0.5 (negating y, theta, vy, ay, wz), L2 1e-4 "

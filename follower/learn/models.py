@@ -1,6 +1,8 @@
 """The paper's three networks (Mantegazza et al., ICRA 2019), in PyTorch.
 
 M1  image -> pose (x, y, z, theta)              pre-activation ResNet-8 backbone + dense 256, 128, 4
+    (pose_head "cartesian", the paper's; or "polar": the 4 outputs are range, bearing, z, theta, turned
+    into x, y, z, theta inside the model; same parameters, see POSE_HEADS)
 M2  image, odometry (vx, vy) -> control          same backbone; (vx, vy) joins the pooled features
 M3  pose, odometry -> control (ax, ay, vz, wz)   MLP 6 -> 256 -> 128 -> 4
 
@@ -85,6 +87,24 @@ def _head(cin: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(cin, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(), nn.Linear(128, 4))
 
 
+# How M1's four outputs encode the pose. "cartesian" (the paper): x, y, z, theta directly. "polar":
+# range sqrt(x^2 + y^2), bearing atan2(y, x), z and theta; forward() returns x, y, z and theta wrapped to
+# [-pi, pi), so the exported graph's output means the same either way. The bearing is what the image
+# shows directly (the head's column); in x, y it is tangled with the range, the hardest thing to see.
+POSE_HEADS = ("cartesian", "polar")
+
+
+def wrap(angle: torch.Tensor) -> torch.Tensor:
+    """Angles to [-pi, pi)."""
+    return angle - (2 * torch.pi) * torch.floor((angle + torch.pi) / (2 * torch.pi))
+
+
+def to_polar(pose: torch.Tensor) -> torch.Tensor:
+    """(x, y, z, theta) -> (range, bearing, z, theta)."""
+    x, y, z, theta = pose.unbind(-1)
+    return torch.stack([torch.hypot(x, y), torch.atan2(y, x), z, theta], dim=-1)
+
+
 class M1(nn.Module):
     """image (N, 60, 108, 3) uint8 RGB -> pose (N, 4) = (x, y, z, theta)."""
 
@@ -92,13 +112,24 @@ class M1(nn.Module):
     input_names = ("image",)
     output_name = "pose"
 
-    def __init__(self):
+    def __init__(self, pose_head: str = "cartesian"):
         super().__init__()
+        if pose_head not in POSE_HEADS:
+            raise ValueError(f"pose_head must be one of {POSE_HEADS}, got {pose_head!r}")
+        self.pose_head = pose_head
         self.backbone = Backbone()
         self.head = _head(Backbone.features)
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    def raw(self, image: torch.Tensor) -> torch.Tensor:
+        """The head's four outputs, in the pose head's encoding (what the loss compares)."""
         return self.head(self.backbone(image_to_tensor(image)))
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        out = self.raw(image)
+        if self.pose_head == "cartesian":
+            return out
+        rng, bearing, z, theta = out.float().unbind(-1)
+        return torch.stack([rng * torch.cos(bearing), rng * torch.sin(bearing), z, wrap(theta)], dim=-1)
 
 
 class M2(nn.Module):
@@ -136,11 +167,15 @@ class M3(nn.Module):
 MODELS = {"m1": M1, "m2": M2, "m3": M3}
 
 
-def build(kind: str) -> nn.Module:
-    try:
-        return MODELS[kind]()
-    except KeyError:
-        raise ValueError(f"unknown model {kind!r}: expected one of {sorted(MODELS)}") from None
+def build(kind: str, pose_head: str = "cartesian") -> nn.Module:
+    """A fresh model; `pose_head` is M1's output encoding (POSE_HEADS), "cartesian" for the others."""
+    if kind not in MODELS:
+        raise ValueError(f"unknown model {kind!r}: expected one of {sorted(MODELS)}")
+    if kind == "m1":
+        return M1(pose_head)
+    if pose_head != "cartesian":
+        raise ValueError(f"pose_head applies to m1 only, got {pose_head!r} for {kind}")
+    return MODELS[kind]()
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -10,6 +10,10 @@ Procedure (Mantegazza et al. 2019, and the authors' script):
 - optionally (`augment = "photometric"`, not the paper's) random exposure, contrast, white balance, gamma,
   saturation and noise per image;
 - M3 learns from the TRUE poses (at test time A3 feeds it M1's predictions);
+- optionally (`pose_head = "polar"`, not the paper's) M1 predicts range, bearing, z and theta, and its loss
+  is |range error| + range * |bearing error| + |z error| + |theta error wrapped to [-pi, pi)|: the
+  lateral error in metres without the range's share, and no 2 pi penalty for a head seen from behind;
+- optionally (`init`) the weights start from another run's best ones (a warm start, recorded);
 - unlike the authors' script, which kept the last epoch's weights, the best validation epoch is restored.
 
 Speed: images stay in memory as uint8 NHWC and are converted per batch inside the model; the permuted
@@ -82,6 +86,8 @@ class TrainConfig:
     l2: float = 1e-4
     flip_p: float = 0.5
     augment: str = "none"  # "photometric": see `photometric` (a deviation from the paper, off in its recipe)
+    pose_head: str = "cartesian"  # M1's output encoding, models.POSE_HEADS ("polar": not the paper's)
+    init: str | None = None  # a run folder whose best weights this run starts from
     precision: str = "auto"  # "auto": PRECISION for the image models, fp32 for M3 (tiny; speed moot)
     channels_last: bool = CHANNELS_LAST
     threads: int | None = 2
@@ -90,6 +96,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.augment not in AUGMENTS:
             raise TrainError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
+        if self.pose_head not in models.POSE_HEADS:
+            raise TrainError(f"pose_head must be one of {models.POSE_HEADS}, got {self.pose_head!r}")
+        if self.pose_head != "cartesian" and self.model != "m1":
+            raise TrainError(f"pose_head {self.pose_head!r} applies to m1 only")
         if self.precision == "auto":
             self.precision = "fp32" if self.model == "m3" else PRECISION
 
@@ -110,6 +120,28 @@ class TrainConfig:
 def summed_mae(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Sum over outputs of each output's mean absolute error."""
     return (pred.float() - target.float()).abs().mean(dim=0).sum()
+
+
+def polar_pose_errors(raw: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Per-sample errors (N, 4) of a polar M1's raw outputs (range, bearing, z, theta) against true poses
+    (x, y, z, theta): |range|, range * |bearing| (about the lateral error, m), |z|, |theta| (wrapped)."""
+    truth = models.to_polar(pose.float())
+    raw = raw.float()
+    return torch.stack([
+        (raw[:, 0] - truth[:, 0]).abs(),
+        truth[:, 0] * models.wrap(raw[:, 1] - truth[:, 1]).abs(),
+        (raw[:, 2] - truth[:, 2]).abs(),
+        models.wrap(raw[:, 3] - truth[:, 3]).abs(),
+    ], dim=1)
+
+
+def sample_losses(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Per-sample loss (N,): the sum over outputs of the absolute errors the model is trained on (the
+    paper's summed MAE is their batch mean)."""
+    target = batch[TARGET[kind]].float()
+    if getattr(model, "pose_head", "cartesian") == "polar":
+        return polar_pose_errors(model.raw(batch["image"]), target).sum(dim=1)
+    return (forward(model, kind, batch).float() - target).abs().sum(dim=1)
 
 
 def autocast(precision: str):
@@ -249,8 +281,7 @@ def evaluate(model, kind: str, arrays: dict[str, torch.Tensor], precision: str, 
     with torch.no_grad(), autocast(precision):
         for i in range(0, n, batch_size):
             b = {k: v[i : i + batch_size] for k, v in arrays.items()}
-            pred = forward(model, kind, b).float()
-            total += float((pred - b[TARGET[kind]]).abs().sum(dim=0).sum())
+            total += float(sample_losses(model, kind, b).sum())
     return total / n
 
 
@@ -359,8 +390,11 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         except Exception as exc:  # a torn or foreign file
             raise TrainError(f"{ckpt_path}: cannot read the checkpoint ({exc}); remove it to start over") from None
-        if state["identity"] != cfg.identity():
-            diff = {k: (state["identity"].get(k), v) for k, v in cfg.identity().items() if state["identity"].get(k) != v}
+        # A key added to the config since the checkpoint was written had its default then.
+        defaults = TrainConfig(model=kind, data=cfg.data, out=cfg.out).identity()
+        stored = {**{k: v for k, v in defaults.items() if k not in state["identity"]}, **state["identity"]}
+        if stored != cfg.identity():
+            diff = {k: (stored.get(k), v) for k, v in cfg.identity().items() if stored.get(k) != v}
             raise TrainError(f"{out} holds a different run (checkpoint vs now: {diff}); use another --out")
 
     # Data: the paper's split, then the training subsample; everything in memory.
@@ -379,7 +413,12 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
 
     if state is None:
         torch.manual_seed(cfg.seed)  # the initial weights follow the seed
-    model = models.build(kind)
+    model = models.build(kind, cfg.pose_head)
+    if state is None and cfg.init:
+        warm, record = load_trained(cfg.init)
+        if record["kind"] != kind:
+            raise TrainError(f"--init {cfg.init} holds {record['kind']}, not {kind}")
+        model.load_state_dict(warm.state_dict())
     if cfg.channels_last and kind != "m3":
         model = model.to(memory_format=torch.channels_last)
     opt = make_optimizer(model, cfg)
@@ -402,7 +441,8 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             "started": _now(),
         }
         log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
-            f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s")
+            f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s"
+            + (f", pose head {cfg.pose_head}" if kind == "m1" else "") + (f", weights from {cfg.init}" if cfg.init else ""))
     else:
         digest = file_sha256(cfg.data)
         if digest != state["dataset_sha256"]:
@@ -419,7 +459,6 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
 
     budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
     last_epoch_s = state["history"][-1]["seconds"] if state["history"] else 0.0
-    target_key = TARGET[kind]
     stop_reason = "early_stopping" if state["stopped_early"] else None
 
     while stop_reason is None:
@@ -448,8 +487,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             if cfg.augment == "photometric" and "image" in batch:
                 batch["image"] = photometric(batch["image"], rng)
             with autocast(cfg.precision):
-                pred = forward(model, kind, batch)
-            loss = summed_mae(pred, batch[target_key])
+                loss = sample_losses(model, kind, batch).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -501,6 +539,8 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "val_size": n_val,
         "val_mode": cfg.val_mode,
         "augment": cfg.augment,
+        "pose_head": cfg.pose_head,
+        "init": cfg.init,
         "epochs": state["epoch"],
         "best_epoch": state["best_epoch"],
         "best_val_loss": state["best_val"],
@@ -525,7 +565,7 @@ def load_trained(run_dir: str | Path) -> tuple[torch.nn.Module, dict]:
     if not path.exists():
         raise TrainError(f"{path}: no such file (has `follower train` finished in {run_dir}?)")
     record = torch.load(path, map_location="cpu", weights_only=False)
-    model = models.build(record["kind"])
+    model = models.build(record["kind"], record["config"].get("pose_head", "cartesian"))
     model.load_state_dict({k: v.contiguous() for k, v in record["state_dict"].items()})
     model.eval()
     return model, record

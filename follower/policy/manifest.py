@@ -154,6 +154,8 @@ class TrainingProvenance(_Model):
     val_size: int | None = None
     val_mode: str | None = None
     augment: str | None = None
+    pose_head: str | None = None  # M1's output encoding while training (follower.learn.models.POSE_HEADS)
+    init: str | None = None  # the run whose weights training started from
     stop_reason: str | None = None
     precision: str | None = None
     dataset: str | None = None
