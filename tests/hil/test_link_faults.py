@@ -267,7 +267,10 @@ def test_blackhole_both_ways_for_2s_holds_then_resumes_only_after_the_holdoff(hi
     received_during = vehicle.state()["received"].get("SET_ATTITUDE_TARGET", 0)
     proxy.clear()
     back = time.monotonic()
-    watch.run(6.0, until=lambda s: s[0] > back + 1.0 and s[1]["state"] == "engaged")
+    engaged = watch.run(8.0, until=lambda s: s[0] > back + 1.0 and s[1]["state"] == "engaged")
+    last = watch.samples[-1][1]
+    assert engaged, (f"the daemon did not engage again within 8 s of the link coming back: last state {last['state']}, "
+                     f"faults {last['faults']}, reason {last['reason']!r}; states since: {sorted(set(watch.states(back)))}")
     watch.run(1.0)
     wire = Wire(proxy)
 
@@ -285,7 +288,7 @@ def test_blackhole_both_ways_for_2s_holds_then_resumes_only_after_the_holdoff(hi
     heartbeat = next((t for t in wire.heartbeats if t >= back), None)
     assert heartbeat is not None, "no HEARTBEAT reached the daemon after the blackhole"
     moving = wire.moving(since=back)
-    assert moving, "the daemon never resumed"
+    assert moving, f"the daemon never resumed: {len(after)} setpoints after the link came back, all hovers"
     assert moving[0][0] - heartbeat >= HOLDOFF - 0.02, \
         f"moved {moving[0][0] - heartbeat:.3f} s after the link came back (hold-off {HOLDOFF} s)"
     assert all(is_hover(m) for s, _, m in wire.setpoints if back <= s < moving[0][0])
