@@ -1,6 +1,6 @@
 """Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
 
-    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1] [--out runs/soak]
+    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak]
 
 The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
 render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
@@ -77,7 +77,11 @@ def growth_per_hour(samples: list[tuple[float, float]]) -> float | None:
 
 def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> dict:
     vehicle = start_vehicle(protocol, tmp)
-    daemon = start_daemon(vehicle, tmp, policy)
+    folder = Path(policy)
+    if (folder / "policy.toml").is_file():  # a policy folder anywhere (runs/perf/a1-int8), not a shipped name
+        daemon = start_daemon(vehicle, tmp, folder.name, folder.resolve().parent)
+    else:
+        daemon = start_daemon(vehicle, tmp, policy)
     samples = []  # (t, daemon MB, vehicle MB, distance error, azimuth error, state)
     try:
         take_off_and_engage(vehicle, daemon)
@@ -193,7 +197,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--protocol", default="ardupilot", choices=["ardupilot", "px4", "bebop"])
     parser.add_argument("--minutes", type=float, default=30.0)
-    parser.add_argument("--policy", default="a1")
+    parser.add_argument("--policy", default="a1", help="a shipped policy's name, or a policy folder")
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
     args = parser.parse_args()
     if not (math.isfinite(args.minutes) and args.minutes > 0):

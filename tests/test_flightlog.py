@@ -32,7 +32,7 @@ def frame_for(k: int) -> np.ndarray:
 def record(k: int) -> dict:
     return {
         "tick": k,
-        "t": k / 30,
+        "time": k / 30,
         "frame_age": 0.02,
         "odometry_age": 0.1,
         "policy": "a1",
@@ -222,3 +222,12 @@ def test_bad_frames_and_odd_values_do_not_break_the_log(tmp_path):
     messages = list(read_flight(path))
     assert [topic for topic, _, _ in messages] == [TICK, TICK, TICK, FRAME, ANNOTATIONS]
     assert messages[0][2]["obj"].startswith("<object object")
+
+
+def test_the_tick_schema_documents_exactly_what_a_tick_record_carries():
+    import dataclasses
+
+    from follower.daemon.runtime import TickRecord
+    from follower.daemon.topics import TICK_SCHEMA
+
+    assert set(TICK_SCHEMA["properties"]) == {f.name for f in dataclasses.fields(TickRecord)}

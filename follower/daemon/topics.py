@@ -33,11 +33,13 @@ TICK_SCHEMA = {
     "type": "object",
     "properties": {
         "tick": {"type": "integer"},
-        "t": {"type": "number", "description": "tick time"},
+        "time": {"type": "number", "description": "tick time"},
         "frame_time": {"type": ["number", "null"]},
+        "frame_seq": {"type": ["integer", "null"], "description": "the frame's sequence number"},
         "frame_age": {"type": ["number", "null"]},
         "odometry_time": {"type": ["number", "null"]},
         "odometry_age": {"type": ["number", "null"]},
+        "odom": {**_NUMBERS, "description": "odometry fed to the policy (vx, vy)"},
         "policy": {"type": "string", "description": "active policy"},
         "raw": {**_NUMBERS, "description": "policy output (ax, ay, vz, wz)"},
         "pose": {**_NUMBERS, "description": "estimated head pose (x, y, z, theta), A1/A3"},
@@ -49,6 +51,8 @@ TICK_SCHEMA = {
         "inference_ms": {"type": ["number", "null"]},
         "link": {"type": "string", "description": "vehicle link: connecting, connected, lost"},
         "vehicle_mode": {"type": ["string", "null"], "description": "the vehicle's flight mode"},
+        "late_ms": {"type": "number", "description": "how late the tick started after its deadline, ms"},
+        "sent_time": {"type": "number", "description": "when the command (or nothing) went out"},
     },
     "additionalProperties": True,
 }

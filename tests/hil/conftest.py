@@ -156,12 +156,12 @@ class Daemon:
         return self.request("status")
 
 
-def start_daemon(vehicle: Vehicle, tmp_path: Path, policy: str = "a1") -> Daemon:
+def start_daemon(vehicle: Vehicle, tmp_path: Path, policy: str = "a1", policies_dir: Path = ROOT / "policies") -> Daemon:
     command = f"tcp://127.0.0.1:{free_port()}"
     config = write_config(tmp_path / f"{vehicle.protocol}.toml", {
         "video": vehicle.video_section,
         "link": vehicle.link_section,
-        "policies": {"dir": str(ROOT / "policies"), "load": [policy], "active": policy},
+        "policies": {"dir": str(policies_dir), "load": [policy], "active": policy},
         "console": {"command": command, "status": f"tcp://127.0.0.1:{free_port()}"},
         "log": {"dir": str(tmp_path / "flights"), "frames": False},
     })
