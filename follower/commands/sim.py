@@ -199,6 +199,8 @@ def _vehicle(args) -> int:
         return _fail(f"--sdp {problem}")
     if args.timecode and args.camera_port is None:
         return _fail("--timecode: only with --camera-port")
+    if rtp and args.camera_port is not None:
+        options["stream_port"] = args.camera_port  # so it can tell a controller that asks for another
     module, _, name = target.partition(":")
     cls = getattr(importlib.import_module(module), name)
     try:

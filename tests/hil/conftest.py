@@ -100,8 +100,9 @@ def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: b
     if protocol == "bebop":
         discovery, d2c = free_port(), free_port(socket.SOCK_DGRAM)
         listen = f"127.0.0.1:{discovery}"
-        link = {"kind": "bebop", "host": "127.0.0.1", "discovery_port": discovery, "d2c_port": d2c}
-        camera_port = free_port(socket.SOCK_DGRAM)  # the daemon's: the vehicle streams RTP to it
+        camera_port = free_port(socket.SOCK_DGRAM)  # the daemon's: it asks the vehicle to stream RTP there
+        link = {"kind": "bebop", "host": "127.0.0.1", "discovery_port": discovery, "d2c_port": d2c,
+                "stream_port": camera_port}
         sdp = log_dir / f"bebop-{camera_port}.sdp"
         camera = ["--camera-port", str(camera_port), "--sdp", str(sdp)]
         video = {"kind": "sdp", "url": str(sdp), "timecode": True}

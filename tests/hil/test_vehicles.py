@@ -65,6 +65,10 @@ def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
     assert link["mode"] and link["armed"] is False and link["airborne"] is False
     assert link["accepts_commands"] is False and link["reason"]
     assert status["state"] == "passive" and "vehicle_refuses" in status["faults"]
+    if protocol == "bebop":  # the daemon asked for its video on the port it reads, as a real Bebop needs
+        bebop = vehicle.state()["bebop"]
+        assert bebop["requested_stream_port"] == bebop["stream_port"] == vehicle.link_section["stream_port"]
+        assert bebop["stream_port_mismatches"] == 0
     reply = daemon.request("engage")
     assert not reply["ok"] and link["reason"].split(":")[0] in reply["message"]
     # The same through the operator's command line.

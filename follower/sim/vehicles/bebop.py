@@ -77,8 +77,15 @@ class SimBebop:
     """The protocol class for `follower sim vehicle --protocol bebop`: Cls(world, listen, **options).
     Its sockets are bound on construction, so a bad address fails at once."""
 
-    def __init__(self, world, listen: str = "127.0.0.1:44444", *, c2d_port: int | None = None):
+    def __init__(self, world, listen: str = "127.0.0.1:44444", *, c2d_port: int | None = None,
+                 stream_port: int | None = None):
         self.world = world
+        # Where this simulation's camera streams its RTP (--camera-port; None: no camera). The real drone
+        # streams to the port the controller asks for in the handshake; a controller that asks for
+        # another port is told so in the log and counted, since its video would never arrive.
+        self.stream_port = stream_port
+        self._requested_stream_port: int | None = None
+        self._stream_port_mismatches = 0
         host, port = _address(listen)
         self._tcp = socket.create_server((host, port))
         self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -151,6 +158,9 @@ class SimBebop:
             "controller_name": self._controller_name,
             "handshakes": self._handshakes,
             "c2d_port": self.c2d_port,
+            "stream_port": self.stream_port,
+            "requested_stream_port": self._requested_stream_port,
+            "stream_port_mismatches": self._stream_port_mismatches,
             "video_enabled": self.video_enabled,
             "battery_percent": int(self.battery),
         }}
@@ -196,6 +206,11 @@ class SimBebop:
             # One controller at a time; a new one replaces the old (a killed app never says goodbye).
             self._controller = (peer, request.d2c_port)
             self._controller_name = request.controller_name
+            self._requested_stream_port = request.stream_port
+            if self.stream_port is not None and request.stream_port not in (None, self.stream_port):
+                self._stream_port_mismatches += 1
+                log.warning("the controller asked for its video on UDP %d; this simulated Bebop streams to "
+                            "--camera-port %d", request.stream_port, self.stream_port)
             self._net = ArNetwork("device", self._codec_counters)
             self._handshakes += 1
             writer.write(HandshakeResponse(status=0, c2d_port=self.c2d_port, server_stream_port=5004,
