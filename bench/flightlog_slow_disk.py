@@ -11,8 +11,8 @@ misses), the achieved tick rate, how late ticks started (p50, p99, max), and the
 import argparse
 import asyncio
 import functools
+import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,21 +20,14 @@ import numpy as np
 from follower.config import parse_config
 from follower.daemon import runtime
 from follower.daemon.clock import MonotonicClock
-from follower.daemon.flightlog import FlightLog, _Unbuffered
+from follower.daemon.flightlog import FlightLog
 from follower.daemon.outlet import Outlet
 from follower.daemon.runtime import Daemon
 from follower.policy.registry import load_policies
 from follower.sim.devices import simulated_world
 
-
-class SlowFile(_Unbuffered):
-    def __init__(self, path, fsync, *, delay: float):
-        super().__init__(path, fsync)
-        self.delay = delay
-
-    def write(self, data) -> int:
-        time.sleep(self.delay)
-        return super().write(data)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.test_hardening_flightlog import SlowFile  # noqa: E402  (the tests' slow disk, the same one)
 
 
 class OnTheTick(Outlet):
@@ -56,16 +49,7 @@ def fly(policies, config, seconds: float, delay: float | None, inline: bool, out
     daemon = Daemon(config, camera, link, policies, clock, flight_log=log, on_tick=records.append)
     runtime.Outlet = Outlet
 
-    async def run():
-        async def operator():
-            await asyncio.sleep(0.5)
-            daemon.request("engage")
-
-        task = asyncio.ensure_future(operator())
-        await daemon.run(duration=seconds)
-        await task
-
-    asyncio.run(run())
+    asyncio.run(daemon.fly(seconds))
     late = np.array([r.late_ms for r in records])
     outlet = daemon.outlets["flight log"].status()
     return {"ticks": len(records), "misses": daemon.stats.deadline_misses, "rate": len(records) / seconds,

@@ -86,17 +86,8 @@ def fly(folder: Path, seconds: float) -> None:
     records = []
     daemon = Daemon(config, camera, link, {name: timed}, clock, on_tick=records.append)
 
-    async def run():
-        async def operator():
-            await asyncio.sleep(0.5)
-            daemon.request("engage")
-
-        task = asyncio.ensure_future(operator())
-        await daemon.run(duration=seconds)
-        await task
-
     cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    asyncio.run(run())
+    asyncio.run(daemon.fly(seconds))
     cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
     engaged = [r for r in records if r.state == "engaged"]

@@ -32,16 +32,7 @@ def build(renderer, policies=None, config=None, seed=0):
 
 async def fly(daemon, clock, seconds, script=()):
     """Run the daemon for `seconds`, applying (time, callable) operator actions on the way."""
-    start = clock.now()
-
-    async def operator():
-        for at, action in script:
-            await clock.wait_until(start + at)
-            action()
-
-    task = asyncio.ensure_future(operator())
-    await daemon.run(duration=seconds)
-    await task
+    await daemon.fly(seconds, script)
 
 
 def test_starts_passive_and_sends_nothing(renderer):
@@ -173,3 +164,17 @@ def test_set_controller_parameter_live(renderer):
     ok, message = daemon.set_param("controller.distance", -1)
     assert not ok and "controller.distance" in message and daemon.controller.distance == 2.0
     assert daemon.set_param("fence.margin", 0)[0] is False
+
+
+def test_a_scripted_operator_engages_and_actions_after_the_flight_are_dropped(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    late = []
+    asyncio.run(daemon.fly(1.0, [(0.5, "engage"), (5.0, lambda: late.append("ran"))]))  # returns at 1 s
+    assert records[14].state == "passive" and records[-1].state == "engaged" and late == []
+
+    def broken():
+        raise RuntimeError("the operator's own error")
+
+    daemon, *_ = build(renderer)
+    with pytest.raises(RuntimeError, match="operator's own error"):
+        asyncio.run(daemon.fly(1.0, [(0.2, broken)]))

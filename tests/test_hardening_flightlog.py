@@ -228,21 +228,7 @@ def fly(renderer, flight_log=None, seconds=SECONDS, actions=()):
                     on_tick=records.append)
     status = {}
 
-    async def run():
-        start = clock.now()
-
-        async def operator():
-            for at, action in [(0.5, lambda: daemon.request("engage")), *actions]:
-                await clock.wait_until(start + at)
-                action()
-            await clock.wait_until(start + seconds - 0.1)
-            status.update(daemon.status())
-
-        task = asyncio.ensure_future(operator())
-        await daemon.run(duration=seconds)
-        await task
-
-    asyncio.run(run())
+    asyncio.run(daemon.fly(seconds, [(0.5, "engage"), *actions, (seconds - 0.1, lambda: status.update(daemon.status()))]))
     return daemon, records, status
 
 
@@ -319,16 +305,7 @@ def test_a_slow_disk_does_not_delay_the_tick_on_the_wall_clock(renderer, tmp_pat
     daemon = Daemon(config(), camera, link, {"truth": TruePosePolicy(flight)}, clock, flight_log=log,
                     on_tick=records.append)
 
-    async def run():
-        async def operator():
-            await asyncio.sleep(0.5)
-            daemon.request("engage")
-
-        task = asyncio.ensure_future(operator())
-        await daemon.run(duration=3.0)
-        await task
-
-    asyncio.run(run())
+    asyncio.run(daemon.fly(3.0))
     late = np.array([r.late_ms for r in records])
     # Written on the tick, each flush (a chunk and its indexes: 5 writes, >= 1 s) would stall the loop:
     # about 2.5 ticks a second (bench/flightlog_slow_disk.py). The bounds leave room for a loaded CPU.

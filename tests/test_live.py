@@ -96,18 +96,8 @@ def test_live_view_streams_the_flight_logs_channels_as_the_daemon_flies(renderer
     client.subscribe_all()
     time.sleep(0.5)  # the protocol does not acknowledge a subscription: give it time to reach the server
 
-    async def fly():
-        start = clock.now()
-
-        async def operator():
-            await clock.wait_until(start + 0.5)
-            daemon.request("engage")
-            await clock.wait_until(start + 2.9)
-            status.update(daemon.status())
-
-        task = asyncio.ensure_future(operator())
-        await daemon.run(duration=3.0)
-        await task
+    def fly():
+        return daemon.fly(3.0, [(0.5, "engage"), (2.9, lambda: status.update(daemon.status()))])
 
     try:
         asyncio.run(fly())
@@ -180,19 +170,7 @@ def test_a_viewer_that_never_reads_and_a_server_stopped_mid_flight_change_nothin
         records = []
         daemon = Daemon(config, camera, link, {"truth": TruePosePolicy(flight)}, clock, live=live, on_tick=records.append)
 
-        async def run():
-            start = clock.now()
-
-            async def operator():
-                for at, action in [(0.5, lambda: daemon.request("engage")), *actions]:
-                    await clock.wait_until(start + at)
-                    action()
-
-            task = asyncio.ensure_future(operator())
-            await daemon.run(duration=3.0)
-            await task
-
-        asyncio.run(run())
+        asyncio.run(daemon.fly(3.0, [(0.5, "engage"), *actions]))
         return daemon, [(r.tick, r.state, r.command) for r in records]
 
     _, baseline = fly()

@@ -202,6 +202,27 @@ class Daemon:
 
     # ---- the tick ----
 
+    async def fly(self, duration: float, script=((0.5, "engage"),)) -> Stats:
+        """Run for `duration` seconds of the daemon's clock while an operator acts on a script: (seconds
+        from the start, action) pairs in time order, an action being a console command for request()
+        or any callable. Actions the flight ends before are dropped. The default engages after 0.5 s."""
+        start = self.clock.now()
+
+        async def operator():
+            for at, action in script:
+                await self.clock.wait_until(start + at)
+                self.request(action) if isinstance(action, str) else action()
+
+        task = asyncio.ensure_future(operator())
+        try:
+            stats = await self.run(duration=duration)
+        finally:
+            if not task.done():
+                task.cancel()  # it waits for a time the flight never reached (a stopped clock)
+        if task.done() and not task.cancelled() and task.exception() is not None:
+            raise task.exception()  # an action's own error
+        return stats
+
     async def run(self, duration: float | None = None) -> Stats:
         """Run the camera's and the link's tasks, and tick until stop() (or for `duration` seconds of
         the daemon's clock)."""

@@ -65,21 +65,7 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None,
 
     daemon = Daemon(config, camera, link, {"p": policy}, clock, on_tick=on_tick)
 
-    async def main():
-        async def engage():
-            await clock.wait_until(ENGAGE_AT)
-            daemon.request("engage")
-
-        task = asyncio.ensure_future(engage())
-        try:
-            await daemon.run(duration=seconds)
-        finally:
-            if not task.done():
-                task.cancel()  # the flight ended first: it would wait for a clock that has stopped
-        if not task.cancelled():
-            task.result()  # the engage request's own error, if any
-
-    asyncio.run(main())
+    asyncio.run(daemon.fly(seconds, [(ENGAGE_AT, "engage")]))
     return track
 
 
