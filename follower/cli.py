@@ -51,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # a usage error (2), --help or --version (0): returned, as every other outcome
         return exc.code if isinstance(exc.code, int) else 2
     try:
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # for outputs that record their command
         refused = check_outputs(parser, args)
         if refused:
             print(refused, file=sys.stderr)

@@ -281,6 +281,7 @@ BASE = {
     ("experiments", "closed-loop"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "sweep-plot"): lambda i: [str(i["root"]), "--out", "OUT"],
     ("experiments", "approach"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
+    ("experiments", "report"): lambda i: ["--r2", i["run"], "--out", "OUT"],
 }
 REPLACING = [(w, a) for w, p in LEAVES.items() for a in A.output_actions(p)
              if isinstance(a.type, A.OutputFile) or a.type.writes]

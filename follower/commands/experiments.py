@@ -2,15 +2,23 @@
 
 from __future__ import annotations
 
+import shlex
 import sys
+from pathlib import Path
 
-from follower.commands.args import SEED, InputDir, InputFile, OutputDir, Number, add_force, count, seconds
+from follower.commands.args import SEED, InputDir, InputFile, Number, OutputDir, OutputFile, add_force, count, seconds
 
 
 R2_OUTPUTS = ("r2.md", "r2.json", "r2-details.json", "r2.png")
 CLOSED_LOOP_OUTPUTS = ("closed_loop.md", "closed_loop.json", "trajectories.png")
 SWEEP_PLOT_OUTPUTS = ("sweep.md", "r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png")
 APPROACH_OUTPUTS = ("approach.md", "approach.json", "approach.png", "approach-90.png")
+COMMAND = "command.txt"  # follower.experiments.report.COMMAND_FILE: the command line that made a folder's outputs
+
+
+def _record_command(args, folder) -> None:
+    """Write the command line into the output folder, for `experiments report` to show beside the results."""
+    (Path(folder) / COMMAND).write_text("follower " + shlex.join(getattr(args, "argv", [])) + "\n")
 
 
 def register(sub) -> None:
@@ -21,7 +29,7 @@ def register(sub) -> None:
     r2.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders, e.g. policies/a1 policies/a2")
     r2.add_argument("--split", choices=["test", "all"], default="test",
                     help="test: the file's test sessions; all: every session (data recorded separately)")
-    r2.add_argument("--out", type=OutputDir(*R2_OUTPUTS), required=True, help="folder for r2.md, r2.json, r2.png")
+    r2.add_argument("--out", type=OutputDir(*R2_OUTPUTS, COMMAND), required=True, help="folder for r2.md, r2.json, r2.png")
     add_force(r2, "outputs in --out")
     r2.set_defaults(handler=_r2)
     cl = esub.add_parser("closed-loop", help="fly each policy through the daemon in the simulated world")
@@ -30,7 +38,7 @@ def register(sub) -> None:
     # Longer than the engage delay (follower.experiments.closed_loop.ENGAGE_AT), or nothing is measured.
     cl.add_argument("--seconds", type=seconds(1.0, 3600.0, above=False), default=48.0,
                     help="per flight (48: two cycles of the scripted user)")
-    cl.add_argument("--out", type=OutputDir(*CLOSED_LOOP_OUTPUTS), required=True,
+    cl.add_argument("--out", type=OutputDir(*CLOSED_LOOP_OUTPUTS, COMMAND), required=True,
                     help="folder for closed_loop.md/.json, trajectories.png")
     add_force(cl, "outputs in --out")
     cl.set_defaults(handler=_closed_loop)
@@ -74,9 +82,20 @@ def register(sub) -> None:
     ap.add_argument("--runs", type=count(1, 100), default=5, help="flights at the first angle (1 at the others)")
     ap.add_argument("--seconds", type=seconds(1.0, 600.0, above=False), default=20.0, help="per flight")
     ap.add_argument("--user-seed", type=SEED, default=1_000_001, help="draws the user's look (not a dataset's)")
-    ap.add_argument("--out", type=OutputDir(*APPROACH_OUTPUTS), required=True)
+    ap.add_argument("--out", type=OutputDir(*APPROACH_OUTPUTS, COMMAND), required=True)
     add_force(ap, "outputs in --out")
     ap.set_defaults(handler=_approach)
+
+    rp = esub.add_parser("report", help="docs/results.md from the experiments' output folders (tables, figures, commands)")
+    rp.add_argument("--r2", type=InputDir(), help="an `experiments r2` output folder (the unseen-user test set)")
+    rp.add_argument("--sweep", type=InputDir(), help="a sweep's results folder, after sweep-plot")
+    rp.add_argument("--closed-loop", type=InputDir(), help="an `experiments closed-loop` output folder")
+    rp.add_argument("--approach", type=InputDir(), help="an `experiments approach` output folder")
+    rp.add_argument("--notes", type=InputFile(), help="hand-written commentary (markdown), placed after the title")
+    rp.add_argument("--out", type=OutputFile(), default="docs/results.md",
+                    help="the page; its figures go to img/results/ beside it (default docs/results.md)")
+    add_force(rp, "the page")
+    rp.set_defaults(handler=_report)
 
 
 def _r2(args) -> int:
@@ -95,6 +114,7 @@ def _r2(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     write(ev, args.out)
+    _record_command(args, args.out)
     print(table(ev), end="")
     print(f"wrote {args.out / 'r2.md'}, {args.out / 'r2.json'}, {args.out / 'r2.png'}")
     return 0
@@ -110,6 +130,7 @@ def _closed_loop(args) -> int:
     except (PolicyError, ModelError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    _record_command(args, args.out)
     print(table(results), end="")
     print(f"wrote {args.out / 'closed_loop.md'}, {args.out / 'closed_loop.json'}, {args.out / 'trajectories.png'}")
     return 0
@@ -144,6 +165,7 @@ def _sweep(args) -> int:
     except (SweepError, DatasetError, TrainError, ExportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    _record_command(args, args.out)
     print(table_md(results), end="")
     print(f"results in {args.out}; figures: follower experiments sweep-plot {args.out}")
     return 0
@@ -173,6 +195,20 @@ def _approach(args) -> int:
     except (PolicyError, ModelError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    _record_command(args, args.out)
     print(approach_table(results), end="")
     print(f"wrote {', '.join(str(args.out / n) for n in APPROACH_OUTPUTS)}")
+    return 0
+
+
+def _report(args) -> int:
+    from follower.experiments.report import ReportError, report
+
+    folders = {k: getattr(args, k) for k in ("r2", "sweep", "closed_loop", "approach") if getattr(args, k)}
+    try:
+        page = report(folders, args.out, notes=args.notes)
+    except ReportError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {page}")
     return 0
