@@ -149,13 +149,16 @@ def main() -> None:
     if not (args.policy / "policy.toml").is_file():
         parser.error(f"{args.policy}: not a policy folder (no policy.toml)")
     load = lambda: " ".join(f"{x:.2f}" for x in os.getloadavg())  # noqa: E731
-    print(f"policy {args.policy}, {os.cpu_count()} CPUs, load average {load()}")
+    print(f"policy {args.policy}, {os.cpu_count()} CPUs, nice {os.getpriority(os.PRIO_PROCESS, 0)}, load average {load()}")
     for label, competing in (("no added load", False), ("one busy process on the last CPU", True)):
         spinner = None
         if competing:
             last = max(os.sched_getaffinity(0))
-            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"],
-                                       preexec_fn=lambda: os.sched_setaffinity(0, {last}))
+            def pin_at_nice_0():  # a competitor at the default priority, whatever this process runs at
+                os.sched_setaffinity(0, {last})
+                os.setpriority(os.PRIO_PROCESS, 0, 0)
+
+            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
         try:
             print(f"\n{label} (load average {load()})")
             fly(args.policy, args.seconds)

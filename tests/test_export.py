@@ -179,3 +179,27 @@ def test_the_policy_runtime_loads_the_exported_folder(a3):
     policy = registry.load_policy(a3[0])
     out = policy.step(np.full((60, 108, 3), 100, np.uint8), (0.1, -0.2))
     assert out.control.shape == (4,) and np.all(np.isfinite(out.control)) and out.pose.shape == (4,)
+
+
+def test_subnormal_weights_are_flushed_to_zero_without_changing_the_outputs(tmp_path):
+    import onnx
+    from onnx import numpy_helper
+
+    from follower.learn import models
+    from follower.policy.onnx import session
+
+    torch.manual_seed(0)
+    model = models.build("m2").eval()
+    with torch.no_grad():  # what weight decay leaves behind in dead filters
+        model.backbone.stem.weight[:8] = 1e-40
+    path = E.export_onnx(model, "m2", tmp_path / "m2.onnx")
+    tiny = np.finfo(np.float32).tiny
+    weights = [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer]
+    assert not any(((w != 0) & (np.abs(w) < tiny)).any() for w in weights if w.dtype == np.float32)
+    image = np.random.default_rng(0).integers(0, 256, (4, 60, 108, 3), dtype=np.uint8)
+    odom = np.zeros((4, 2), np.float32)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(image), torch.from_numpy(odom)).numpy()
+    got = session(path).run(None, {"image": image, "odom": odom})[0]
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    assert E.flush_subnormals(path) == 0  # nothing left to flush

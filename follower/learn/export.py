@@ -134,7 +134,32 @@ def export_onnx(model: torch.nn.Module, kind: str, path: str | Path) -> Path:
         except Exception as exc:
             raise ExportError(f"{path}: ONNX export of {kind} failed: {first}; with dynamo: {exc}\n"
                               f"{sink.getvalue()[-2000:]}") from None
+    flush_subnormals(path)
     return path
+
+
+def flush_subnormals(path: str | Path) -> int:
+    """Set the float32 weights too small for a normal float (|w| < 1.2e-38) to zero, in place; returns
+    how many. Weight decay leaves a fifth of the convolution kernels' values subnormal, and every
+    product with one costs the CPU a slow microcode path: M2 ran 2.2x slower for it (docs/learning.md).
+    The outputs do not change (their contribution is below float32's resolution)."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    tiny = np.finfo(np.float32).tiny
+    flushed = 0
+    for tensor in model.graph.initializer:
+        if tensor.data_type != onnx.TensorProto.FLOAT:
+            continue
+        a = numpy_helper.to_array(tensor)
+        small = (a != 0) & (np.abs(a) < tiny)
+        if small.any():
+            flushed += int(small.sum())
+            tensor.CopyFrom(numpy_helper.from_array(np.where(small, np.float32(0), a).astype(np.float32), tensor.name))
+    if flushed:
+        onnx.save(model, str(path))
+    return flushed
 
 
 def _session(path: Path):
