@@ -9,6 +9,7 @@ vehicle's truth and both processes' resident memory. At the end it reads the dae
 prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png):
 
 - ticks, deadline misses, late inferences, and every supervisor transition (time, from, to, why);
+- the daemon process's CPU time over the flight, in % of one core (H.264 decoding included);
 - tick jitter (how late each tick started after its 30 Hz deadline), inference time, frame age at the tick, and glass-to-command
   latency (the frame's render time, decoded from its time code, to the command leaving the daemon; both
   on this host's monotonic clock) as p50 / p99 / max;
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import tempfile
 import time
@@ -34,6 +36,15 @@ from follower.core.jsonable import to_json  # noqa: E402
 from follower.daemon.flightlog import read_flight  # noqa: E402
 from tests.hil.conftest import start_daemon, start_vehicle  # noqa: E402
 from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process so far (/proc/PID/stat), s."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
 
 def rss_mb(pid: int) -> float | None:
     try:
@@ -87,6 +98,7 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> di
         take_off_and_engage(vehicle, daemon)
         start = daemon.status()
         t0 = time.monotonic()
+        cpu0 = cpu_seconds(daemon.process.proc.pid)
         end = t0 + minutes * 60.0
         next_report = t0 + 60.0
         while time.monotonic() < end:
@@ -100,6 +112,8 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> di
                 next_report += 60.0
             time.sleep(1.0)
         final = daemon.status()
+        cpu = (cpu_seconds(daemon.process.proc.pid) or 0.0) - (cpu0 or 0.0)
+        flown = time.monotonic() - t0
     finally:
         daemon.process.stop()
         vehicle.process.stop()
@@ -115,6 +129,8 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> di
         "ticks": final["ticks"] - start["ticks"],
         "deadline_misses": final["deadline_misses"] - start["deadline_misses"],
         "late_inferences": final["late_inferences"] - start["late_inferences"],
+        # The whole daemon process: tick, inference, H.264 decoding, link, flight log.
+        "daemon_cpu_percent_of_one_core": 100.0 * cpu / flown,
         "engaged_fraction": float(np.mean([s[5] == "engaged" for s in samples])) if samples else 0.0,
         "tick_jitter_ms": percentiles(t["late_ms"] for t in ticks),  # start after the deadline
         "inference_ms": percentiles(t["inference_ms"] for t in engaged),
@@ -153,6 +169,7 @@ def markdown(r: dict) -> str:
         f"| deadline misses | {r['deadline_misses']} |",
         f"| late inferences | {r['late_inferences']} |",
         f"| engaged (share of samples) | {100 * r['engaged_fraction']:.1f} % |",
+        f"| daemon CPU (whole process, H.264 decoding included) | {r['daemon_cpu_percent_of_one_core']:.1f} % of one core |",
         f"| tick jitter p50 / p99 / max | {_p(r['tick_jitter_ms'], 'ms')} |",
         f"| inference p50 / p99 / max | {_p(r['inference_ms'], 'ms')} |",
         f"| frame age at the tick p50 / p99 / max | {_p(r['frame_age_ms'], 'ms')} |",
