@@ -65,3 +65,23 @@ def test_world_is_deterministic_per_session_seed():
 
     assert np.array_equal(run(session_seed(1, 0)), run(session_seed(1, 0)))
     assert not np.array_equal(run(session_seed(1, 0)), run(session_seed(1, 1)))
+
+
+def test_a_wider_standoff_range_puts_the_user_farther_away():
+    from dataclasses import replace
+
+    from follower.sim.world import AcqParams
+
+    def distances(params):
+        world = World(session_seed(5, 1), n_bystanders=0, acquisition=params)
+        out = []
+        for _ in range(int(60 / DT)):
+            p = world.pose()
+            out.append(math.hypot(p[0], p[1]))
+            world.step(world.acq_control(DT), DT)
+        return np.array(out), world.acq.distance
+
+    near, _ = distances(AcqParams())
+    far, last = distances(replace(AcqParams(), distance=(2.5, 3.0)))
+    assert 2.5 <= last <= 3.0
+    assert np.median(far) > np.median(near) + 0.7 and np.percentile(far, 90) > 2.4

@@ -27,6 +27,9 @@ def register(sub) -> None:
     a.add_argument("--seed", type=SEED, default=0)
     a.add_argument("--workers", type=count(1, 256), default=2, help="processes, one renderer each")
     a.add_argument("--test-sessions", type=count(0, 10_000), default=3, help="whole sessions kept for test")
+    a.add_argument("--standoff", nargs=2, type=Number(float, 0.0, 100.0, "m"), metavar=("MIN", "MAX"),
+                   help="range the acquisition's standoff distance wanders in (default 1.0 2.0, as the standard "
+                        "test set; follower.sim.acquire.STANDOFF_LIMITS bound it)")
     a.add_argument("--supersample", type=count(1, 8), default=2, help="render at this multiple, then shrink")
     a.add_argument("--out", required=True, type=OutputFile(), help="output .h5 (written atomically)")
     add_force(a, "--out")
@@ -120,8 +123,9 @@ def _acquire(args) -> int:
     from follower.sim.acquire import AcquireConfig, WorkerError, acquire
 
     try:
+        standoff = {"standoff": tuple(args.standoff)} if args.standoff else {}
         config = AcquireConfig(users=args.users, minutes=args.minutes, seed=args.seed,
-                               test_sessions=args.test_sessions, supersample=args.supersample)
+                               test_sessions=args.test_sessions, supersample=args.supersample, **standoff)
     except ValueError as exc:
         return _fail(str(exc))
     signal.signal(signal.SIGTERM, _on_sigterm)

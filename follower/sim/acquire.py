@@ -21,7 +21,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,11 @@ from follower.learn.dataset import Session, write_dataset
 from follower.sim.artifacts import KINDS, Artifacts
 from follower.sim.person import HEADWEAR, TARGET
 from follower.sim.state import project, projected_radius_px, relative_pose
-from follower.sim.world import World
+from follower.sim.world import AcqParams, World
+
+# Standoff distances acquisition may be asked for, m: nearer than the controller's back-off distance or
+# farther than the rooms allow makes no sense.
+STANDOFF_LIMITS = (AcqParams.min_distance, 3.5)
 
 GENERATOR = "follower.sim.acquire"
 GENERATOR_VERSION = 2  # 2: richer people (head and build, hair styles, patterns, accessories, head tilt)
@@ -50,6 +54,7 @@ class AcquireConfig:
     seed: int = 0
     test_sessions: int = 3
     supersample: int = 2
+    standoff: tuple[float, float] = AcqParams.distance  # m, range of the acquisition's standoff distance
 
     def __post_init__(self):
         if self.users < 1 or not (0 < self.minutes <= MAX_MINUTES) or self.supersample < 1:
@@ -57,6 +62,9 @@ class AcquireConfig:
                 f"users and supersample must be >= 1 and minutes in (0, {MAX_MINUTES}], got users={self.users}, "
                 f"minutes={self.minutes}, supersample={self.supersample}"
             )
+        lo, hi = self.standoff
+        if not (STANDOFF_LIMITS[0] <= lo < hi <= STANDOFF_LIMITS[1]):
+            raise ValueError(f"standoff must be two distances MIN < MAX within {STANDOFF_LIMITS} m, got {lo:g} {hi:g}")
 
     @property
     def frames(self) -> int:
@@ -98,7 +106,8 @@ def record_session(
     # cautious early in a session; in sessions shorter than 3 min that phase shrinks in proportion,
     # so short sessions keep the share of bold and aggressive motion of long ones.
     caution = TARGET.caution_time * min(1.0, config.minutes / 3.0)
-    world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)], caution_time=caution)
+    world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)], caution_time=caution,
+                  acquisition=replace(AcqParams(), distance=tuple(config.standoff)))
     renderer.new_session(world.looks, np.random.default_rng(world.render_seed))
     artifacts = Artifacts(np.random.default_rng(world.artifact_seed))
     n = config.frames
@@ -310,6 +319,7 @@ def acquire(
         "minutes": float(config.minutes),
         "fps": FPS,
         "supersample": int(config.supersample),
+        "standoff": json.dumps(list(map(float, config.standoff))),
         "code_sha256": code_digest(),
         "test_sessions": json.dumps(default_test_sessions(config)),
         "split": "test: whole sessions in test_sessions; validation: follower.learn.dataset.split "

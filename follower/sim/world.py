@@ -213,6 +213,7 @@ class World:
         headwear: str | None = None,
         drone_params: DroneParams = DroneParams(),
         caution_time: float = TARGET.caution_time,
+        acquisition: AcqParams = AcqParams(),
     ):
         (s_look, s_motion, s_by, s_light, s_drone, s_acq, self.render_seed, self.artifact_seed) = seed_seq.spawn(8)
         rng_look = np.random.default_rng(s_look)
@@ -251,7 +252,7 @@ class World:
             for bx, by in spots
         ]
         self.lights = LightingSchedule(np.random.default_rng(s_light))
-        self.acq = AcquisitionController(np.random.default_rng(s_acq))
+        self.acq = AcquisitionController(np.random.default_rng(s_acq), acquisition)
         self.t = 0.0
 
     @property
