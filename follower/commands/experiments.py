@@ -7,18 +7,18 @@ import sys
 from pathlib import Path
 
 from follower.commands.args import SEED, InputDir, InputFile, Number, OutputDir, OutputFile, add_force, count, seconds
+from follower.experiments import COMMAND_FILE
 
 
 R2_OUTPUTS = ("r2.md", "r2.json", "r2-details.json", "r2.png")
 CLOSED_LOOP_OUTPUTS = ("closed_loop.md", "closed_loop.json", "trajectories.png")
 SWEEP_PLOT_OUTPUTS = ("sweep.md", "r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png")
 APPROACH_OUTPUTS = ("approach.md", "approach.json", "approach.png", "approach-90.png")
-COMMAND = "command.txt"  # follower.experiments.report.COMMAND_FILE: the command line that made a folder's outputs
 
 
 def _record_command(args, folder) -> None:
     """Write the command line into the output folder, for `experiments report` to show beside the results."""
-    (Path(folder) / COMMAND).write_text("follower " + shlex.join(getattr(args, "argv", [])) + "\n")
+    (Path(folder) / COMMAND_FILE).write_text("follower " + shlex.join(getattr(args, "argv", [])) + "\n")
 
 
 def register(sub) -> None:
@@ -29,7 +29,7 @@ def register(sub) -> None:
     r2.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders, e.g. policies/a1 policies/a2")
     r2.add_argument("--split", choices=["test", "all"], default="test",
                     help="test: the file's test sessions; all: every session (data recorded separately)")
-    r2.add_argument("--out", type=OutputDir(*R2_OUTPUTS, COMMAND), required=True, help="folder for r2.md, r2.json, r2.png")
+    r2.add_argument("--out", type=OutputDir(*R2_OUTPUTS, COMMAND_FILE), required=True, help="folder for r2.md, r2.json, r2.png")
     add_force(r2, "outputs in --out")
     r2.set_defaults(handler=_r2)
     cl = esub.add_parser("closed-loop", help="fly each policy through the daemon in the simulated world")
@@ -38,7 +38,7 @@ def register(sub) -> None:
     # Longer than the engage delay (follower.experiments.closed_loop.ENGAGE_AT), or nothing is measured.
     cl.add_argument("--seconds", type=seconds(1.0, 3600.0, above=False), default=48.0,
                     help="per flight (48: two cycles of the scripted user)")
-    cl.add_argument("--out", type=OutputDir(*CLOSED_LOOP_OUTPUTS, COMMAND), required=True,
+    cl.add_argument("--out", type=OutputDir(*CLOSED_LOOP_OUTPUTS, COMMAND_FILE), required=True,
                     help="folder for closed_loop.md/.json, trajectories.png")
     add_force(cl, "outputs in --out")
     cl.set_defaults(handler=_closed_loop)
@@ -82,7 +82,7 @@ def register(sub) -> None:
     ap.add_argument("--runs", type=count(1, 100), default=5, help="flights at the first angle (1 at the others)")
     ap.add_argument("--seconds", type=seconds(1.0, 600.0, above=False), default=20.0, help="per flight")
     ap.add_argument("--user-seed", type=SEED, default=1_000_001, help="draws the user's look (not a dataset's)")
-    ap.add_argument("--out", type=OutputDir(*APPROACH_OUTPUTS, COMMAND), required=True)
+    ap.add_argument("--out", type=OutputDir(*APPROACH_OUTPUTS, COMMAND_FILE), required=True)
     add_force(ap, "outputs in --out")
     ap.set_defaults(handler=_approach)
 

@@ -14,9 +14,8 @@ import json
 import shutil
 from pathlib import Path
 
+from follower.experiments import COMMAND_FILE
 from follower.experiments.r2 import PAPER_R2
-
-COMMAND_FILE = "command.txt"
 
 # (section title, the folder's tables, its figures, what the paper reports for it)
 SECTIONS = {
