@@ -32,6 +32,7 @@ import numpy as np
 
 from follower.config import parse_config
 from follower.core.types import IMAGE_SHAPE
+from follower.daemon.app import freeze_startup_heap
 from follower.daemon.clock import MonotonicClock
 from follower.daemon.runtime import Daemon
 from follower.policy.registry import load_policy
@@ -86,6 +87,7 @@ def fly(folder: Path, seconds: float) -> None:
     records = []
     daemon = Daemon(config, camera, link, {name: timed}, clock, on_tick=records.append)
 
+    freeze_startup_heap()  # as `follower run` does before it flies
     cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     asyncio.run(daemon.fly(seconds))
     cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()

@@ -345,3 +345,28 @@ def test_every_stop_signal_hovers_and_returns(sig):
     assert link.sent > 0 and link.hovers > hovers_before  # was flying; hovered on the way out
     # The handlers are removed again: the default action is back (SIGQUIT would dump core).
     assert signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler)
+
+
+def test_the_startup_heap_is_frozen_out_of_the_collector_before_the_flight():
+    import gc
+
+    daemon, config, camera, link = fuzz.build_daemon(30.0)
+    frozen = []
+    daemon.on_tick = lambda r: frozen.append(gc.get_freeze_count())
+
+    async def main():
+        console = ConsoleServer(config.console, lambda r: {"ok": True})
+        try:
+            return await run_daemon(daemon, config, console=console, duration=0.2, handle_signals=False)
+        finally:
+            console.close()
+
+    gc.unfreeze()
+    try:
+        asyncio.run(main())
+        # the policies, sessions and modules loaded before the first tick are frozen: a full collection
+        # in flight walks only what the flight allocated
+        assert frozen and frozen[0] > 10_000
+        assert len(gc.get_objects()) < frozen[0]
+    finally:
+        gc.unfreeze()

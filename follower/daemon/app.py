@@ -13,6 +13,7 @@ log, return.
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import signal
 from collections import Counter
@@ -102,6 +103,17 @@ class Services:
                 self._failed("sd_notify")
 
 
+def freeze_startup_heap() -> int:
+    """Move everything allocated so far (modules, config, policies and their ONNX sessions) out of the
+    garbage collector's reach, and return how many objects that was. A full collection otherwise walks
+    all of it from the loop's thread, holding the interpreter: about 18 ms here, and up to 60 ms on a
+    busy machine, which made a tick miss its inference deadline a few times an hour. What the flight
+    allocates is still collected; reference counting frees the frozen objects as before."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 async def run_daemon(daemon: Daemon, config: Config, *, notifier=None, duration: float | None = None,
                      handle_signals: bool = True, console: ConsoleServer | None = None,
                      services: Services | None = None):
@@ -128,6 +140,7 @@ async def run_daemon(daemon: Daemon, config: Config, *, notifier=None, duration:
         for sig in STOP_SIGNALS:
             loop.add_signal_handler(sig, daemon.stop)
     log.info("console on %s, status on %s", console.command_endpoint, console.status_endpoint)
+    log.debug("%d objects frozen out of the garbage collector", freeze_startup_heap())
     if notifier is not None:
         _quietly(notifier.ready)
     try:
