@@ -85,3 +85,8 @@ def test_systemd_analyze_verify(tmp_path):
     copy.write_text(text)
     p = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and "follower.service" not in p.stderr, p.stderr
+
+
+def test_ahead_of_other_work_but_not_real_time(unit):
+    assert -20 <= int(one(unit, "Service", "Nice")) < 0
+    assert one(unit, "Service", "RestrictRealtime") == "yes" and "CPUSchedulingPolicy" not in unit["Service"]
