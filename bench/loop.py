@@ -10,7 +10,9 @@ For each condition (no added load; one busy process pinned to the last CPU) prin
   late inferences (past the deadline);
 - CPU per tick and in % of one core, the whole process and without the simulated world (its physics and
   MuJoCo rendering run in this process, in the loop's thread, and are timed apart);
-- the process's peak RSS.
+- the process's peak RSS;
+- garbage collections during the flight per generation: count, median and longest (the loop's thread
+  holds the interpreter meanwhile), and the objects the collector tracks at the end.
 Then the inference thread hand-off on its own: the same policy step sent to a worker thread and
 (a) awaited as an asyncio future (the daemon before issue 12) or (b) waited for in the loop's thread
 (the daemon now), interleaved: time seen by the caller minus the step's own time.
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import os
 import resource
 import subprocess
@@ -73,7 +76,7 @@ def cpu_timed(obj, name: str, acc: list) -> None:
     setattr(obj, name, wrapper)
 
 
-def fly(folder: Path, seconds: float) -> None:
+def fly(folder: Path, seconds: float, freeze: bool = True) -> None:
     policy = load_policy(folder)
     policy.warm_up()
     timed = Timed(policy)
@@ -87,9 +90,22 @@ def fly(folder: Path, seconds: float) -> None:
     records = []
     daemon = Daemon(config, camera, link, {name: timed}, clock, on_tick=records.append)
 
-    freeze_startup_heap()  # as `follower run` does before it flies
+    if freeze:
+        freeze_startup_heap()  # as `follower run` does before it flies
+    collections, started = [], []
+
+    def on_gc(phase, info):
+        if phase == "start":
+            started.append(time.perf_counter())
+        elif started:
+            collections.append((info["generation"], 1000 * (time.perf_counter() - started.pop())))
+
+    gc.callbacks.append(on_gc)
     cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    asyncio.run(daemon.fly(seconds))
+    try:
+        asyncio.run(daemon.fly(seconds))
+    finally:
+        gc.callbacks.remove(on_gc)
     cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
     engaged = [r for r in records if r.state == "engaged"]
@@ -109,6 +125,15 @@ def fly(folder: Path, seconds: float) -> None:
     print(f"  CPU per tick {1000 * cpu / ticks:.2f} ms ({100 * cpu / wall:.1f}% of one core); without the simulated "
           f"world {1000 * (cpu - sim_cpu[0]) / ticks:.2f} ms ({100 * (cpu - sim_cpu[0]) / wall:.1f}%)")
     print(f"  peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+    for gen in range(3):
+        d = [ms for g, ms in collections if g == gen]
+        print(f"  gc generation {gen}: {len(d)} collections" + (f", p50 {pct(d, 50):.2f} ms, max {max(d):.2f} ms" if d else ""))
+    t0 = time.perf_counter()
+    gc.collect()
+    full = 1000 * (time.perf_counter() - t0)
+    print(f"  objects tracked by the collector at the end {len(gc.get_objects())} (frozen {gc.get_freeze_count()}); "
+          f"a full collection then took {full:.2f} ms")
+    gc.unfreeze()
 
 
 def handoff(folder: Path, rounds: int) -> None:
@@ -147,6 +172,8 @@ def main() -> None:
     parser.add_argument("--policy", type=Path, default=Path("policies/a1"), help="a policy folder")
     parser.add_argument("--seconds", type=float, default=20.0, help="per condition")
     parser.add_argument("--handoff-rounds", type=int, default=200)
+    parser.add_argument("--no-freeze", action="store_true",
+                        help="leave the start-up heap in the garbage collector (the daemon before it froze it)")
     args = parser.parse_args()
     if not (args.policy / "policy.toml").is_file():
         parser.error(f"{args.policy}: not a policy folder (no policy.toml)")
@@ -163,7 +190,7 @@ def main() -> None:
             spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
         try:
             print(f"\n{label} (load average {load()})")
-            fly(args.policy, args.seconds)
+            fly(args.policy, args.seconds, freeze=not args.no_freeze)
         finally:
             if spinner is not None:
                 spinner.kill()

@@ -129,3 +129,16 @@ def test_an_int8_policy_is_not_quantized_again(folders, tmp_path):
     root, data, _, int8, _ = folders
     with pytest.raises(QuantizeError, match="already int8"):
         quantize_policy(int8, tmp_path / "z", calibration=data)
+
+
+def test_theta_across_the_seam_behind_the_head_is_no_disagreement():
+    from follower.learn.quantize import output_disagreement
+
+    a = np.array([[1.5, 0.1, 0.0, 3.1], [1.4, -0.2, 0.1, 0.5], [1.6, 0.0, 0.05, -1.0]])
+    b = a.copy()
+    b[0, 3] = 3.1 - 2 * np.pi  # the same heading
+    assert output_disagreement("m1", a, b) == pytest.approx((0.0, 0.0), abs=1e-9)
+    b[1, 3] += 0.3
+    rms, worst = output_disagreement("m1", a, b)
+    assert worst == pytest.approx(0.3) and rms > 0
+    assert output_disagreement("m2", a, b)[1] == pytest.approx(2 * np.pi)  # a control has no seam

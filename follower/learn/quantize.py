@@ -99,7 +99,15 @@ def disagreement(fp32: Path, int8: Path, kind: str, arrays: dict[str, np.ndarray
     `arrays`, both run as the runtime runs them."""
     feeds = {k: arrays[k] for k in INPUTS[kind]}
     a, b = (session(p).run([TARGET[kind]], feeds)[0].astype(np.float64) for p in (fp32, int8))
+    return output_disagreement(kind, a, b)
+
+
+def output_disagreement(kind: str, a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """disagreement() of outputs `b` against `a`. M1's theta differences are wrapped to [-pi, pi): a head
+    seen from behind is the same answer at +3.1 and -3.1."""
     d = b - a
+    if kind == "m1":
+        d[:, 3] = np.angle(np.exp(1j * d[:, 3]))
     spread = np.maximum(a.std(axis=0), 1e-9)
     return float(np.mean(np.sqrt((d ** 2).mean(axis=0)) / spread)), float(np.max(np.abs(d)))
 
