@@ -74,6 +74,17 @@ class _Reader:
         return next(self._batches, None)
 
 
+def output_layers(path: Path) -> list[str]:
+    """The last dense layer, which stays float: one uint8 scale over its four outputs gives the one with
+    the smallest spread (z, or the climb rate) a step set by the largest (theta over 2 pi, the range),
+    which cost vz about 0.2 of R² on the unseen users (0.86 -> 0.66 for A1, 0.84 -> 0.66 for A2). It
+    is 128 x 4 multiply-adds."""
+    import onnx
+
+    dense = [n.name for n in onnx.load(str(path)).graph.node if n.op_type == "Gemm"]
+    return dense[-1:]
+
+
 def quantize_model(src: Path, dst: Path, kind: str, arrays: dict[str, np.ndarray], method: str) -> None:
     """Static QDQ quantization of one model; activation ranges by `method` over `arrays`."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
@@ -84,6 +95,7 @@ def quantize_model(src: Path, dst: Path, kind: str, arrays: dict[str, np.ndarray
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)  # shapes and fusions, as ORT advises
         quantize_static(
             str(pre), str(dst), _Reader(arrays, INPUTS[kind]), quant_format=QuantFormat.QDQ, per_channel=True,
+            nodes_to_exclude=output_layers(pre),
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
                               "entropy": CalibrationMethod.Entropy}[method],
