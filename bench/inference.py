@@ -41,11 +41,11 @@ from follower.video.preprocess import preprocess
 PEAK_MACS_PER_CYCLE = {"fp32": 32, "int8": 128}
 
 
-def torch_from_onnx(path, kind: str) -> torch.nn.Module:
-    """follower.learn.models' `kind` holding the weights of the exported ONNX file at `path`."""
+def torch_from_onnx(path, kind: str, pose_head: str = "cartesian") -> torch.nn.Module:
+    """follower.learn.models' `kind` (with M1's `pose_head`) holding the weights of the exported ONNX file."""
     graph = onnx.load(str(path)).graph
     weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer}
-    model = models.build(kind).eval()
+    model = models.build(kind, pose_head).eval()
     modules = dict(model.named_modules())
     loaded = set()
     for node in graph.node:
@@ -95,7 +95,10 @@ class TorchStep:
     def __init__(self, policy):
         self.approach = policy.manifest.approach
         self.params = policy.controller_params()
-        self.nets = {role: torch_from_onnx(policy.folder / e.file, role) for role, e in policy.manifest.models.items()}
+        training = policy.manifest.provenance.training if policy.manifest.provenance else {}
+        self.nets = {role: torch_from_onnx(policy.folder / e.file, role,
+                                           getattr(training.get(role), "pose_head", None) or "cartesian")
+                     for role, e in policy.manifest.models.items()}
 
     @torch.no_grad()
     def model(self, image: np.ndarray, odom: np.ndarray) -> np.ndarray:
@@ -223,8 +226,9 @@ def main() -> None:
           f"{os.cpu_count()} CPUs")
     first = load_policy(args.policies[0]).manifest
     cnn = first.folder / first.models["m2" if "m2" in first.models else "m1"].file
-    session_settings(cnn, 1, args.settings_rounds)
-    if args.int8:  # the quantized graph under the same settings
+    if args.settings_rounds:
+        session_settings(cnn, 1, args.settings_rounds)
+    if args.int8 and args.settings_rounds:  # the quantized graph under the same settings
         q = load_policy(args.int8[0]).manifest
         session_settings(q.folder / q.models["m2" if "m2" in q.models else "m1"].file, 1, args.settings_rounds)
     if args.batch_rounds:
