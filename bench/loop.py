@@ -195,8 +195,9 @@ def main() -> None:
             if spinner is not None:
                 spinner.kill()
                 spinner.wait()
-    print(f"\nhand-off, {args.handoff_rounds} rounds each, interleaved (load average {load()})")
-    handoff(args.policy, args.handoff_rounds)
+    if args.handoff_rounds:
+        print(f"\nhand-off, {args.handoff_rounds} rounds each, interleaved (load average {load()})")
+        handoff(args.policy, args.handoff_rounds)
 
 
 if __name__ == "__main__":
