@@ -220,7 +220,7 @@ def pytest_runtest_makereport(item, call):
 # -- link fault injection: a vehicle behind a UDP proxy (tests/hil/udp_proxy.py) -----------------------
 
 
-def start_vehicle_behind_proxy(protocol: str, log_dir: Path, seed: int = 0, **proxy_options):
+def start_vehicle_behind_proxy(protocol: str, log_dir: Path, seed: int = 0, user: str = "scripted", **proxy_options):
     """A MAVLink vehicle (udpin) with a UdpProxy in front of it: the daemon's [link] sends to the proxy
     (udpout), which forwards both ways with whatever impairment a test switches on. (Vehicle, UdpProxy);
     the caller stops both (the `proxied` fixture does)."""
@@ -228,7 +228,7 @@ def start_vehicle_behind_proxy(protocol: str, log_dir: Path, seed: int = 0, **pr
 
     if protocol not in ("ardupilot", "px4"):
         raise ValueError(f"{protocol}: the UDP proxy is for the MAVLink vehicles")
-    vehicle = start_vehicle(protocol, log_dir, seed)
+    vehicle = start_vehicle(protocol, log_dir, seed, user=user)
     vehicle_port = int(vehicle.link_section["address"].rsplit(":", 1)[1])
     proxy = UdpProxy(vehicle_port, seed=seed, **proxy_options).start()
     vehicle.link_section = {**vehicle.link_section, "address": f"udpout:127.0.0.1:{proxy.front_port}"}
@@ -237,12 +237,13 @@ def start_vehicle_behind_proxy(protocol: str, log_dir: Path, seed: int = 0, **pr
 
 @pytest.fixture
 def proxied(tmp_path, request):
-    """`proxied(protocol, seed=0)` -> (Vehicle, UdpProxy): a vehicle behind a proxy, both stopped at the end
-    (the vehicle's log shown if the test failed). Start its daemon with the `hil` fixture as usual."""
+    """`proxied(protocol, seed=0, user="scripted")` -> (Vehicle, UdpProxy): a vehicle behind a proxy, both
+    stopped at the end (the vehicle's log shown if the test failed). Start its daemon with the `hil`
+    fixture as usual."""
     started: list = []
 
-    def start(protocol: str, seed: int = 0, **proxy_options):
-        vehicle, proxy = start_vehicle_behind_proxy(protocol, tmp_path, seed, **proxy_options)
+    def start(protocol: str, seed: int = 0, user: str = "scripted", **proxy_options):
+        vehicle, proxy = start_vehicle_behind_proxy(protocol, tmp_path, seed, user, **proxy_options)
         started.append((vehicle, proxy))
         return vehicle, proxy
 

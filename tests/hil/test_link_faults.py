@@ -184,8 +184,8 @@ def _close_consoles():
         _CONSOLES.pop().close()
 
 
-def fly(hil, proxied, protocol: str, seconds: float = 2.0):
-    vehicle, proxy = proxied(protocol)
+def fly(hil, proxied, protocol: str, seconds: float = 2.0, user: str = "scripted"):
+    vehicle, proxy = proxied(protocol, user=user)
     daemon = hil.daemon(vehicle, policy="a1")
     _CONSOLES.append(daemon.console)
     take_off_and_engage(vehicle, daemon)
@@ -259,7 +259,10 @@ def test_the_proxy_impairs_each_direction_counts_and_stops_by_itself():
 
 
 def test_blackhole_both_ways_for_2s_holds_then_resumes_only_after_the_holdoff(hil, proxied):
-    vehicle, proxy, daemon, watch = fly(hil, proxied, "ardupilot")
+    # A still user: ArduCopter flies the last attitude target for the whole blackhole (GUID_TIMEOUT 3 s),
+    # and after a command to chase a moving user that drift can end outside the fence's margin, where
+    # the daemon rightly waits for an operator instead of resuming (seen 1 run in 3).
+    vehicle, proxy, daemon, watch = fly(hil, proxied, "ardupilot", user="still")
     received_before = vehicle.state()["received"].get("SET_ATTITUDE_TARGET", 0)
     onset = time.monotonic()
     proxy.set("both", blackhole=True)
