@@ -61,11 +61,22 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
+        if _is_interrupt(exc):
+            print("interrupted", file=sys.stderr)
+            return 130
         if os.environ.get("FOLLOWER_TRACEBACK"):
             raise
         detail = " ".join(str(exc).split()) or "no message"
         print(f"error: {detail} ({type(exc).__name__}; FOLLOWER_TRACEBACK=1 shows where)", file=sys.stderr)
         return 1
+
+
+def _is_interrupt(exc: Exception) -> bool:
+    """Ctrl-C (or SIGTERM where a command turns it into one) that arrived while ctypes was converting a
+    call's arguments (MuJoCo's and OpenGL's bindings) comes wrapped: "argument 1: KeyboardInterrupt"."""
+    import ctypes
+
+    return isinstance(exc, ctypes.ArgumentError) and "KeyboardInterrupt" in str(exc)
 
 
 if __name__ == "__main__":

@@ -357,3 +357,22 @@ def test_a_real_process_exits_2_with_one_line(argv):
                           cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
     assert len(proc.stderr.splitlines()) == 1 and proc.stdout == ""
+
+
+def test_ctrl_c_inside_a_ctypes_call_still_counts_as_an_interrupt():
+    import ctypes
+
+    from follower.cli import _is_interrupt
+
+    class Interrupted:
+        @classmethod
+        def from_param(cls, value):
+            raise KeyboardInterrupt  # what a signal handler does while ctypes converts an argument
+
+    labs = ctypes.CDLL(None).labs
+    labs.argtypes = [Interrupted]
+    with pytest.raises(ctypes.ArgumentError) as caught:
+        labs(1)
+    assert _is_interrupt(caught.value)
+    assert not _is_interrupt(ctypes.ArgumentError("argument 1: TypeError: wrong type"))
+    assert not _is_interrupt(ValueError("KeyboardInterrupt"))
