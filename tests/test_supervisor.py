@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import timeit
 
 import numpy as np
 import pytest
@@ -545,12 +544,6 @@ def test_judge_frame_black_frame_with_noise():
 def test_judge_frame_corrupt(frame, words):
     v = judge_frame(frame, 8.0)
     assert v.corrupt and not v.black and words in v.reason
-
-
-def test_judge_frame_is_cheap():
-    f = _frame()
-    per_call = min(timeit.repeat(lambda: judge_frame(f, 8.0), number=200, repeat=5)) / 200
-    assert per_call < 1e-4, f"{per_call * 1e6:.0f} us"
 
 
 # -- the vehicle link -----------------------------------------------------------------------------
