@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from follower.core.controller import control  # noqa: E402
-from follower.core.types import CONTROL_FIELDS  # noqa: E402
+from follower.core.types import CONTROL_FIELDS, wrap_angle  # noqa: E402
 from follower.learn import metrics as M  # noqa: E402
 from follower.learn.dataset import Dataset  # noqa: E402
 from follower.policy.registry import load_policy  # noqa: E402
@@ -67,7 +67,7 @@ def main() -> None:
           f"{np.abs(bearing - bearing_true)[inview].mean():.3f} rad, out of view {np.abs(bearing - bearing_true)[~inview].mean():.3f} rad")
     print(f"  head out of view on {100 * (~inview).mean():.1f} % of frames, {100 * wz_err[~inview].sum() / wz_err.sum():.0f} % "
           f"of wz's squared error; wz R² on the frames in view {M.r2(labels[inview, 3:4], control(est, odom)[inview, 3:4])[0]:.2f}")
-    err = np.abs(np.angle(np.exp(1j * (est[:, 3] - pose[:, 3]))))
+    err = np.abs(wrap_angle(est[:, 3] - pose[:, 3]))
     for lo, hi in ((0, 0.3), (0.3, 0.8), (0.8, 1.5), (1.5, 2.5), (2.5, np.pi + 0.01)):
         m = (np.abs(pose[:, 3]) >= lo) & (np.abs(pose[:, 3]) < hi)
         if m.any():

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from follower.core.types import CONTROL_FIELDS
+from follower.core.types import CONTROL_FIELDS, wrap_angle
 
 
 def _pair(y_true, y_pred) -> tuple[np.ndarray, np.ndarray]:
@@ -38,10 +38,9 @@ def r2_angle(y_true, y_pred) -> np.ndarray:
     """R² of angles (rad), wrap-aware: residuals are wrapped to [-pi, pi), and the spread is taken about
     the circular mean, so predicting pi - 0.01 for -pi + 0.01 is a small error, not a large one."""
     y_true, y_pred = _pair(y_true, y_pred)
-    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
     centre = np.arctan2(np.sin(y_true).mean(axis=0), np.cos(y_true).mean(axis=0))
-    ss_res = (wrap(y_true - y_pred) ** 2).sum(axis=0)
-    ss_tot = (wrap(y_true - centre) ** 2).sum(axis=0)
+    ss_res = (wrap_angle(y_true - y_pred) ** 2).sum(axis=0)
+    ss_tot = (wrap_angle(y_true - centre) ** 2).sum(axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.nan)
 

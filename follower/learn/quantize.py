@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.core.types import wrap_angle
 from follower.learn.dataset import Dataset
 from follower.learn.train import INPUTS, TARGET, file_sha256
 from follower.policy.base import PolicyError
@@ -119,7 +120,7 @@ def output_disagreement(kind: str, a: np.ndarray, b: np.ndarray) -> tuple[float,
     seen from behind is the same answer at +3.1 and -3.1."""
     d = b - a
     if kind == "m1":
-        d[:, 3] = np.angle(np.exp(1j * d[:, 3]))
+        d[:, 3] = wrap_angle(d[:, 3])
     spread = np.maximum(a.std(axis=0), 1e-9)
     return float(np.mean(np.sqrt((d ** 2).mean(axis=0)) / spread)), float(np.max(np.abs(d)))
 
