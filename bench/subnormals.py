@@ -24,17 +24,11 @@ from follower.learn.export import flush_subnormals  # noqa: E402
 from follower.policy.onnx import session  # noqa: E402
 
 
-def subnormal_count(path: Path) -> tuple[int, int]:
+def float_weights(path: Path) -> int:
     import onnx
     from onnx import numpy_helper
 
-    total = small = 0
-    for tensor in onnx.load(str(path)).graph.initializer:
-        a = numpy_helper.to_array(tensor)
-        if a.dtype == np.float32:
-            total += a.size
-            small += int(((a != 0) & (np.abs(a) < np.finfo(np.float32).tiny)).sum())
-    return small, total
+    return sum(a.size for a in map(numpy_helper.to_array, onnx.load(str(path)).graph.initializer) if a.dtype == np.float32)
 
 
 def feeds_for(sess, rng) -> dict:
@@ -56,10 +50,10 @@ def main() -> None:
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         for path in args.models:
-            small, total = subnormal_count(path)
+            total = float_weights(path)
             flushed = Path(tmp) / path.name
             flushed.write_bytes(path.read_bytes())
-            flush_subnormals(flushed)
+            small = flush_subnormals(flushed)
             sessions = {"as is": session(path), "flushed": session(flushed)}
             feeds = feeds_for(sessions["as is"], rng)
             times = {k: [] for k in sessions}
