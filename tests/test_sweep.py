@@ -94,6 +94,8 @@ def test_a_tiny_sweep_without_ray_trains_evaluates_and_records_every_replica(ref
             run = json.loads((folder / m / "run.json").read_text())
             assert run["provenance"]["train_size"] == res["size"] and run["config"]["seed"] == res["seed"]
             assert not (folder / m / "checkpoint.pt").exists()
+            # M1 trains with the shipped recipe's polar pose head; M2 and M3 have no pose head.
+            assert run["provenance"]["pose_head"] == ("polar" if m == "m1" else "cartesian")
         assert res["subset"] == S.subset_digest(S.training_subset(S.train_config(cfg, res["size"], res["replica"], "m3")))
         # Replica 0 keeps its exported policies for the figures; the others do not.
         assert (folder / "a3" / "m3.onnx").exists() == (res["replica"] == 0)
@@ -114,6 +116,8 @@ def test_a_killed_sweep_continues_where_it_stopped_and_ends_as_an_uninterrupted_
     proc.wait()
     finished = {p: (p.stat().st_mtime_ns, p.read_text()) for p in out.glob("T*/r*/result.json")}
     assert 1 <= len(finished) < 3, proc.stderr.read().decode()[-2000:]
+    # The killed sweep already recorded the command that resumes it, for `experiments report`.
+    assert (out / "command.txt").read_text().startswith("follower experiments sweep --data ")
     # Again, with the same command: the finished replicas are skipped (not rewritten), the rest done.
     assert main(argv[3:]) == 0
     for p, (mtime, text) in finished.items():

@@ -16,9 +16,13 @@ SWEEP_PLOT_OUTPUTS = ("sweep.md", "r2_vs_size.png", "timeseries.png", "scatter.p
 APPROACH_OUTPUTS = ("approach.md", "approach.json", "approach.png", "approach-90.png")
 
 
+def _command_line(args) -> str:
+    return "follower " + shlex.join(getattr(args, "argv", []))
+
+
 def _record_command(args, folder) -> None:
     """Write the command line into the output folder, for `experiments report` to show beside the results."""
-    (Path(folder) / COMMAND_FILE).write_text("follower " + shlex.join(getattr(args, "argv", [])) + "\n")
+    (Path(folder) / COMMAND_FILE).write_text(_command_line(args) + "\n")
 
 
 def register(sub) -> None:
@@ -59,6 +63,8 @@ def register(sub) -> None:
     sw.add_argument("--val-sessions", type=count(1, 10_000), help="users held out for validation (default: the preset's)")
     sw.add_argument("--val-frames", type=count(1), default=13_000, help="validation frames (--val-mode frames)")
     sw.add_argument("--augment", choices=["none", "photometric"], default="photometric", help="for M1 and M2")
+    sw.add_argument("--pose-head", choices=["cartesian", "polar"], default="polar",
+                    help="M1's output encoding (default: the shipped recipe's; cartesian is the paper's)")
     sw.add_argument("--test-frames", type=count(1), help="evenly spaced test frames evaluated (default: the preset's)")
     sw.add_argument("--ray-address", help="an existing Ray cluster (default: a local Ray sized to this machine)")
     sw.add_argument("--no-ray", action="store_true", help="run the runs one after the other in this process")
@@ -157,15 +163,14 @@ def _sweep(args) -> int:
     cfg = SweepConfig(data=str(args.data), test_data=str(args.test_data), out=str(args.out), sizes=sizes,
                       replicas=replicas, seed=args.seed, epochs_max=args.epochs_max or preset.epochs_max,
                       val_mode=args.val_mode, val_sessions=args.val_sessions or preset.val_sessions,
-                      val_frames=args.val_frames, augment=args.augment,
+                      val_frames=args.val_frames, augment=args.augment, pose_head=args.pose_head,
                       test_frames=args.test_frames or preset.test_frames)
     try:
         results = sweep(cfg, ray_address=args.ray_address, use_ray=not args.no_ray, workers=args.workers,
-                        progress=sys.stderr.isatty())
+                        progress=sys.stderr.isatty(), command=_command_line(args))
     except (SweepError, DatasetError, TrainError, ExportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    _record_command(args, args.out)
     print(table_md(results), end="")
     print(f"results in {args.out}; figures: follower experiments sweep-plot {args.out}")
     return 0

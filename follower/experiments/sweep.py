@@ -84,6 +84,7 @@ class SweepConfig:
     val_sessions: int = 6
     val_frames: int = 13_000
     augment: str = "photometric"  # image models only; M3 has no image
+    pose_head: str = "polar"  # M1's output encoding: the shipped recipe's (docs/learning.md); "cartesian" is the paper's
     test_frames: int | None = None
 
     # What makes a finished run valid for this sweep; sizes and replicas may grow between runs.
@@ -111,7 +112,8 @@ def train_config(cfg: SweepConfig, size: int, replica: int, model: str):
     return TrainConfig(model=model, data=cfg.data, out=str(replica_dir(cfg, size, replica) / model), size=size,
                        seed=run_seed(cfg.seed, size, replica), val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
                        val_frames=cfg.val_frames, epochs_max=cfg.epochs_max,
-                       augment=cfg.augment if model != "m3" else "none", threads=1)
+                       augment=cfg.augment if model != "m3" else "none",
+                       pose_head=cfg.pose_head if model == "m1" else "cartesian", threads=1)
 
 
 def training_subset(tc) -> list[tuple[str, np.ndarray]]:
@@ -251,11 +253,20 @@ def _check(cfg: SweepConfig) -> None:
 
 
 def sweep(cfg: SweepConfig, *, ray_address: str | None = None, use_ray: bool = True, workers: int | None = None,
-          progress: bool = True, echo=print) -> list[dict]:
-    """Run (or finish) the sweep; returns every replica's result, in order."""
+          progress: bool = True, echo=print, command: str | None = None) -> list[dict]:
+    """Run (or finish) the sweep; returns every replica's result, in order.
+
+    `command`, the command line, is written into the folder once the configuration is accepted (not at
+    the end: a long sweep is often stopped, and its partial results are reported with the command that
+    resumes it).
+    """
     from tqdm import tqdm
 
+    from follower.experiments import COMMAND_FILE
+
     _check(cfg)
+    if command:
+        (Path(cfg.out) / COMMAND_FILE).write_text(command + "\n")
     if use_ray:
         try:
             import ray  # noqa: F401
