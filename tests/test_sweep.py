@@ -125,6 +125,22 @@ def test_a_killed_sweep_continues_where_it_stopped_and_ends_as_an_uninterrupted_
     assert r2_by_run(out) == r2_by_run(cfg.out)
 
 
+def finishing_order(out) -> list[tuple[int, int]]:
+    done = sorted(Path(out).glob("T*/r*/result.json"), key=lambda p: p.stat().st_mtime_ns)
+    return [(json.loads(p.read_text())["size"], json.loads(p.read_text())["replica"]) for p in done]
+
+
+def test_order_decides_which_sizes_finish_first_and_nothing_else(reference, files, tmp_path):
+    cfg, _ = reference
+    assert finishing_order(cfg.out)[0] == (32, 0)  # the default: largest first
+    small = config(files, tmp_path / "small")
+    S.sweep(small, use_ray=False, progress=False, echo=lambda *_: None, order="smallest")
+    assert finishing_order(small.out) == [(16, 0), (16, 1), (32, 0)]
+    assert r2_by_run(small.out) == r2_by_run(cfg.out)
+    with pytest.raises(S.SweepError, match="order"):
+        S.sweep(small, use_ray=False, progress=False, echo=lambda *_: None, order="random")
+
+
 def test_another_configuration_in_the_same_folder_is_refused(reference, capsys):
     cfg, _ = reference
     with pytest.raises(S.SweepError, match="another sweep"):

@@ -66,6 +66,9 @@ def register(sub) -> None:
     sw.add_argument("--pose-head", choices=["cartesian", "polar"], default="polar",
                     help="M1's output encoding (default: the shipped recipe's; cartesian is the paper's)")
     sw.add_argument("--test-frames", type=count(1), help="evenly spaced test frames evaluated (default: the preset's)")
+    sw.add_argument("--order", choices=["largest", "smallest"], default="largest",
+                    help="which sizes start first: largest (a cluster's fastest) or smallest (a run stopped early on "
+                         "a small machine has finished the most replicas)")
     sw.add_argument("--ray-address", help="an existing Ray cluster (default: a local Ray sized to this machine)")
     sw.add_argument("--no-ray", action="store_true", help="run the runs one after the other in this process")
     sw.add_argument("--workers", type=count(1, 4096), help="local Ray's cores (default: all of this machine's)")
@@ -167,7 +170,7 @@ def _sweep(args) -> int:
                       test_frames=args.test_frames or preset.test_frames)
     try:
         results = sweep(cfg, ray_address=args.ray_address, use_ray=not args.no_ray, workers=args.workers,
-                        progress=sys.stderr.isatty(), command=_command_line(args))
+                        progress=sys.stderr.isatty(), command=_command_line(args), order=args.order)
     except (SweepError, DatasetError, TrainError, ExportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -38,6 +38,7 @@ from follower.core.jsonable import to_json
 
 MODELS = ("m1", "m2", "m3")
 APPROACHES = {"A1": ("m1",), "A2": ("m2",), "A3": ("m1", "m3")}
+ORDERS = ("largest", "smallest")
 SIZES = (128, 512, 1000, 2000, 5000, 10_000, 20_000, 50_000)
 
 
@@ -253,8 +254,12 @@ def _check(cfg: SweepConfig) -> None:
 
 
 def sweep(cfg: SweepConfig, *, ray_address: str | None = None, use_ray: bool = True, workers: int | None = None,
-          progress: bool = True, echo=print, command: str | None = None) -> list[dict]:
+          progress: bool = True, echo=print, command: str | None = None, order: str = "largest") -> list[dict]:
     """Run (or finish) the sweep; returns every replica's result, in order.
+
+    `order` is the order the replicas start in: "largest" T first, so that on a cluster the long 50k runs
+    do not start last and leave the other cores idle; "smallest" first, so that a run stopped early on a
+    small machine has finished as many replicas as it could.
 
     `command`, the command line, is written into the folder once the configuration is accepted (not at
     the end: a long sweep is often stopped, and its partial results are reported with the command that
@@ -264,6 +269,8 @@ def sweep(cfg: SweepConfig, *, ray_address: str | None = None, use_ray: bool = T
 
     from follower.experiments import COMMAND_FILE
 
+    if order not in ORDERS:
+        raise SweepError(f"order must be one of {ORDERS}, got {order!r}")
     _check(cfg)
     if command:
         (Path(cfg.out) / COMMAND_FILE).write_text(command + "\n")
@@ -301,7 +308,7 @@ def sweep(cfg: SweepConfig, *, ray_address: str | None = None, use_ray: bool = T
     for key in done:
         tick(key, resumed=True)
     results = {}
-    pending = [k for k in todo if k not in done]
+    pending = sorted((k for k in todo if k not in done), key=lambda k: -k[0] if order == "largest" else k[0])
     try:
         if use_ray:
             results = _ray_run(cfg, pending, ray_address, workers, tick)
@@ -329,9 +336,8 @@ def _ray_run(cfg, pending, address, workers, tick) -> dict:
                      runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
     train_remote = ray.remote(num_cpus=1, max_retries=0)(train_task)
     eval_remote = ray.remote(num_cpus=1, max_retries=0)(eval_task)
-    # Biggest first, so that the long 50k runs do not start last and leave the other cores idle.
     refs = {}
-    for size, r in sorted(pending, key=lambda k: -k[0]):
+    for size, r in pending:  # Ray starts tasks about in the order they are submitted
         trained = [train_remote.remote(train_config(cfg, size, r, m)) for m in MODELS]
         refs[eval_remote.remote(cfg, size, r, *trained)] = (size, r)
     results, waiting = {}, list(refs)
