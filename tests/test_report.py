@@ -50,6 +50,12 @@ def test_a_partial_sweep_says_how_far_it_came_and_a_wrong_folder_is_refused(tmp_
     text = report({"sweep": sweep}, tmp_path / "results.md").read_text()
     assert "partial: 1 of 5 replicas finished" in text and "T = 128: 1/3, T = 512: 0/2" in text
     assert "no command.txt" in text  # a folder made before commands were recorded says so
+    # The paper preset's sweep has a section of its own, after the quick one, with its own progress.
+    (sweep / "r2_vs_size.png").write_bytes(b"png")
+    text = report({"sweep_paper": sweep, "sweep": sweep}, tmp_path / "results.md").read_text()
+    quick, paper = text.index("## R² versus training-set size (the"), text.index("the paper's preset")
+    assert quick < paper and text.count("partial: 1 of 5 replicas finished") == 2
+    assert (tmp_path / "img" / "results" / "sweep_paper-r2_vs_size.png").is_file()
     with pytest.raises(ReportError, match="closed_loop.md"):
         report({"closed_loop": tmp_path}, tmp_path / "results.md")
     with pytest.raises(ReportError, match="no experiment folders"):

@@ -98,6 +98,8 @@ def register(sub) -> None:
     rp = esub.add_parser("report", help="docs/results.md from the experiments' output folders (tables, figures, commands)")
     rp.add_argument("--r2", type=InputDir(), help="an `experiments r2` output folder (the unseen-user test set)")
     rp.add_argument("--sweep", type=InputDir(), help="a sweep's results folder, after sweep-plot")
+    rp.add_argument("--sweep-paper", type=InputDir(), help="a `sweep --preset paper` results folder, after sweep-plot "
+                    "(reported as partial while it runs)")
     rp.add_argument("--closed-loop", type=InputDir(), help="an `experiments closed-loop` output folder")
     rp.add_argument("--approach", type=InputDir(), help="an `experiments approach` output folder")
     rp.add_argument("--notes", type=InputFile(), help="hand-written commentary (markdown), placed after the title")
@@ -212,7 +214,7 @@ def _approach(args) -> int:
 def _report(args) -> int:
     from follower.experiments.report import ReportError, report
 
-    folders = {k: getattr(args, k) for k in ("r2", "sweep", "closed_loop", "approach") if getattr(args, k)}
+    folders = {k: getattr(args, k) for k in ("r2", "sweep", "sweep_paper", "closed_loop", "approach") if getattr(args, k)}
     try:
         page = report(folders, args.out, notes=args.notes)
     except ReportError as exc:

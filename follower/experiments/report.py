@@ -27,6 +27,9 @@ SECTIONS = {
               ("sweep.md",), ("r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png"),
               "The paper: R² rises with T and levels off after about 10k frames; A1, A2 and A3 end within a few "
               "hundredths of each other at 50k (the values of the R² section)."),
+    "sweep_paper": ("R² versus training-set size, the paper's preset (50, 20, 10, 5, 2, 2, 2, 2 replicas, early stopping)",
+                    ("sweep.md",), ("r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png"),
+                    "The paper: as in the section above; its spread over replicas is widest at the small sizes."),
     "closed_loop": ("Closed loop with a moving user, 10 people", ("closed_loop.md",), ("trajectories.png",),
                     "The paper flew real users; it reports trajectories and qualitative behaviour, no per-person error table."),
     "approach": ("Approaching a still user from 90, 45 and 0 degrees (the paper's Figures 6 and 7)",
@@ -64,7 +67,7 @@ def section(kind: str, folder: str | Path, images: Path, page: Path) -> str:
     lines = [f"## {title}", ""]
     command = folder / COMMAND_FILE
     lines += ["```sh", command.read_text().strip() if command.is_file() else f"# (no {COMMAND_FILE} in {folder})", "```", ""]
-    if kind == "sweep" and (progress := _sweep_progress(folder)):
+    if kind.startswith("sweep") and (progress := _sweep_progress(folder)):
         lines += [progress, ""]
     for t in present:
         lines += [(folder / t).read_text().strip(), ""]
