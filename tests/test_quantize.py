@@ -142,3 +142,21 @@ def test_theta_across_the_seam_behind_the_head_is_no_disagreement():
     rms, worst = output_disagreement("m1", a, b)
     assert worst == pytest.approx(0.3) and rms > 0
     assert output_disagreement("m2", a, b)[1] == pytest.approx(2 * np.pi)  # a control has no seam
+
+
+def test_the_last_dense_layer_and_the_last_feature_sum_stay_float(folders):
+    """float_layers' choice reaches the graph: those layers read float weights, every other conv int8 ones."""
+    import onnx
+
+    from follower.learn.quantize import float_layers
+
+    root, data, fp32, int8, _ = folders
+    keep = float_layers(fp32 / "m1.onnx")
+    graph = onnx.load(str(int8 / "m1.onnx")).graph
+    producer = {out: n.op_type for n in graph.node for out in n.output}
+    layers = {n.name: n for n in graph.node if n.op_type in ("Conv", "Gemm")}
+    assert len(keep) == 3 and set(keep) <= set(layers)  # the last Gemm, the last block's conv2 and shortcut
+    assert [n.op_type for n in map(layers.get, keep)] == ["Gemm", "Conv", "Conv"]
+    for name, node in layers.items():
+        quantized = producer.get(node.input[1]) == "DequantizeLinear"
+        assert quantized == (name not in keep), name

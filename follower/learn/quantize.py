@@ -5,7 +5,9 @@
 M1 and M2 are quantized statically in QDQ format: int8 weights per output channel (symmetric), uint8
 activations per tensor, their ranges measured on frames of the calibration file's training sessions (its
 test sessions are never read: calibrating on test frames would flatter the test R²), by MinMax or the
-99.9th percentile, whichever stays closer to fp32 on other training frames (`--method auto`). M3 (an
+99.9th percentile, whichever stays closer to fp32 on other training frames (`--method auto`); three
+layers stay float (`float_layers`: the last dense layer and the last residual sum's two convolutions),
+which keeps every R² on the unseen users within 0.01 of fp32 (BENCHMARKS.md section 2). M3 (an
 MLP of 35k parameters, a few microseconds) stays fp32. The new folder is a normal policy: the same approach, inputs
 and controller, a manifest whose int8 models say `precision = "int8"` and whose [quantization] names the
 fp32 source and the calibration frames, and no [metrics] (they were the fp32 model's; measure the int8
@@ -75,15 +77,28 @@ class _Reader:
         return next(self._batches, None)
 
 
-def output_layers(path: Path) -> list[str]:
-    """The last dense layer, which stays float: one uint8 scale over its four outputs gives the one with
-    the smallest spread (z, or the climb rate) a step set by the largest (theta over 2 pi, the range),
-    which cost vz about 0.2 of R² on the unseen users (0.86 -> 0.66 for A1, 0.84 -> 0.66 for A2). It
-    is 128 x 4 multiply-adds."""
+def float_layers(path: Path) -> list[str]:
+    """The layers that stay float, where one uint8 scale per tensor costs the most:
+
+    - the last dense layer: one scale over its four outputs gives the one with the smallest spread (z,
+      or the climb rate) a step set by the largest (theta over 2 pi, the range); quantized, it cost vz
+      about 0.2 of R² on the unseen users (0.86 -> 0.66 for A1, 0.84 -> 0.66 for A2). 128 x 4
+      multiply-adds.
+    - the convolutions whose sum is the backbone's last feature map (the last residual block's second
+      convolution and its shortcut, the inputs of the last Add): kept float one at a time, these two
+      were the only layers that moved the int8 - fp32 difference much (M2: vz from 0.31 to 0.20 and
+      0.15 of its spread); together they bring it to 0.07, and every variable's R² on the unseen
+      users to within 0.01 of fp32 (BENCHMARKS.md section 2).
+    """
     import onnx
 
-    dense = [n.name for n in onnx.load(str(path)).graph.node if n.op_type == "Gemm"]
-    return dense[-1:]
+    graph = onnx.load(str(path)).graph
+    producer = {out: n for n in graph.node for out in n.output}
+    sums = [[producer[i].name for i in n.input if i in producer and producer[i].op_type == "Conv"]
+            for n in graph.node if n.op_type == "Add"]  # graph order is topological
+    last_sum = next((convs for convs in reversed(sums) if convs), [])
+    dense = [n.name for n in graph.node if n.op_type == "Gemm"]
+    return dense[-1:] + last_sum
 
 
 def quantize_model(src: Path, dst: Path, kind: str, arrays: dict[str, np.ndarray], method: str) -> None:
@@ -96,7 +111,7 @@ def quantize_model(src: Path, dst: Path, kind: str, arrays: dict[str, np.ndarray
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)  # shapes and fusions, as ORT advises
         quantize_static(
             str(pre), str(dst), _Reader(arrays, INPUTS[kind]), quant_format=QuantFormat.QDQ, per_channel=True,
-            nodes_to_exclude=output_layers(pre),
+            nodes_to_exclude=float_layers(pre),
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
                               "entropy": CalibrationMethod.Entropy}[method],
