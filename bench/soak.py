@@ -1,12 +1,12 @@
 """Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
 
-    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak]
+    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N]
 
 The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
 render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
 steps towards the drone in a 24 s cycle. Every second it samples the daemon's console status, the
 vehicle's truth and both processes' resident memory. At the end it reads the daemon's flight log and
-prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png):
+prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png, with the flight log as OUT/flight.mcap):
 
 - ticks, deadline misses, late inferences, and every supervisor transition (time, from, to, why);
 - the daemon process's CPU time over the flight, in % of one core (H.264 decoding included);
@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -56,6 +57,30 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
+def renice_tree(pid: int, nice: int) -> int:
+    """Set the niceness of every thread of process `pid` and of its descendants; returns how many threads."""
+    parent = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    tree, grew = {pid}, True
+    while grew:
+        more = {p for p, pp in parent.items() if pp in tree} - tree
+        tree |= more
+        grew = bool(more)
+    n = 0
+    for p in tree:
+        for task in Path(f"/proc/{p}/task").glob("[0-9]*"):
+            try:  # Linux: PRIO_PROCESS on a thread id sets that thread only
+                os.setpriority(os.PRIO_PROCESS, int(task.name), nice)
+                n += 1
+            except OSError:
+                continue
+    return n
+
+
 def percentiles(values) -> dict:
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
     if not len(v):
@@ -86,7 +111,7 @@ def growth_per_hour(samples: list[tuple[float, float]]) -> float | None:
     return float(np.polyfit(t, m, 1)[0] * 3600.0)
 
 
-def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> dict:
+def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehicle_nice: int | None = None) -> dict:
     vehicle = start_vehicle(protocol, tmp)
     folder = Path(policy)
     if (folder / "policy.toml").is_file():  # a policy folder anywhere (runs/perf/a1-int8), not a shipped name
@@ -96,6 +121,8 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> di
     samples = []  # (t, daemon MB, vehicle MB, distance error, azimuth error, state)
     try:
         take_off_and_engage(vehicle, daemon)
+        if vehicle_nice is not None:  # now: its camera server has started
+            print(f"  vehicle: {renice_tree(vehicle.process.proc.pid, vehicle_nice)} threads at nice {vehicle_nice}")
         start = daemon.status()
         t0 = time.monotonic()
         cpu0 = cpu_seconds(daemon.process.proc.pid)
@@ -118,6 +145,8 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> di
         daemon.process.stop()
         vehicle.process.stop()
     ticks, transitions = read_log(tmp / "flights")
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(sorted((tmp / "flights").glob("**/*.mcap"), key=lambda p: p.stat().st_mtime)[-1], out / "flight.mcap")
     engaged = [t for t in ticks if t["state"] == "engaged"]
     daemon_mb = [(s[0], s[1]) for s in samples]
     vehicle_mb = [(s[0], s[2]) for s in samples]
@@ -148,7 +177,6 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path) -> di
         "transitions": [{"time": t.get("time") - ticks[0]["time"], "from": t.get("source"), "to": t.get("target"),
                          "reason": t.get("reason")} for t in transitions],
     }
-    out.mkdir(parents=True, exist_ok=True)
     (out / "soak.json").write_text(to_json(report, indent=2) + "\n")
     (out / "soak.md").write_text(markdown(report))
     plot(samples, out / "soak.png", protocol)
@@ -216,11 +244,13 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=30.0)
     parser.add_argument("--policy", default="a1", help="a shipped policy's name, or a policy folder")
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
+    parser.add_argument("--vehicle-nice", type=int, help="niceness of the simulated vehicle (renderer, encoder) once "
+                        "flying; by default it inherits this process's, as the daemon does")
     args = parser.parse_args()
     if not (math.isfinite(args.minutes) and args.minutes > 0):
         parser.error("--minutes must be a positive number")
     with tempfile.TemporaryDirectory() as tmp:
-        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp))
+        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp), args.vehicle_nice)
     print(markdown(report))
     print(json.dumps({k: report[k] for k in ("ticks", "deadline_misses", "late_inferences")}))
 
