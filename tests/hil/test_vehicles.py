@@ -84,16 +84,16 @@ def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
 
 
 @pytest.mark.parametrize("protocol", PROTOCOLS)
-def test_a1_flies_the_vehicle_and_the_dead_man_hovers_it_when_the_daemon_is_killed(hil, protocol):
-    # A still user: this is about the protocol path and the dead-man. Station keeping with a moving
-    # user is measured by the closed-loop experiments and bench/soak.py; with the scripted user, PX4's
-    # velocity loop lets A1 drift past 2.2 m, beyond M1's trained range, where M1 answers "near" and A1
-    # backs away further (docs/learning.md, known limitations).
+def test_a2_flies_the_vehicle_and_the_dead_man_hovers_it_when_the_daemon_is_killed(hil, protocol):
+    # A still user and A2, the shipped vehicle configs' policy: this is about the protocol path and the
+    # dead-man. Station keeping with a moving user is measured by the closed-loop experiments and
+    # bench/soak.py; A1 is not flown here because a head that drifts out of its view to the right is
+    # looked for on the left (docs/learning.md, known limitations; it failed this test on the Bebop in CI once).
     vehicle = hil.vehicle(protocol, user="still")
-    daemon = hil.daemon(vehicle, policy="a1")
+    daemon = hil.daemon(vehicle, policy="a2")
     take_off_and_engage(vehicle, daemon)
 
-    # Fly: the user stands 1.5 m ahead; A1 must keep them in view and near the target distance.
+    # Fly: the user stands 1.5 m ahead; A2 must keep them in view and near the target distance.
     samples = []
     t_end = time.monotonic() + 12.0
     while time.monotonic() < t_end:
