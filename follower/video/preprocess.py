@@ -2,8 +2,13 @@
 training, evaluation and the daemon, so that what a model was trained on is what it sees in flight.
 
 INTER_AREA, because cameras deliver 640x480 to 856x480 and the policy sees 108x60: a 6-8x shrink that
-INTER_LINEAR aliases badly. It costs about 1.6 ms per 640x480 frame here (shared/notes/MEASURED.md),
-5% of a 30 Hz tick. Policy manifests record it as `resize = "area"`.
+INTER_LINEAR aliases badly. Policy manifests record it as `resize = "area"`.
+
+Area resampling is separable, and camera heights (480, 720, 1080) are whole multiples of the policy's
+60 rows. So the rows are summed first, in integers (exact), and OpenCV's area resize then runs on a
+picture 8x smaller, in float: 0.24 ms instead of 1.0 ms per 640x480 frame here (bench/preprocess.py).
+The result is OpenCV's direct INTER_AREA up to float rounding: at most 1 level apart, on at most
+0.03 % of the values. Other sizes take OpenCV's direct resize.
 """
 
 from __future__ import annotations
@@ -24,9 +29,34 @@ def preprocess(frame: np.ndarray, *, color: str = "bgr", resize: str = RESIZE) -
         raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} {frame.dtype}")
     if color not in ("bgr", "rgb"):
         raise ValueError(f"color must be 'bgr' or 'rgb', got {color!r}")
+    if resize not in _INTERPOLATION:
+        raise ValueError(f"resize must be one of {sorted(_INTERPOLATION)}, got {resize!r}")
     rows, cols, _ = IMAGE_SHAPE
     if frame.shape[:2] != (rows, cols):
-        frame = cv2.resize(frame, (cols, rows), interpolation=_INTERPOLATION[resize])
+        if resize == "area" and _rows_divide(frame.shape, rows, cols):
+            frame = _area_by_rows(frame, rows, cols)
+        else:
+            frame = cv2.resize(frame, (cols, rows), interpolation=_INTERPOLATION[resize])
     if color == "bgr":
         frame = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
     return np.ascontiguousarray(frame)
+
+
+def _rows_divide(shape, rows: int, cols: int) -> bool:
+    """The fast path's condition: a shrink (never a stretch, where INTER_AREA is not an average) whose
+    row factor is a whole number."""
+    height, width = shape[:2]
+    return height > rows and height % rows == 0 and width >= cols
+
+
+def _area_by_rows(frame: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    height, width, channels = frame.shape
+    k = height // rows
+    # Sums of k rows: exact in uint16 up to k = 257, in uint32 beyond.
+    summed = np.add.reduce(frame.reshape(rows, k, width * channels), axis=1,
+                           dtype=np.uint16 if k * 255 <= 0xFFFF else np.uint32)
+    summed = summed.astype(np.float32).reshape(rows, width, channels)
+    if width != cols:
+        summed = cv2.resize(summed, (cols, rows), interpolation=cv2.INTER_AREA)
+    # The mean of the k rows, rounded to the nearest level as OpenCV's own uint8 resize does.
+    return cv2.convertScaleAbs(summed, alpha=1.0 / k)
