@@ -1,6 +1,7 @@
 """The tick loop against the simulated world, on a virtual clock."""
 
 import asyncio
+import gc
 
 import numpy as np
 import pytest
@@ -178,3 +179,22 @@ def test_a_scripted_operator_engages_and_actions_after_the_flight_are_dropped(re
     daemon, *_ = build(renderer)
     with pytest.raises(RuntimeError, match="operator's own error"):
         asyncio.run(daemon.fly(1.0, [(0.2, broken)]))
+
+
+def test_a_garbage_collection_shows_in_the_next_tick_record(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+
+    def collect():
+        junk = [[] for _ in range(20000)]
+        for a, b in zip(junk, junk[1:]):  # cycles, so that the collection has work to do
+            a.append(b), b.append(a)
+        del junk
+        gc.collect(1)
+
+    asyncio.run(fly(daemon, clock, 1.0, [(0.5, collect)]))
+    collected = [r for r in records if r.gc_generation is not None]
+    forced = [r for r in collected if r.gc_generation == 1]
+    assert forced and forced[0].gc_ms > 0.0
+    assert 0.45 < forced[0].time - records[0].time < 0.6  # the tick after the script's action
+    assert all(r.gc_ms == 0.0 for r in records if r.gc_generation is None)
+    assert daemon._collector._callback not in gc.callbacks  # removed when the flight ended

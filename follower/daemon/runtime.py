@@ -25,6 +25,7 @@ from follower.core import fence as fence_mod
 from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
 from follower.daemon.clock import VirtualClock
+from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
 from follower.daemon.topics import FRAME, encode_tick_messages
 from follower.policy.base import Outputs, Policy
@@ -62,6 +63,8 @@ class TickRecord:
     vehicle_mode: str | None  # the vehicle's flight mode, as the link reports it
     late_ms: float  # how late the tick started after its deadline
     sent_time: float  # when the command (or nothing) went out, on the daemon's clock
+    gc_ms: float = 0.0  # time the garbage collector ran since the previous tick (it holds every thread)
+    gc_generation: int | None = None  # the highest generation it collected then, None: it did not run
 
     def as_dict(self) -> dict:
         return self.__dict__.copy()
@@ -114,6 +117,7 @@ class Daemon:
         self.last_frame = None  # the Frame the last tick used
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._busy: Future | None = None
+        self._collector = CollectorTimer()
         self._stop = asyncio.Event()
         # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
         self._wall_offset = time.time() - clock.now()
@@ -229,6 +233,7 @@ class Daemon:
         devices = [asyncio.ensure_future(self._device(d)) for d in (self.camera, self.link)]
         start = self.clock.now()
         k = 0
+        self._collector.start()
         try:
             while not self._stop.is_set():
                 slot = start + k * self.period
@@ -245,6 +250,7 @@ class Daemon:
                 await self.tick(now, late=max(0.0, now - slot))
                 k += 1
         finally:
+            self._collector.stop()
             self.shutdown()
             await self._stop_devices(devices)
         return self.stats
@@ -303,6 +309,7 @@ class Daemon:
             ),
         )
         command = self._act(decision, outputs, odo, now)
+        gc_ms, gc_generation = self._collector.take()
 
         record = TickRecord(
             tick=self.stats.ticks,
@@ -326,6 +333,8 @@ class Daemon:
             vehicle_mode=health.mode,
             late_ms=1000.0 * late,
             sent_time=self.clock.now(),
+            gc_ms=gc_ms,
+            gc_generation=gc_generation,
         )
         self._account(record, decision, frame)
         return record

@@ -53,6 +53,8 @@ TICK_SCHEMA = {
         "vehicle_mode": {"type": ["string", "null"], "description": "the vehicle's flight mode"},
         "late_ms": {"type": "number", "description": "how late the tick started after its deadline, ms"},
         "sent_time": {"type": "number", "description": "when the command (or nothing) went out"},
+        "gc_ms": {"type": "number", "description": "time the garbage collector ran since the previous tick, ms"},
+        "gc_generation": {"type": ["integer", "null"], "description": "the highest generation it collected"},
     },
     "additionalProperties": True,
 }
