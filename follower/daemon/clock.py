@@ -19,13 +19,26 @@ import itertools
 import time
 
 
+# The event loop wakes late: its timeout goes to epoll in whole milliseconds, rounded up, so a tick
+# woke 0.7 ms after its deadline at the median on an idle machine. sleep_until therefore lets the loop
+# sleep to this margin before t and sleeps the rest in the thread (nanosleep): 0.07 ms late at the
+# median (bench/wakeup.py). The loop's other tasks wait that long (under 2 ms) once per tick.
+WAKE_MARGIN_S = 0.002
+
+
 class MonotonicClock:
     def now(self) -> float:
         return time.monotonic()
 
     async def sleep_until(self, t: float) -> None:
-        delay = t - time.monotonic()
-        await asyncio.sleep(max(0.0, delay))
+        early = t - WAKE_MARGIN_S - time.monotonic()
+        if early > 0.0:
+            await asyncio.sleep(early)
+        else:
+            await asyncio.sleep(0)  # still a chance for the loop's other tasks
+        rest = t - time.monotonic()
+        if rest > 0.0:
+            time.sleep(rest)
 
     wait_until = sleep_until
 
