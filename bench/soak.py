@@ -1,6 +1,6 @@
 """Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
 
-    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N]
+    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N] [--busy]
 
 The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
 render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
@@ -15,7 +15,13 @@ prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png, with the flight 
   on this host's monotonic clock) as p50 / p99 / max;
 - memory: the daemon's and the vehicle's RSS at the start, the end and its peak, and the daemon's growth
   per hour fitted over the second half of the flight (after caches have warmed);
-- flight quality: the distance and azimuth errors of the user from the vehicle's truth.
+- flight quality: the distance and azimuth errors of the user from the vehicle's truth;
+- the garbage collector in the daemon (the flight log's gc_ms): collections per generation, median and longest;
+- every late inference and every tick that started over 5 ms late: when, its gc_ms, and which processes
+  threads of the daemon and the vehicle (and their children) ran most in the 0.2 s before it, and which
+  of the daemon's threads waited for a CPU (a 20 Hz sampler of /proc/.../schedstat).
+
+`--busy` adds the competing load: one process spinning on the last CPU at nice 0.
 """
 
 from __future__ import annotations
@@ -26,7 +32,9 @@ import math
 import os
 import shutil
 import sys
+import subprocess
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -81,6 +89,95 @@ def renice_tree(pid: int, nice: int) -> int:
     return n
 
 
+class CpuSampler(threading.Thread):
+    """Every `period` s, for each thread of the given processes and their children, its CPU time and its
+    time runnable but waiting for a CPU so far (/proc/.../schedstat, ns), and the whole machine's CPU
+    (/proc/stat): who ran, and who waited, when the daemon was late. Runs at nice 5."""
+
+    def __init__(self, pids: dict[str, int], period: float = 0.05) -> None:
+        super().__init__(daemon=True)
+        self.pids, self.period = pids, period
+        self.names: dict[str, int] = {"machine": 0}  # "process:pid/thread[tid]" -> column
+        self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (monotonic, on CPU s, waiting s)
+        self._halt = threading.Event()
+        self._tasks: list[tuple[str, Path]] = []
+
+    def _discover(self) -> None:
+        children: dict[int, list[int]] = {}
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                children.setdefault(int(stat.read_text().rsplit(")", 1)[1].split()[1]), []).append(int(stat.parent.name))
+            except (OSError, ValueError, IndexError):
+                continue
+        self._tasks = []
+        for label, pid in self.pids.items():
+            tree, todo = [], [pid]
+            while todo:
+                p = todo.pop()
+                tree.append(p)
+                todo += children.get(p, [])
+            for p in tree:
+                for task in Path(f"/proc/{p}/task").glob("[0-9]*"):
+                    try:
+                        name = (task / "comm").read_text().strip()
+                    except OSError:
+                        continue
+                    self._tasks.append((f"{label}:{p}/{name}[{task.name}]", task / "schedstat"))
+
+    def _sample(self) -> tuple[np.ndarray, np.ndarray]:
+        for name, _ in self._tasks:
+            self.names.setdefault(name, len(self.names))
+        on_cpu, waiting = np.full(len(self.names), np.nan), np.full(len(self.names), np.nan)
+        try:  # the machine: user + nice + system over all CPUs
+            fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+            on_cpu[0] = sum(map(int, fields[1:4])) / os.sysconf("SC_CLK_TCK")
+        except OSError:
+            pass
+        for name, path in self._tasks:
+            try:
+                ran, waited = path.read_text().split()[:2]
+            except (OSError, ValueError):
+                continue
+            on_cpu[self.names[name]], waiting[self.names[name]] = int(ran) / 1e9, int(waited) / 1e9
+        return on_cpu, waiting
+
+    def run(self) -> None:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 5)  # below the daemon and the vehicle
+        while not self._halt.wait(self.period):
+            if len(self.rows) % 100 == 0:  # threads come and go
+                self._discover()
+            self.rows.append((time.monotonic(), *self._sample()))
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join()
+
+    def around(self, t: float, window: float = 0.2, top: int = 4) -> dict:
+        """In the `window` s before monotonic time t (ms): the machine's CPU, the `top` threads by CPU,
+        and the daemon's threads by time spent waiting for a CPU."""
+        rows = [r for r in self.rows if t - window <= r[0] <= t + self.period]
+        if len(rows) < 2:
+            return {}
+        (_, cpu_a, wait_a), (_, cpu_b, wait_b) = rows[0], rows[-1]
+        n = min(len(cpu_a), len(cpu_b))
+        names = sorted(self.names, key=self.names.get)[:n]
+        cpu, wait = 1000.0 * (cpu_b[:n] - cpu_a[:n]), 1000.0 * (wait_b[:n] - wait_a[:n])
+        ran = sorted(((k, float(v)) for k, v in zip(names[1:], cpu[1:]) if v > 0.05), key=lambda kv: -kv[1])
+        waited = sorted(((k, float(v)) for k, v in zip(names[1:], wait[1:]) if k.startswith("daemon") and v > 0.05),
+                        key=lambda kv: -kv[1])
+        return {"machine_ms": float(cpu[0]), "ran_ms": ran[:top], "daemon_waited_ms": waited[:top]}
+
+
+def spin_on_last_cpu() -> subprocess.Popen:
+    last = max(os.sched_getaffinity(0))
+
+    def pin_at_nice_0():  # a competitor at the default priority, whatever this process runs at
+        os.sched_setaffinity(0, {last})
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
+
+
 def percentiles(values) -> dict:
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
     if not len(v):
@@ -111,7 +208,8 @@ def growth_per_hour(samples: list[tuple[float, float]]) -> float | None:
     return float(np.polyfit(t, m, 1)[0] * 3600.0)
 
 
-def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehicle_nice: int | None = None) -> dict:
+def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehicle_nice: int | None = None,
+         busy: bool = False) -> dict:
     vehicle = start_vehicle(protocol, tmp)
     folder = Path(policy)
     if (folder / "policy.toml").is_file():  # a policy folder anywhere (runs/perf/a1-int8), not a shipped name
@@ -119,8 +217,13 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
     else:
         daemon = start_daemon(vehicle, tmp, policy)
     samples = []  # (t, daemon MB, vehicle MB, distance error, azimuth error, state)
+    sampler = CpuSampler({"daemon": daemon.process.proc.pid, "vehicle": vehicle.process.proc.pid})
+    spinner = None
     try:
         take_off_and_engage(vehicle, daemon)
+        if busy:
+            spinner = spin_on_last_cpu()
+        sampler.start()
         if vehicle_nice is not None:  # now: its camera server has started
             print(f"  vehicle: {renice_tree(vehicle.process.proc.pid, vehicle_nice)} threads at nice {vehicle_nice}")
         start = daemon.status()
@@ -142,12 +245,19 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
         cpu = (cpu_seconds(daemon.process.proc.pid) or 0.0) - (cpu0 or 0.0)
         flown = time.monotonic() - t0
     finally:
+        if sampler.is_alive():
+            sampler.stop()
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
         daemon.process.stop()
         vehicle.process.stop()
     ticks, transitions = read_log(tmp / "flights")
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(sorted((tmp / "flights").glob("**/*.mcap"), key=lambda p: p.stat().st_mtime)[-1], out / "flight.mcap")
     engaged = [t for t in ticks if t["state"] == "engaged"]
+    collections = {g: [t["gc_ms"] for t in ticks if t.get("gc_generation") == g] for g in (0, 1, 2)}
+    stalls = [t for t in ticks if "output_late" in t["faults"] or t["late_ms"] > 5.0]
     daemon_mb = [(s[0], s[1]) for s in samples]
     vehicle_mb = [(s[0], s[2]) for s in samples]
     err = np.array([(s[3], s[4]) for s in samples if s[5] == "engaged"], dtype=float)
@@ -173,6 +283,12 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
         } if samples else {},
         "distance_error_m": percentiles(err[:, 0]) if len(err) else {"n": 0},
         "azimuth_error_deg": percentiles(np.degrees(err[:, 1])) if len(err) else {"n": 0},
+        "busy_competitor": busy,
+        "gc_ms": {f"generation {g}": percentiles(v) for g, v in collections.items()},
+        # Late inferences and late tick starts: when (from the first tick), and who was running just before.
+        "stalls": [{"time": t["time"] - ticks[0]["time"], "late_inference": "output_late" in t["faults"],
+                    "late_ms": t["late_ms"], "gc_ms": t.get("gc_ms"),
+                    "cpu_before": sampler.around(t["time"])} for t in stalls],
         # Transition times from the flight log's first tick (the daemon's clock is the host's monotonic one).
         "transitions": [{"time": t.get("time") - ticks[0]["time"], "from": t.get("source"), "to": t.get("target"),
                          "reason": t.get("reason")} for t in transitions],
@@ -212,6 +328,15 @@ def markdown(r: dict) -> str:
               f"| azimuth error p50 / p99 / max | {_p(r['azimuth_error_deg'], 'deg')} |", "",
               f"Supervisor transitions ({len(r['transitions'])}):", ""]
     lines += [f"- {t['time']:.2f} s: {t['from']} -> {t['to']} ({t['reason']})" for t in r["transitions"]]
+    lines += ["", "Garbage collections in the daemon (ms, from the flight log):", ""]
+    lines += [f"- {g}: {d['n']} collections" + (f", p50 {d['p50']:.2f}, max {d['max']:.2f}" if d["n"] else "")
+              for g, d in r["gc_ms"].items()]
+    lines += ["", f"Late inferences and ticks started over 5 ms late ({len(r['stalls'])}):", ""]
+    lines += [f"- {t['time']:.2f} s: {'late inference' if t['late_inference'] else 'late tick'}, tick {t['late_ms']:.1f} ms "
+              f"late, gc {t['gc_ms']:.2f} ms; in the 0.2 s before, the machine ran {t['cpu_before'].get('machine_ms', 0):.0f} ms; "
+              "on CPU: " + ", ".join(f"{k} {ms:.1f}" for k, ms in t["cpu_before"].get("ran_ms", []))
+              + "; daemon threads waiting for a CPU: " + ", ".join(f"{k} {ms:.1f}" for k, ms in t["cpu_before"].get("daemon_waited_ms", []))
+              for t in r["stalls"]]
     return "\n".join(lines) + "\n"
 
 
@@ -246,11 +371,12 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
     parser.add_argument("--vehicle-nice", type=int, help="niceness of the simulated vehicle (renderer, encoder) once "
                         "flying; by default it inherits this process's, as the daemon does")
+    parser.add_argument("--busy", action="store_true", help="a competing load: one process spinning on the last CPU")
     args = parser.parse_args()
     if not (math.isfinite(args.minutes) and args.minutes > 0):
         parser.error("--minutes must be a positive number")
     with tempfile.TemporaryDirectory() as tmp:
-        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp), args.vehicle_nice)
+        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp), args.vehicle_nice, args.busy)
     print(markdown(report))
     print(json.dumps({k: report[k] for k in ("ticks", "deadline_misses", "late_inferences")}))
 
