@@ -9,8 +9,9 @@ step on the same frame in turn, one iteration each round, so a change of load on
 them alike. PyTorch eager runs follower.learn.models with the weights read back from the fp32 ONNX file
 (the export folded two BatchNorms into their convolutions; those become identities), and its largest
 difference to ONNX is printed. Prints p50/p99 of the whole step and of the model alone, the ratios to
-PyTorch, and multiply-adds per frame over the model's p50 time as a fraction of one core's peak
-(fp32: 2 AVX-512 FMA ports x 16 lanes per cycle; int8: 2 VNNI ports x 64 per cycle; at --ghz).
+PyTorch, and multiply-adds per frame over the model's p50 time as a fraction of one core's peak at --ghz,
+from the CPU's flags (fp32: 2 FMA ports x 16 lanes with AVX-512, x 8 with AVX2; int8: 2 ports x 64 with
+AVX-512, x 32 with AVX2's vpmaddubsw).
 OpenCV, PyTorch and ONNX Runtime each get one thread.
 
 First, the session settings for the first policy's CNN, interleaved the same way at batch 1 and at the
@@ -38,7 +39,17 @@ from follower.policy.onnx import session as project_session
 from follower.policy.registry import load_policy
 from follower.video.preprocess import preprocess
 
-PEAK_MACS_PER_CYCLE = {"fp32": 32, "int8": 128}
+def peak_macs_per_cycle() -> dict[str, int]:
+    """One core's multiply-adds per cycle, fp32 and int8, from /proc/cpuinfo's flags (2 vector ports)."""
+    try:
+        flags = next((line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags")), [])
+    except OSError:
+        flags = []
+    wide = "avx512f" in flags  # 512-bit vectors: 16 fp32 lanes, 64 int8 products (VNNI or vpmaddubsw)
+    return {"fp32": 2 * (16 if wide else 8), "int8": 2 * (64 if wide else 32)}
+
+
+PEAK_MACS_PER_CYCLE = peak_macs_per_cycle()
 
 
 def torch_from_onnx(path, kind: str, pose_head: str = "cartesian") -> torch.nn.Module:
@@ -222,7 +233,8 @@ def main() -> None:
     frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     frame = np.ascontiguousarray(np.repeat(np.repeat(frame[::8, ::8], 8, 0), 8, 1))  # some spatial structure
     odom = np.array([0.3, -0.2], dtype=np.float32)
-    print(f"torch {torch.__version__}, onnxruntime {ort.__version__}, 1 thread, peak at {args.ghz} GHz; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; "
+    print(f"torch {torch.__version__}, onnxruntime {ort.__version__}, 1 thread, peak at {args.ghz} GHz "
+          f"({PEAK_MACS_PER_CYCLE['fp32']} fp32 / {PEAK_MACS_PER_CYCLE['int8']} int8 multiply-adds per cycle); load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; "
           f"{os.cpu_count()} CPUs")
     first = load_policy(args.policies[0]).manifest
     cnn = first.folder / first.models["m2" if "m2" in first.models else "m1"].file
