@@ -16,8 +16,8 @@ OpenCV, PyTorch and ONNX Runtime each get one thread.
 
 First, the session settings for the first policy's CNN, interleaved the same way at batch 1 and at the
 batch of offline evaluation (256): ORT's default (ORT_ENABLE_ALL, with the NCHWc layout transformer),
-the project's session (follower.policy.onnx.session: NCHWc off), and ORT_ENABLE_EXTENDED; and the same
-at batch 1 for the first int8 folder's CNN.
+ORT_ENABLE_ALL without it, ORT_ENABLE_EXTENDED, and the project's session (follower.policy.onnx.session,
+NCHWc off where the CPU has AVX-512); and the same at batch 1 for the first int8 folder's CNN.
 """
 
 from __future__ import annotations
@@ -35,17 +35,14 @@ from onnx import numpy_helper
 
 from follower.core.controller import control
 from follower.learn import models
+from follower.policy.onnx import DISABLED_OPTIMIZERS, cpu_flags
 from follower.policy.onnx import session as project_session
 from follower.policy.registry import load_policy
 from follower.video.preprocess import preprocess
 
 def peak_macs_per_cycle() -> dict[str, int]:
-    """One core's multiply-adds per cycle, fp32 and int8, from /proc/cpuinfo's flags (2 vector ports)."""
-    try:
-        flags = next((line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags")), [])
-    except OSError:
-        flags = []
-    wide = "avx512f" in flags  # 512-bit vectors: 16 fp32 lanes, 64 int8 products (VNNI or vpmaddubsw)
+    """One core's multiply-adds per cycle, fp32 and int8, from the CPU's flags (2 vector ports)."""
+    wide = "avx512f" in cpu_flags()  # 512-bit vectors: 16 fp32 lanes, 64 int8 products (VNNI or vpmaddubsw)
     return {"fp32": 2 * (16 if wide else 8), "int8": 2 * (64 if wide else 32)}
 
 
@@ -127,15 +124,17 @@ class TorchStep:
 
 def session_settings(path, batch: int, rounds: int) -> None:
     """p50/p99 of one run at `batch` for each session setting, interleaved."""
-    def plain(level=None):
+    def plain(level=None, disabled=()):
         o = ort.SessionOptions()
         o.intra_op_num_threads, o.inter_op_num_threads, o.log_severity_level = 1, 1, 3
         if level is not None:
             o.graph_optimization_level = level
-        return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"], disabled_optimizers=list(disabled))
 
-    sessions = {"ORT default (ALL, NCHWc on)": plain(), "project (ALL, NCHWc off)": project_session(path),
-                "ORT_ENABLE_EXTENDED": plain(ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)}
+    project = "NCHWc off" if DISABLED_OPTIMIZERS else "NCHWc on"
+    sessions = {"ORT default (ALL, NCHWc on)": plain(), "ALL, NCHWc off": plain(disabled=["NchwcTransformer"]),
+                "ORT_ENABLE_EXTENDED": plain(ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED),
+                f"project (this CPU: {project})": project_session(path)}
     rng = np.random.default_rng(1)
     feeds = {i.name: (rng.integers(0, 256, (batch, 60, 108, 3), dtype=np.uint8) if i.name == "image"
                       else rng.normal(size=(batch, *i.shape[1:])).astype(np.float32)) for i in plain().get_inputs()}

@@ -4,11 +4,12 @@ One intra-op thread and sequential execution: a single thread leaves the other c
 and the tick. ONNX Runtime releases the GIL while it computes, so a worker thread running `run` keeps
 the loop responsive.
 
-Every session in the project is made here (`session`), with ORT's NCHWc layout transformer switched off:
-it rewrites our ResNet-8's convolutions into blocked-layout kernels plus reorders that are much slower
-on these small feature maps (block3's 256-channel 4x7 convolutions most): M1 runs 1.6x faster without it
-at batch 1 and 1.2-1.6x at offline evaluation's batch 256 (bench/inference.py, BENCHMARKS.md). The rest
-of ORT_ENABLE_ALL stays on.
+Every session in the project is made here (`session`), with ORT_ENABLE_ALL, whose NCHWc layout
+transformer rewrites the convolutions into blocked-layout kernels plus reorders. Whether that pays
+depends on the CPU (bench/inference.py, BENCHMARKS.md): with AVX-512 (16-float blocks; an Intel Xeon)
+fp32 M1 ran 1.54x faster without it, at batch 1 and at offline evaluation's batch 256, and int8 the
+same either way; with AVX2 (8-float blocks; an AMD EPYC) it ran 1.31x faster with it, int8 1.07x. So
+it is switched off where the CPU has AVX-512 only.
 """
 
 from __future__ import annotations
@@ -26,7 +27,16 @@ class ModelError(Exception):
 _DTYPES = {"tensor(uint8)": np.uint8, "tensor(float)": np.float32, "tensor(double)": np.float64}
 
 
-DISABLED_OPTIMIZERS = ("NchwcTransformer",)
+def cpu_flags() -> frozenset[str]:
+    """This CPU's feature flags (/proc/cpuinfo; empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return frozenset(next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), []))
+    except OSError:
+        return frozenset()
+
+
+DISABLED_OPTIMIZERS = ("NchwcTransformer",) if "avx512f" in cpu_flags() else ()
 
 
 def session(path: str | Path, *, threads: int = 1) -> ort.InferenceSession:
