@@ -139,6 +139,17 @@ def test_r2_refuses_a_file_without_test_sessions_unless_split_all(tmp_path, caps
     assert "none.h5" in capsys.readouterr().err
 
 
+def test_r2_refuses_two_policies_of_one_approach_before_reading_any_frame(tmp_path, capsys):
+    from follower.learn.toydata import write_toy_dataset
+
+    data = write_toy_dataset(tmp_path / "toy.h5", sessions=2, frames=4)
+    argv = ["experiments", "r2", "--data", str(data), "--split", "all", "--policies",
+            str(POLICIES / "a1"), str(POLICIES / "a1-int8"), "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "both A1" in err and "one policy per approach" in err
+
+
 def test_demo_holds_the_user_as_well_as_the_closed_loop_experiment_says(demo, tmp_path):
     """Each approach's demo segment keeps its median errors within what the closed-loop experiment
     measures for the same policy flying the same scripted user (its 90th percentile)."""

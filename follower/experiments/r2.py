@@ -58,6 +58,12 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
     from follower.policy.registry import load_policy
 
     policies = [load_policy(p) for p in policy_dirs]
+    seen: dict[str, str] = {}
+    for folder, p in zip(policy_dirs, policies):  # results are kept per approach
+        if p.manifest.approach in seen:
+            raise ValueError(f"{folder} and {seen[p.manifest.approach]} are both {p.manifest.approach}: "
+                             "give one policy per approach (run the command again for the other)")
+        seen[p.manifest.approach] = str(folder)
     with Dataset(data) as ds:
         if split_name == "all":
             sessions = ds.sessions
