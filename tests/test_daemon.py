@@ -85,7 +85,7 @@ def test_nan_output_holds_and_latches_after_repeats(renderer):
     assert records[-1].state == "hold" and "operator" in records[-1].reason
 
 
-def test_late_inference_sends_hover(renderer):
+def test_late_inference_sends_hover(renderer, caplog):
     config = parse_config({"daemon": {"inference_deadline_ms": 25}, "policies": {"load": ["truth"], "active": "truth"}})
     daemon, flight, clock, link, records = build(renderer, config=config)
     daemon.policies["slow"] = SlowPolicy(flight, 0.06, "slow")  # deadline is 25 ms
@@ -95,6 +95,13 @@ def test_late_inference_sends_hover(renderer):
     assert slow and all(r.command in (None, [0.0, 0.0, 0.0, 0.0]) for r in slow)
     assert any("output_late" in r.faults for r in slow)
     assert daemon.stats.late_inferences >= len(slow) - 1
+    # The journal says how long a late step took and that it was not computing (SlowPolicy sleeps).
+    late = [r.getMessage() for r in caplog.records if "late step" in r.getMessage()]
+    assert late and late[0].startswith("late step 1 of policy slow:") and "(deadline 25 ms)" in late[0]
+    assert float(late[0].split("ms), ")[1].split(" ms of it computing")[0]) < 10.0
+    # On time, each record has the step's wall time and the inference thread's CPU time for it.
+    timed = [r for r in records if r.policy == "truth" and r.inference_ms is not None]
+    assert timed and all(0.0 <= r.inference_cpu_ms <= r.inference_ms + 1.0 for r in timed)
 
 
 def test_frozen_camera_holds_then_resumes_after_holdoff(renderer):
@@ -192,9 +199,10 @@ def test_a_garbage_collection_shows_in_the_next_tick_record(renderer):
         gc.collect(1)
 
     asyncio.run(fly(daemon, clock, 1.0, [(0.5, collect)]))
-    collected = [r for r in records if r.gc_generation is not None]
-    forced = [r for r in collected if r.gc_generation == 1]
-    assert forced and forced[0].gc_ms > 0.0
-    assert 0.45 < forced[0].time - records[0].time < 0.6  # the tick after the script's action
+    # The tick that followed the action (at 0.5 s) saw a collection of generation 1 or more (the junk
+    # may have set off an automatic one of generation 2 as well).
+    around = [r for r in records if 0.5 <= r.time - records[0].time < 0.5 + 1.5 / 30]
+    assert len(around) == 2
+    assert any(r.gc_generation is not None and r.gc_generation >= 1 and r.gc_ms > 0.0 for r in around)
     assert all(r.gc_ms == 0.0 for r in records if r.gc_generation is None)
     assert daemon._collector._callback not in gc.callbacks  # removed when the flight ended

@@ -59,6 +59,7 @@ class TickRecord:
     pose: list[float] | None  # the policy's estimated head pose (A1, A3)
     command: list[float] | None  # what was sent (fenced), None when nothing was sent
     inference_ms: float | None
+    inference_cpu_ms: float | None  # the inference thread's CPU time for it: far below inference_ms = it waited
     link: str  # the vehicle link's connection (connecting, connected, lost)
     vehicle_mode: str | None  # the vehicle's flight mode, as the link reports it
     late_ms: float  # how late the tick started after its deadline
@@ -76,6 +77,13 @@ class Stats:
     deadline_misses: int = 0  # ticks that started a full period late (their slot was skipped)
     late_inferences: int = 0
     per_policy_ticks: dict[str, int] = field(default_factory=dict)
+
+
+def _timed_step(policy: Policy, image, odom) -> tuple[Outputs, float]:
+    """The policy's step in the inference thread, with the CPU time that thread spent on it (s)."""
+    t0 = time.thread_time()
+    outputs = policy.step(image, odom)
+    return outputs, time.thread_time() - t0
 
 
 class Daemon:
@@ -117,6 +125,7 @@ class Daemon:
         self.last_frame = None  # the Frame the last tick used
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._busy: Future | None = None
+        self._late_steps = 0  # steps that missed the deadline (each one ends in _report_late_step)
         self._collector = CollectorTimer()
         self._stop = asyncio.Event()
         # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
@@ -287,11 +296,11 @@ class Daemon:
         position = odo.position if odo else None
         outside = bool(position is not None and np.all(np.isfinite(position)) and fence_mod.outside_margin(position, self.fence))
 
-        outputs, inference_ms, late_output = None, None, False
+        outputs, inference_ms, inference_cpu_ms, late_output = None, None, None, False
         inputs_usable = frame is not None and verdict is not None and not (verdict.black or verdict.corrupt)
         inputs_usable = inputs_usable and odo is not None and odo.is_finite
         if inputs_usable and self.supervisor.state in FLYING:
-            outputs, inference_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
+            outputs, inference_ms, inference_cpu_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
         finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
 
         decision: Decision = self.supervisor.step(
@@ -329,6 +338,7 @@ class Daemon:
             pose=outputs.pose.tolist() if outputs is not None and outputs.pose is not None else None,
             command=command,
             inference_ms=inference_ms,
+            inference_cpu_ms=inference_cpu_ms,
             link=health.connection.value,
             vehicle_mode=health.mode,
             late_ms=1000.0 * late,
@@ -339,25 +349,48 @@ class Daemon:
         self._account(record, decision, frame)
         return record
 
-    async def _infer(self, policy: Policy, image, odom) -> tuple[Outputs | None, float | None, bool]:
+    async def _infer(self, policy: Policy, image, odom) -> tuple[Outputs | None, float | None, float | None, bool]:
+        """(outputs, wall ms, the inference thread's CPU ms, late)."""
         if self._busy is not None and not self._busy.done():
             self.stats.late_inferences += 1
-            return None, None, True  # the thread is still on an earlier, late frame
+            return None, None, None, True  # the thread is still on an earlier, late frame
         t0 = time.perf_counter()
-        self._busy = self._executor.submit(policy.step, image, odom)
+        self._busy = self._executor.submit(_timed_step, policy, image, odom)
         try:
             # Waited for in the loop's thread: the worker's result wakes it directly, where awaiting the
             # future adds a self-pipe write, an epoll wake-up and a task switch (median hand-off 0.07 ms
             # against 0.17 ms, bench/loop.py). The tick has nothing else to do meanwhile, the wait ends
             # at the deadline, and the worker thread keeps a hung policy from holding the loop past it.
-            outputs = self._busy.result(timeout=self.deadline)
+            outputs, cpu_s = self._busy.result(timeout=self.deadline)
         except TimeoutError:
             self.stats.late_inferences += 1
-            return None, None, True
+            self._busy.add_done_callback(self._report_late_step(policy.name, t0))
+            return None, None, None, True
         except Exception as exc:  # a policy that raises is treated like one that returns NaN
             log.error("policy %s failed: %s", policy.name, exc)
-            return Outputs(np.full(4, np.nan)), None, False
-        return outputs, 1000.0 * (time.perf_counter() - t0), False
+            return Outputs(np.full(4, np.nan)), None, None, False
+        return outputs, 1000.0 * (time.perf_counter() - t0), 1000.0 * cpu_s, False
+
+    def _report_late_step(self, name: str, t0: float):
+        """A done-callback for a step that missed its deadline: one journal line with how long it took and
+        how much of that the thread computed (the first 5, then every 100th), so that an operator can
+        tell a slow model or machine from a starved one."""
+        self._late_steps += 1
+        count = self._late_steps
+
+        def report(future: Future) -> None:
+            if count > 5 and count % 100:
+                return
+            wall = 1000.0 * (time.perf_counter() - t0)
+            try:
+                _, cpu_s = future.result()
+                cpu = f"{1000.0 * cpu_s:.1f} ms of it computing"
+            except Exception as exc:  # noqa: BLE001 - the step failed after its deadline
+                cpu = f"then failed: {exc}"
+            log.warning("late step %d of policy %s: %.1f ms (deadline %.0f ms), %s",
+                        count, name, wall, 1000.0 * self.deadline, cpu)
+
+        return report
 
     def _act(self, decision: Decision, outputs: Outputs | None, odo, now: float) -> list[float] | None:
         if decision.output is Output.NOTHING:

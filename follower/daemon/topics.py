@@ -49,6 +49,8 @@ TICK_SCHEMA = {
         "faults": {"type": "array", "items": {"type": "string"}},
         "reason": {"type": "string"},
         "inference_ms": {"type": ["number", "null"]},
+        "inference_cpu_ms": {"type": ["number", "null"],
+                             "description": "the inference thread's CPU time for the step; far below inference_ms: it waited"},
         "link": {"type": "string", "description": "vehicle link: connecting, connected, lost"},
         "vehicle_mode": {"type": ["string", "null"], "description": "the vehicle's flight mode"},
         "late_ms": {"type": "number", "description": "how late the tick started after its deadline, ms"},
