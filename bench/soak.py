@@ -17,6 +17,7 @@ prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png, with the flight 
   per hour fitted over the second half of the flight (after caches have warmed);
 - flight quality: the distance and azimuth errors of the user from the vehicle's truth;
 - the garbage collector in the daemon (the flight log's gc_ms): collections per generation, median and longest;
+- the daemon's journal lines on its late steps (how long each took, how much of it computing);
 - every late inference and every tick that started over 5 ms late: when, its gc_ms, and which processes
   threads of the daemon and the vehicle (and their children) ran most in the 0.2 s before it, and which
   of the daemon's threads waited for a CPU (a 20 Hz sampler of /proc/.../schedstat).
@@ -97,7 +98,7 @@ class CpuSampler(threading.Thread):
     def __init__(self, pids: dict[str, int], period: float = 0.05) -> None:
         super().__init__(daemon=True)
         self.pids, self.period = pids, period
-        self.names: dict[str, int] = {"machine": 0}  # "process:pid/thread[tid]" -> column
+        self.names: dict[str, int] = {"machine": 0, "steal": 1}  # then "process:pid/thread[tid]" -> column
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (monotonic, on CPU s, waiting s)
         self._halt = threading.Event()
         self._tasks: list[tuple[str, Path]] = []
@@ -128,10 +129,11 @@ class CpuSampler(threading.Thread):
         for name, _ in self._tasks:
             self.names.setdefault(name, len(self.names))
         on_cpu, waiting = np.full(len(self.names), np.nan), np.full(len(self.names), np.nan)
-        try:  # the machine: user + nice + system over all CPUs
+        try:  # the machine: user + nice + system over all CPUs, and the time the hypervisor took (steal)
             fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
             on_cpu[0] = sum(map(int, fields[1:4])) / os.sysconf("SC_CLK_TCK")
-        except OSError:
+            on_cpu[1] = int(fields[8]) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
             pass
         for name, path in self._tasks:
             try:
@@ -162,10 +164,10 @@ class CpuSampler(threading.Thread):
         n = min(len(cpu_a), len(cpu_b))
         names = sorted(self.names, key=self.names.get)[:n]
         cpu, wait = 1000.0 * (cpu_b[:n] - cpu_a[:n]), 1000.0 * (wait_b[:n] - wait_a[:n])
-        ran = sorted(((k, float(v)) for k, v in zip(names[1:], cpu[1:]) if v > 0.05), key=lambda kv: -kv[1])
-        waited = sorted(((k, float(v)) for k, v in zip(names[1:], wait[1:]) if k.startswith("daemon") and v > 0.05),
+        ran = sorted(((k, float(v)) for k, v in zip(names[2:], cpu[2:]) if v > 0.05), key=lambda kv: -kv[1])
+        waited = sorted(((k, float(v)) for k, v in zip(names[2:], wait[2:]) if k.startswith("daemon") and v > 0.05),
                         key=lambda kv: -kv[1])
-        return {"machine_ms": float(cpu[0]), "ran_ms": ran[:top], "daemon_waited_ms": waited[:top]}
+        return {"machine_ms": float(cpu[0]), "steal_ms": float(cpu[1]), "ran_ms": ran[:top], "daemon_waited_ms": waited[:top]}
 
 
 def spin_on_last_cpu() -> subprocess.Popen:
@@ -252,6 +254,8 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
             spinner.wait()
         daemon.process.stop()
         vehicle.process.stop()
+    late_steps = [line.split("WARNING", 1)[-1].strip(" :") for line in daemon.process.log.read_text(errors="replace").splitlines()
+                  if "late step" in line]
     ticks, transitions = read_log(tmp / "flights")
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(sorted((tmp / "flights").glob("**/*.mcap"), key=lambda p: p.stat().st_mtime)[-1], out / "flight.mcap")
@@ -284,6 +288,7 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
         "distance_error_m": percentiles(err[:, 0]) if len(err) else {"n": 0},
         "azimuth_error_deg": percentiles(np.degrees(err[:, 1])) if len(err) else {"n": 0},
         "busy_competitor": busy,
+        "late_steps": late_steps,  # the daemon's journal lines: how long each late step took, how much computing
         "gc_ms": {f"generation {g}": percentiles(v) for g, v in collections.items()},
         # Late inferences and late tick starts: when (from the first tick), and who was running just before.
         "stalls": [{"time": t["time"] - ticks[0]["time"], "late_inference": "output_late" in t["faults"],
@@ -331,9 +336,11 @@ def markdown(r: dict) -> str:
     lines += ["", "Garbage collections in the daemon (ms, from the flight log):", ""]
     lines += [f"- {g}: {d['n']} collections" + (f", p50 {d['p50']:.2f}, max {d['max']:.2f}" if d["n"] else "")
               for g, d in r["gc_ms"].items()]
+    lines += ["", "The daemon's journal on its late steps:", ""] + [f"- {line}" for line in r["late_steps"] or ["(none)"]]
     lines += ["", f"Late inferences and ticks started over 5 ms late ({len(r['stalls'])}):", ""]
     lines += [f"- {t['time']:.2f} s: {'late inference' if t['late_inference'] else 'late tick'}, tick {t['late_ms']:.1f} ms "
-              f"late, gc {t['gc_ms']:.2f} ms; in the 0.2 s before, the machine ran {t['cpu_before'].get('machine_ms', 0):.0f} ms; "
+              f"late, gc {t['gc_ms']:.2f} ms; in the 0.2 s before, the machine ran {t['cpu_before'].get('machine_ms', 0):.0f} ms "
+              f"(hypervisor steal {t['cpu_before'].get('steal_ms', 0):.0f} ms); "
               "on CPU: " + ", ".join(f"{k} {ms:.1f}" for k, ms in t["cpu_before"].get("ran_ms", []))
               + "; daemon threads waiting for a CPU: " + ", ".join(f"{k} {ms:.1f}" for k, ms in t["cpu_before"].get("daemon_waited_ms", []))
               for t in r["stalls"]]
