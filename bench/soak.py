@@ -277,6 +277,7 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
         "engaged_fraction": float(np.mean([s[5] == "engaged" for s in samples])) if samples else 0.0,
         "tick_jitter_ms": percentiles(t["late_ms"] for t in ticks),  # start after the deadline
         "inference_ms": percentiles(t["inference_ms"] for t in engaged),
+        "inference_cpu_ms": percentiles(t.get("inference_cpu_ms") for t in engaged),  # the thread's CPU for it
         "frame_age_ms": percentiles(1000.0 * t["frame_age"] for t in engaged if t["frame_age"] is not None),
         "glass_to_command_ms": percentiles(1000.0 * (t["sent_time"] - t["frame_time"]) for t in engaged
                                            if t["command"] is not None and t["frame_time"] is not None),
@@ -321,6 +322,7 @@ def markdown(r: dict) -> str:
         f"| daemon CPU (whole process, H.264 decoding included) | {r['daemon_cpu_percent_of_one_core']:.1f} % of one core |",
         f"| tick jitter p50 / p99 / max | {_p(r['tick_jitter_ms'], 'ms')} |",
         f"| inference p50 / p99 / max | {_p(r['inference_ms'], 'ms')} |",
+        f"| of which the inference thread computing p50 / p99 / max | {_p(r['inference_cpu_ms'], 'ms')} |",
         f"| frame age at the tick p50 / p99 / max | {_p(r['frame_age_ms'], 'ms')} |",
         f"| glass to command p50 / p99 / max | {_p(r['glass_to_command_ms'], 'ms')} |",
     ]

@@ -8,8 +8,8 @@ Every session in the project is made here (`session`), with ORT_ENABLE_ALL, whos
 transformer rewrites the convolutions into blocked-layout kernels plus reorders. Whether that pays
 depends on the CPU (bench/inference.py, BENCHMARKS.md): with AVX-512 (16-float blocks; an Intel Xeon)
 fp32 M1 ran 1.54x faster without it, at batch 1 and at offline evaluation's batch 256, and int8 the
-same either way; with AVX2 (8-float blocks; an AMD EPYC) it ran 1.31x faster with it, int8 1.07x. So
-it is switched off where the CPU has AVX-512 only.
+same either way; with AVX2 (8-float blocks; an AMD EPYC) it ran 1.31x faster with it (1.38x at batch
+256), int8 1.04-1.07x. So it is switched off where the CPU has AVX-512 only.
 """
 
 from __future__ import annotations
