@@ -136,6 +136,17 @@ def fly(folder: Path, seconds: float, freeze: bool = True) -> None:
     gc.unfreeze()
 
 
+def spin_on_last_cpu() -> subprocess.Popen:
+    """The competing load: a process spinning on the last CPU at nice 0, whatever this process runs at."""
+    last = max(os.sched_getaffinity(0))
+
+    def pin_at_nice_0():
+        os.sched_setaffinity(0, {last})
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
+
+
 def handoff(folder: Path, rounds: int) -> None:
     policy = load_policy(folder)
     policy.warm_up()
@@ -180,14 +191,7 @@ def main() -> None:
     load = lambda: " ".join(f"{x:.2f}" for x in os.getloadavg())  # noqa: E731
     print(f"policy {args.policy}, {os.cpu_count()} CPUs, nice {os.getpriority(os.PRIO_PROCESS, 0)}, load average {load()}")
     for label, competing in (("no added load", False), ("one busy process on the last CPU", True)):
-        spinner = None
-        if competing:
-            last = max(os.sched_getaffinity(0))
-            def pin_at_nice_0():  # a competitor at the default priority, whatever this process runs at
-                os.sched_setaffinity(0, {last})
-                os.setpriority(os.PRIO_PROCESS, 0, 0)
-
-            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
+        spinner = spin_on_last_cpu() if competing else None
         try:
             print(f"\n{label} (load average {load()})")
             fly(args.policy, args.seconds, freeze=not args.no_freeze)

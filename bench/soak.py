@@ -18,7 +18,7 @@ prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png, with the flight 
 - flight quality: the distance and azimuth errors of the user from the vehicle's truth;
 - the garbage collector in the daemon (the flight log's gc_ms): collections per generation, median and longest;
 - the daemon's journal lines on its late steps (how long each took, how much of it computing);
-- every late inference and every tick that started over 5 ms late: when, its gc_ms, and which processes
+- every late inference and every tick that started over 5 ms late: when, its gc_ms, and which
   threads of the daemon and the vehicle (and their children) ran most in the 0.2 s before it, and which
   of the daemon's threads waited for a CPU (a 20 Hz sampler of /proc/.../schedstat).
 
@@ -33,7 +33,6 @@ import math
 import os
 import shutil
 import sys
-import subprocess
 import tempfile
 import threading
 import time
@@ -43,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from follower.core.jsonable import to_json  # noqa: E402
+from bench.loop import spin_on_last_cpu  # noqa: E402
 from follower.daemon.flightlog import read_flight  # noqa: E402
 from tests.hil.conftest import start_daemon, start_vehicle  # noqa: E402
 from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
@@ -66,21 +66,26 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
-def renice_tree(pid: int, nice: int) -> int:
-    """Set the niceness of every thread of process `pid` and of its descendants; returns how many threads."""
-    parent = {}
+def process_tree(pid: int) -> list[int]:
+    """Process `pid` and all its descendants (/proc)."""
+    children: dict[int, list[int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            parent[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            children.setdefault(int(stat.read_text().rsplit(")", 1)[1].split()[1]), []).append(int(stat.parent.name))
         except (OSError, ValueError, IndexError):
             continue
-    tree, grew = {pid}, True
-    while grew:
-        more = {p for p, pp in parent.items() if pp in tree} - tree
-        tree |= more
-        grew = bool(more)
+    tree, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        tree.append(p)
+        todo += children.get(p, [])
+    return tree
+
+
+def renice_tree(pid: int, nice: int) -> int:
+    """Set the niceness of every thread of process `pid` and of its descendants; returns how many threads."""
     n = 0
-    for p in tree:
+    for p in process_tree(pid):
         for task in Path(f"/proc/{p}/task").glob("[0-9]*"):
             try:  # Linux: PRIO_PROCESS on a thread id sets that thread only
                 os.setpriority(os.PRIO_PROCESS, int(task.name), nice)
@@ -104,20 +109,9 @@ class CpuSampler(threading.Thread):
         self._tasks: list[tuple[str, Path]] = []
 
     def _discover(self) -> None:
-        children: dict[int, list[int]] = {}
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                children.setdefault(int(stat.read_text().rsplit(")", 1)[1].split()[1]), []).append(int(stat.parent.name))
-            except (OSError, ValueError, IndexError):
-                continue
         self._tasks = []
         for label, pid in self.pids.items():
-            tree, todo = [], [pid]
-            while todo:
-                p = todo.pop()
-                tree.append(p)
-                todo += children.get(p, [])
-            for p in tree:
+            for p in process_tree(pid):
                 for task in Path(f"/proc/{p}/task").glob("[0-9]*"):
                     try:
                         name = (task / "comm").read_text().strip()
@@ -168,16 +162,6 @@ class CpuSampler(threading.Thread):
         waited = sorted(((k, float(v)) for k, v in zip(names[2:], wait[2:]) if k.startswith("daemon") and v > 0.05),
                         key=lambda kv: -kv[1])
         return {"machine_ms": float(cpu[0]), "steal_ms": float(cpu[1]), "ran_ms": ran[:top], "daemon_waited_ms": waited[:top]}
-
-
-def spin_on_last_cpu() -> subprocess.Popen:
-    last = max(os.sched_getaffinity(0))
-
-    def pin_at_nice_0():  # a competitor at the default priority, whatever this process runs at
-        os.sched_setaffinity(0, {last})
-        os.setpriority(os.PRIO_PROCESS, 0, 0)
-
-    return subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
 
 
 def percentiles(values) -> dict:
