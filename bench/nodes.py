@@ -19,18 +19,15 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from follower.policy.onnx import DISABLED_OPTIMIZERS
+from follower.policy.onnx import session as project_session
+from follower.policy.onnx import session_options
 
 
 def profile(path: Path, runs: int) -> dict[tuple[str, str], list[float]]:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3
+    options = session_options(threads=1)
     options.enable_profiling = True
     options.profile_file_prefix = str(Path(tempfile.gettempdir()) / f"follower-nodes-{os.getpid()}")
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
-                                   disabled_optimizers=list(DISABLED_OPTIMIZERS))
+    session = project_session(path, options=options)
     rng = np.random.default_rng(0)
     feeds = {}
     for i in session.get_inputs():

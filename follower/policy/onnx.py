@@ -39,14 +39,20 @@ def cpu_flags() -> frozenset[str]:
 DISABLED_OPTIMIZERS = ("NchwcTransformer",) if "avx512f" in cpu_flags() else ()
 
 
-def session(path: str | Path, *, threads: int = 1) -> ort.InferenceSession:
-    """An ONNX Runtime CPU session with the project's settings (raises what onnxruntime raises)."""
+def session_options(threads: int = 1) -> ort.SessionOptions:
+    """The project's session options (a benchmark may add to them, e.g. profiling)."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.log_severity_level = 3
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
+    return options
+
+
+def session(path: str | Path, *, threads: int = 1, options: ort.SessionOptions | None = None) -> ort.InferenceSession:
+    """An ONNX Runtime CPU session with the project's settings (`options`: session_options(threads) or
+    a benchmark's addition to them); raises what onnxruntime raises."""
+    return ort.InferenceSession(str(path), options or session_options(threads), providers=["CPUExecutionProvider"],
                                 disabled_optimizers=list(DISABLED_OPTIMIZERS))
 
 
