@@ -118,3 +118,14 @@ def test_step_equals_batch_and_checks_its_input(shipped):
             policy.step(images[0].astype(np.float32), odom[0])
         with pytest.raises(ValueError):
             policy.step(images[0][:, :100], odom[0])
+
+
+def test_the_nchwc_layout_is_kept_except_on_intel_avx512():
+    from follower.policy.onnx import DISABLED_OPTIMIZERS, cpu_flags, cpu_vendor, nchwc_pays
+
+    # the three CPUs measured (follower.policy.onnx's docstring) and one not measured, kept on
+    assert not nchwc_pays("GenuineIntel", frozenset({"avx2", "avx512f", "amx_tile"}))
+    assert nchwc_pays("AuthenticAMD", frozenset({"avx2", "avx512f", "avx512_vnni"}))
+    assert nchwc_pays("AuthenticAMD", frozenset({"avx2", "fma"}))
+    assert nchwc_pays("GenuineIntel", frozenset({"avx2"}))
+    assert ("NchwcTransformer" in DISABLED_OPTIMIZERS) == (not nchwc_pays(cpu_vendor(), cpu_flags()))

@@ -54,7 +54,8 @@ def test_the_int8_folder_is_a_policy_whose_manifest_says_int8_and_how_it_was_cal
     # auto: both range methods were tried on other training frames, and the closer one kept
     assert q.calibration.method in ("minmax", "percentile") and q.calibration.check_frames == 8
     tried = [float(m.group(2)) for line in lines if (m := re.search(r"m1 \((minmax|percentile)\): .* RMS difference (\S+)", line))]
-    assert len(tried) == 2 and q.calibration.rms_difference == pytest.approx(min(tried), abs=5e-4)  # printed to 3 places
+    # printed to 3 places, stored to 4: they differ by up to 5e-4 + 5e-5
+    assert len(tried) == 2 and q.calibration.rms_difference == pytest.approx(min(tried), abs=6e-4)
     assert "## Quantization" in (int8 / "README.md").read_text()
 
 

@@ -6,10 +6,11 @@ the loop responsive.
 
 Every session in the project is made here (`session`), with ORT_ENABLE_ALL, whose NCHWc layout
 transformer rewrites the convolutions into blocked-layout kernels plus reorders. Whether that pays
-depends on the CPU (bench/inference.py, BENCHMARKS.md): with AVX-512 (16-float blocks; an Intel Xeon)
-fp32 M1 ran 1.54x faster without it, at batch 1 and at offline evaluation's batch 256, and int8 the
-same either way; with AVX2 (8-float blocks; an AMD EPYC) it ran 1.31x faster with it (1.38x at batch
-256), int8 1.04-1.07x. So it is switched off where the CPU has AVX-512 only.
+depends on the CPU (bench/inference.py, BENCHMARKS.md), fp32 M1 at batch 1 with it against without:
+an Intel Xeon with AVX-512 ran 1.54x slower with it (also at offline evaluation's batch 256); an AMD
+EPYC with AVX2 ran 1.31x faster (1.38x at batch 256), and an AMD EPYC with AVX-512 1.39x faster (1.69x
+at batch 256). int8 changed by at most 1.07x either way. So it is switched off on Intel CPUs with
+AVX-512 only (`nchwc_pays`).
 """
 
 from __future__ import annotations
@@ -27,16 +28,31 @@ class ModelError(Exception):
 _DTYPES = {"tensor(uint8)": np.uint8, "tensor(float)": np.float32, "tensor(double)": np.float64}
 
 
-def cpu_flags() -> frozenset[str]:
-    """This CPU's feature flags (/proc/cpuinfo; empty where there is none)."""
+def _cpuinfo(key: str) -> str:
+    """The first value of `key` in /proc/cpuinfo ("" where there is none)."""
     try:
         with open("/proc/cpuinfo") as f:
-            return frozenset(next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), []))
+            return next((line.split(":", 1)[1].strip() for line in f if line.split(":", 1)[0].strip() == key), "")
     except OSError:
-        return frozenset()
+        return ""
 
 
-DISABLED_OPTIMIZERS = ("NchwcTransformer",) if "avx512f" in cpu_flags() else ()
+def cpu_flags() -> frozenset[str]:
+    """This CPU's feature flags (empty where /proc/cpuinfo has none)."""
+    return frozenset(_cpuinfo("flags").split())
+
+
+def cpu_vendor() -> str:
+    """"GenuineIntel", "AuthenticAMD", ... ("" where unknown)."""
+    return _cpuinfo("vendor_id")
+
+
+def nchwc_pays(vendor: str, flags: frozenset[str]) -> bool:
+    """Whether ORT's NCHWc layout makes the policies faster on this CPU (measured: module docstring)."""
+    return not (vendor == "GenuineIntel" and "avx512f" in flags)
+
+
+DISABLED_OPTIMIZERS = () if nchwc_pays(cpu_vendor(), cpu_flags()) else ("NchwcTransformer",)
 
 
 def session_options(threads: int = 1) -> ort.SessionOptions:
