@@ -7,7 +7,8 @@ For each policy, one step is what the daemon does with a camera frame: preproces
 (follower.video.preprocess), run the model(s), and controller C (A1) or M3 (A3). The variants run the same
 step on the same frame in turn, one iteration each round, so a change of load on this machine hits all of
 them alike. PyTorch eager runs follower.learn.models with the weights read back from the fp32 ONNX file
-(the export folded two BatchNorms into their convolutions; those become identities), and its largest
+(follower.learn.from_onnx.module_from_onnx: the BatchNorms the export folded into their convolutions
+become identities), and its largest
 difference to ONNX is printed. Prints p50/p99 of the whole step and of the model alone, the ratios to
 PyTorch, and multiply-adds per frame over the model's p50 time as a fraction of one core's peak at --ghz,
 from the CPU's flags (fp32: 2 FMA ports x 16 lanes with AVX-512, x 8 with AVX2; int8: 2 ports x 64 with
@@ -28,13 +29,11 @@ import time
 
 import cv2
 import numpy as np
-import onnx
 import onnxruntime as ort
 import torch
-from onnx import numpy_helper
 
 from follower.core.controller import control
-from follower.learn import models
+from follower.learn.from_onnx import module_from_onnx
 from follower.policy.onnx import DISABLED_OPTIMIZERS, cpu_flags
 from follower.policy.onnx import session as project_session
 from follower.policy.registry import load_policy
@@ -47,34 +46,6 @@ def peak_macs_per_cycle() -> dict[str, int]:
 
 
 PEAK_MACS_PER_CYCLE = peak_macs_per_cycle()
-
-
-def torch_from_onnx(path, kind: str, pose_head: str = "cartesian") -> torch.nn.Module:
-    """follower.learn.models' `kind` (with M1's `pose_head`) holding the weights of the exported ONNX file."""
-    graph = onnx.load(str(path)).graph
-    weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer}
-    model = models.build(kind, pose_head).eval()
-    modules = dict(model.named_modules())
-    loaded = set()
-    for node in graph.node:
-        if node.op_type not in ("Conv", "Gemm", "BatchNormalization"):
-            continue
-        name = node.name.strip("/").rsplit("/", 1)[0].replace("/", ".").replace("head.head.", "head.")
-        module = modules[name]
-        if node.op_type == "BatchNormalization":
-            for attr, i in (("weight", 1), ("bias", 2), ("running_mean", 3), ("running_var", 4)):
-                getattr(module, attr).data.copy_(weights[node.input[i]])
-        else:
-            module.weight.data.copy_(weights[node.input[1]])
-            module.bias.data.copy_(weights[node.input[2]])
-        loaded.add(name)
-    for name, module in modules.items():
-        if isinstance(module, torch.nn.BatchNorm2d) and name not in loaded:  # folded into the conv before it
-            module.weight.data.fill_(1.0)
-            module.bias.data.zero_()
-            module.running_mean.zero_()
-            module.running_var.fill_(1.0 - module.eps)
-    return model
 
 
 def multiply_adds(model: torch.nn.Module, *inputs) -> int:
@@ -104,7 +75,7 @@ class TorchStep:
         self.approach = policy.manifest.approach
         self.params = policy.controller_params()
         training = policy.manifest.provenance.training if policy.manifest.provenance else {}
-        self.nets = {role: torch_from_onnx(policy.folder / e.file, role,
+        self.nets = {role: module_from_onnx(policy.folder / e.file, role,
                                            getattr(training.get(role), "pose_head", None) or "cartesian")
                      for role, e in policy.manifest.models.items()}
 

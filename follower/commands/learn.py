@@ -33,7 +33,11 @@ def register(sub) -> None:
     p.add_argument("--pose-head", choices=["cartesian", "polar"], default="cartesian",
                    help="M1's outputs: x, y, z, theta (paper) or range, bearing, z, theta with a wrap-aware loss")
     p.add_argument("--init", type=InputDir(), default=None, metavar="RUN",
-                   help="start from the best weights of this finished run of the same model (a warm start)")
+                   help="start from the best weights of this finished run, or this policy folder's model, of "
+                        "the same kind (a warm start)")
+    p.add_argument("--pose-from", type=InputDir(), default=None, metavar="POLICY",
+                   help="m3: learn from this policy's M1 estimates on the data's images instead of the true "
+                        "poses (not the paper's); use data of users that M1 never saw")
     p.add_argument("--time-budget", type=Number(float, 0, 10080, "min", above=True), default=None, metavar="MIN",
                    help="stop before an epoch that would exceed MIN minutes of training in this folder")
     p.add_argument("--epochs-max", type=count(1, 100_000), default=200)
@@ -46,9 +50,9 @@ def register(sub) -> None:
     e = sub.add_parser("export", help="export trained runs to a policy folder (ONNX + policy.toml + model card)")
     e.add_argument("run", nargs="?", type=InputDir(), help="a run folder (its model decides the approach: m1 -> A1, m2 -> A2)")
     e.add_argument("--approach", choices=["A1", "A2", "A3"])
-    e.add_argument("--m1", type=InputDir(), help="run folder of M1 (A1, A3)")
-    e.add_argument("--m2", type=InputDir(), help="run folder of M2 (A2)")
-    e.add_argument("--m3", type=InputDir(), help="run folder of M3 (A3)")
+    e.add_argument("--m1", type=InputDir(), help="run folder of M1, or a policy folder holding one (A1, A3)")
+    e.add_argument("--m2", type=InputDir(), help="run folder of M2, or a policy folder holding one (A2)")
+    e.add_argument("--m3", type=InputDir(), help="run folder of M3, or a policy folder holding one (A3)")
     # "*": export replaces the folder whole, so an existing one (a policy or anything else) needs --force.
     e.add_argument("--out", required=True, type=OutputDir("*"), help="policy folder, e.g. policies/a1")
     add_force(e, "the --out folder")
@@ -89,12 +93,17 @@ def _train(args) -> int:
     from follower.learn.dataset import DatasetError
     from follower.learn.train import TrainConfig, TrainError, train
 
-    cfg = TrainConfig(
-        model=args.model, data=str(args.data), out=str(args.out), size=args.size, seed=args.seed, val_mode=args.val_mode,
-        val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment, pose_head=args.pose_head,
-        init=str(args.init) if args.init else None, time_budget_min=args.time_budget, epochs_max=args.epochs_max,
-        precision=args.precision, threads=args.threads,
-    )
+    try:
+        cfg = TrainConfig(
+            model=args.model, data=str(args.data), out=str(args.out), size=args.size, seed=args.seed,
+            val_mode=args.val_mode, val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment,
+            pose_head=args.pose_head, init=str(args.init) if args.init else None,
+            pose_from=str(args.pose_from) if args.pose_from else None, time_budget_min=args.time_budget,
+            epochs_max=args.epochs_max, precision=args.precision, threads=args.threads,
+        )
+    except TrainError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         from tqdm import tqdm
 

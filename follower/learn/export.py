@@ -87,6 +87,19 @@ def runs_from_args(approach: str | None, run: str | None, *, m1=None, m2=None, m
     return approach, {r: given[r] for r in needed}
 
 
+def check_pose_source(m3_record: dict, m1_record: dict, runs: dict) -> None:
+    """An M3 that learnt from one M1's estimates (train's pose_from) goes with that M1 and no other."""
+    wanted = m3_record["provenance"].get("pose_from_sha256")
+    if wanted is None:
+        return
+    have = m1_record.get("sha256")
+    if have != wanted:
+        got = f"{runs['m1']} (m1.onnx sha256 {have[:12]})" if have else f"the run {runs['m1']} (not exported yet)"
+        raise ExportError(f"{runs['m3']} learnt from the estimates of the M1 in {m3_record['provenance'].get('pose_from')} "
+                          f"(sha256 {wanted[:12]}), not {got}: export it with --m1 "
+                          f"{m3_record['provenance'].get('pose_from')}")
+
+
 def _quiet():
     """The dynamo exporter is chatty (torchvision absent, treespec deprecations); keep the export readable."""
     for name in ("torch.onnx", "torch._dynamo", "torch.export", "torch.fx"):
@@ -264,13 +277,17 @@ def export_policy(
     trained = {}
     for role, run in runs.items():
         try:
-            model, record = load_trained(run)
+            model, record = load_trained(run, role=role)
         except Exception as exc:
             raise ExportError(str(exc)) from None
         if record["kind"] != role:
             raise ExportError(f"{run} holds an {record['kind']} run, not {role}")
         trained[role] = (model, record)
-    datasets = {Path(r["provenance"]["dataset"]) for _, r in trained.values()}
+    if "m3" in trained:
+        check_pose_source(trained["m3"][1], trained["m1"][1], runs)
+    datasets = {Path(r["provenance"]["dataset"]) for _, r in trained.values() if r["provenance"].get("dataset")}
+    if data is None and not datasets:
+        raise ExportError("no dataset known for the parity check: give --data")
     data = Path(data) if data is not None else sorted(datasets)[0]
     data_sha = file_sha256(data)
     for role, (_, record) in trained.items():
@@ -286,7 +303,11 @@ def export_policy(
             frames = _sample_frames(ds, parity_frames)
             entries = {}
             for role, (model, record) in trained.items():
-                path = export_onnx(model, role, tmp / f"{role}.onnx")
+                path = tmp / f"{role}.onnx"
+                if "source" in record:  # from a policy folder: the very file it flies, byte for byte
+                    shutil.copyfile(record["source"], path)
+                else:
+                    export_onnx(model, role, path)
                 diff = parity(model, role, path, frames)
                 echo(f"{role}: ONNX Runtime vs PyTorch on {len(frames['image'])} real frames: max |diff| = {diff:.3g}")
                 if not diff <= tolerance:
@@ -400,6 +421,9 @@ def model_card(m: Manifest) -> str:
     if any(t.pose_head == "polar" for t in training):
         extra += (" M1 learnt range, bearing, z and theta (polar pose head, wrap-aware theta loss; not the paper's);"
                   " the graph turns them into x, y, z, theta.")
+    if any(t.pose_from for t in training):
+        extra += (" M3 learnt from the estimates of the M1 in " + ", ".join(f"`{t.pose_from}`" for t in training if t.pose_from)
+                  + " on users that M1 never saw, not from the true poses (not the paper's): what A3 feeds it in flight.")
     if any(t.init for t in training):
         extra += " Warm start: " + ", ".join(f"{r} from `{t.init}`" for r, t in m.provenance.training.items() if t.init) + "."
     lines += ["## Training", "",

@@ -9,7 +9,8 @@ Procedure (Mantegazza et al. 2019, and the authors' script):
 - horizontal flip with p = 0.5, which negates exactly y, theta (pose), vy (odometry), ay, wz (control);
 - optionally (`augment = "photometric"`, not the paper's) random exposure, contrast, white balance, gamma,
   saturation and noise per image;
-- M3 learns from the TRUE poses (at test time A3 feeds it M1's predictions);
+- M3 learns from the TRUE poses (at test time A3 feeds it M1's predictions), or optionally (`pose_from`,
+  not the paper's) from a given M1's estimates on the data's images, i.e. what A3 will really feed it;
 - optionally (`pose_head = "polar"`, not the paper's) M1 predicts range, bearing, z and theta, and its loss
   is |range error| + range * |bearing error| + |z error| + |theta error wrapped to [-pi, pi)|: the
   lateral error in metres without the range's share, and no 2 pi penalty for a head seen from behind;
@@ -87,7 +88,10 @@ class TrainConfig:
     flip_p: float = 0.5
     augment: str = "none"  # "photometric": see `photometric` (a deviation from the paper, off in its recipe)
     pose_head: str = "cartesian"  # M1's output encoding, models.POSE_HEADS ("polar": not the paper's)
-    init: str | None = None  # a run folder whose best weights this run starts from
+    init: str | None = None  # a run or policy folder whose best weights this run starts from
+    # M3 only: a policy folder with an M1 whose estimates, on this data's images, replace the true pose
+    # as M3's input (not the paper's: M3 then learns the control from what A3 will really see)
+    pose_from: str | None = None
     precision: str = "auto"  # "auto": PRECISION for the image models, fp32 for M3 (tiny; speed moot)
     channels_last: bool = CHANNELS_LAST
     threads: int | None = 2
@@ -100,6 +104,8 @@ class TrainConfig:
             raise TrainError(f"pose_head must be one of {models.POSE_HEADS}, got {self.pose_head!r}")
         if self.pose_head != "cartesian" and self.model != "m1":
             raise TrainError(f"pose_head {self.pose_head!r} applies to m1 only")
+        if self.pose_from is not None and self.model != "m3":
+            raise TrainError("pose_from applies to m3 only")
         if self.precision == "auto":
             self.precision = "fp32" if self.model == "m3" else PRECISION
 
@@ -243,6 +249,28 @@ def load_many(ds: Dataset, indexes: list[Index], keys: tuple[str, ...]) -> list[
             d[k] = torch.from_numpy(np.ascontiguousarray(a if k == "image" else a.astype(np.float32)))
         out.append(d)
     return out
+
+
+def estimated_poses(policy: str | Path, arrays: list[dict[str, torch.Tensor]], log) -> dict:
+    """Replace each dict's "pose" by the M1 of `policy` (a policy folder) on its "image", through ONNX
+    Runtime as the daemon runs it, and drop the images; returns the M1 file and its sha256."""
+    from follower.learn.from_onnx import onnx_pose_predictions
+    from follower.policy.base import PolicyError
+    from follower.policy.manifest import load_manifest
+
+    try:
+        manifest = load_manifest(policy)
+    except PolicyError as exc:
+        raise TrainError(f"pose_from: {exc}") from None
+    if "m1" not in manifest.models:
+        raise TrainError(f"pose_from: {policy} ({manifest.approach}) has no M1")
+    path = Path(policy) / manifest.models["m1"].file
+    t0 = time.perf_counter()
+    for a in arrays:
+        a["pose"] = torch.from_numpy(onnx_pose_predictions(path, a.pop("image").numpy()))
+    log(f"pose input: M1 of {policy} ({manifest.models['m1'].sha256[:12]}) on {sum(len(a['pose']) for a in arrays)} "
+        f"frames in {time.perf_counter() - t0:.0f} s")
+    return {"source": str(path), "sha256": manifest.models["m1"].sha256}
 
 
 def load_arrays(ds: Dataset, index: Index, keys: tuple[str, ...]) -> dict[str, torch.Tensor]:
@@ -404,20 +432,28 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
                    seed=cfg.split_seed)
         train_index = subsample(sp.train, cfg.size, cfg.seed)
-        keys = tuple(INPUTS[kind]) + (TARGET[kind],)
+        keys = tuple(INPUTS[kind]) + (TARGET[kind],) + (("image",) if cfg.pose_from else ())
         keys = tuple(dict.fromkeys(keys))
         t0 = time.perf_counter()
         train_arrays, val_arrays = load_many(ds, [train_index, sp.val], keys)
         load_s = time.perf_counter() - t0
+    pose_source = None
+    if cfg.pose_from:
+        pose_source = estimated_poses(cfg.pose_from, [train_arrays, val_arrays], log)
     n_train, n_val = len(train_arrays[TARGET[kind]]), len(val_arrays[TARGET[kind]])
 
     if state is None:
         torch.manual_seed(cfg.seed)  # the initial weights follow the seed
     model = models.build(kind, cfg.pose_head)
     if state is None and cfg.init:
-        warm, record = load_trained(cfg.init)
+        warm, record = load_trained(cfg.init, role=kind)
         if record["kind"] != kind:
             raise TrainError(f"--init {cfg.init} holds {record['kind']}, not {kind}")
+        if getattr(warm, "folded_batchnorms", None):  # weights read back from a policy's ONNX file
+            from follower.learn.from_onnx import unfold_batchnorms
+
+            sample = train_arrays["image"][:256]
+            unfold_batchnorms(warm, *([sample] if kind == "m1" else [sample, train_arrays["odom"][:256]]))
         model.load_state_dict(warm.state_dict())
     if cfg.channels_last and kind != "m3":
         model = model.to(memory_format=torch.channels_last)
@@ -438,6 +474,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             "train_seconds": 0.0,
             "stopped_early": False,
             "dataset_sha256": file_sha256(cfg.data),
+            "pose_from_sha256": pose_source["sha256"] if pose_source else None,
             "started": _now(),
         }
         log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
@@ -448,6 +485,9 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         if digest != state["dataset_sha256"]:
             raise TrainError(f"{cfg.data} changed since the run in {out} started (sha256 {digest[:12]}, was "
                              f"{state['dataset_sha256'][:12]}); use another --out")
+        if pose_source and state.get("pose_from_sha256") != pose_source["sha256"]:
+            raise TrainError(f"{cfg.pose_from}'s M1 changed since the run in {out} started (sha256 "
+                             f"{pose_source['sha256'][:12]}); use another --out")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -541,6 +581,8 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "augment": cfg.augment,
         "pose_head": cfg.pose_head,
         "init": cfg.init,
+        "pose_from": cfg.pose_from,
+        "pose_from_sha256": state.get("pose_from_sha256"),
         "epochs": state["epoch"],
         "best_epoch": state["best_epoch"],
         "best_val_loss": state["best_val"],
@@ -559,8 +601,18 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
                        state["train_seconds"], state["history"])
 
 
-def load_trained(run_dir: str | Path) -> tuple[torch.nn.Module, dict]:
-    """The best model of a finished run (eval mode, float32, contiguous) and its model.pt record."""
+def load_trained(run_dir: str | Path, role: str | None = None) -> tuple[torch.nn.Module, dict]:
+    """The best model of a finished run (eval mode, float32, contiguous) and its model.pt record.
+
+    `run_dir` may also be a policy folder: its `role` model comes back from the ONNX file, with a record
+    of the same shape (follower.learn.from_onnx.load_from_policy)."""
+    from follower.learn.from_onnx import is_policy_folder, load_from_policy
+
+    if is_policy_folder(run_dir):
+        try:
+            return load_from_policy(run_dir, role)
+        except Exception as exc:  # PolicyError, a wrong role, an int8 model
+            raise TrainError(str(exc)) from None
     path = Path(run_dir) / MODEL_FILE
     if not path.exists():
         raise TrainError(f"{path}: no such file (has `follower train` finished in {run_dir}?)")
