@@ -38,6 +38,8 @@ def register(sub) -> None:
     p.add_argument("--pose-from", type=InputDir(), default=None, metavar="POLICY",
                    help="m3: learn from this policy's M1 estimates on the data's images instead of the true "
                         "poses (not the paper's); use data of users that M1 never saw")
+    p.add_argument("--lr", type=Number(float, 0, 1, above=True), default=1e-3,
+                   help="Adam's initial learning rate (the paper's 1e-3; lower for a warm start)")
     p.add_argument("--time-budget", type=Number(float, 0, 10080, "min", above=True), default=None, metavar="MIN",
                    help="stop before an epoch that would exceed MIN minutes of training in this folder")
     p.add_argument("--epochs-max", type=count(1, 100_000), default=200)
@@ -99,7 +101,7 @@ def _train(args) -> int:
             val_mode=args.val_mode, val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment,
             pose_head=args.pose_head, init=str(args.init) if args.init else None,
             pose_from=str(args.pose_from) if args.pose_from else None, time_budget_min=args.time_budget,
-            epochs_max=args.epochs_max, precision=args.precision, threads=args.threads,
+            epochs_max=args.epochs_max, precision=args.precision, threads=args.threads, lr=args.lr,
         )
     except TrainError as exc:
         print(f"error: {exc}", file=sys.stderr)

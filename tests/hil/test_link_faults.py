@@ -261,8 +261,13 @@ def test_the_proxy_impairs_each_direction_counts_and_stops_by_itself():
 def test_blackhole_both_ways_for_2s_holds_then_resumes_only_after_the_holdoff(hil, proxied):
     # A still user: ArduCopter flies the last attitude target for the whole blackhole (GUID_TIMEOUT 3 s),
     # and after a command to chase a moving user that drift can end outside the fence's margin, where
-    # the daemon rightly waits for an operator instead of resuming (seen 1 run in 3).
+    # the daemon rightly waits for an operator instead of resuming.
     vehicle, proxy, daemon, watch = fly(hil, proxied, "ardupilot", user="still")
+    # Cut the link once the vehicle holds its place: the target it flies blind for 2 s is then near a
+    # hover (cut mid-correction on a slow machine, it drifted out of the margin 1 run in 2).
+    still = watch.run(8.0, until=lambda s: s[1]["state"] == "engaged" and settled(s[2])
+                      and math.hypot(*s[2]["velocity"][:2]) < 0.15)
+    assert still, "the vehicle never held its place in front of the still user"
     received_before = vehicle.state()["received"].get("SET_ATTITUDE_TARGET", 0)
     onset = time.monotonic()
     proxy.set("both", blackhole=True)
