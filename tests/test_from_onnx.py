@@ -91,6 +91,10 @@ def test_a_run_can_start_from_a_policy_folder(shipped, tmp_path):
         return T.load_trained(out)[1]["provenance"]["best_val_loss"]
 
     from_run, from_policy = first_val_loss(root / "m1-0"), first_val_loss(root / "a1-0")
+    # the policy's file is recorded: the folder may hold another model by the time anyone asks
+    provenance = T.load_trained(tmp_path / "a1-0")[1]["provenance"]
+    assert provenance["init_sha256"] == load_manifest(root / "a1-0").models["m1"].sha256
+    assert T.load_trained(tmp_path / "m1-0")[1]["provenance"]["init_sha256"] is None
     fresh = T.train(T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "fresh"), epochs_max=1, batch_size=16,
                                   pose_head="polar", seed=7, lr=1e-9), **QUIET).best_val
     # The same start up to the BatchNorm statistics (a toy run's are far from converged; measured here

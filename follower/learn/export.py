@@ -425,7 +425,9 @@ def model_card(m: Manifest) -> str:
         extra += (" M3 learnt from the estimates of the M1 in " + ", ".join(f"`{t.pose_from}`" for t in training if t.pose_from)
                   + " on users that M1 never saw, not from the true poses (not the paper's): what A3 feeds it in flight.")
     if any(t.init for t in training):
-        extra += " Warm start: " + ", ".join(f"{r} from `{t.init}`" for r, t in m.provenance.training.items() if t.init) + "."
+        extra += " Warm start: " + ", ".join(
+            f"{r} from `{t.init}`" + (f" (sha256 `{t.init_sha256[:12]}`)" if t.init_sha256 else "")
+            for r, t in m.provenance.training.items() if t.init) + "."
     lines += ["## Training", "",
               "Summed per-output MAE, Adam 1e-3, batch 64, LR x0.316 after 5 epochs without improvement, early "
               "stopping after 10, at most 200 epochs, horizontal flip p=0.5 (negating y, theta, vy, ay, wz), L2 1e-4 "

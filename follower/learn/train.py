@@ -445,8 +445,10 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
     if state is None:
         torch.manual_seed(cfg.seed)  # the initial weights follow the seed
     model = models.build(kind, cfg.pose_head)
+    init_sha256 = None  # of the policy's ONNX file, when the warm start is a policy folder (it may be replaced)
     if state is None and cfg.init:
         warm, record = load_trained(cfg.init, role=kind)
+        init_sha256 = record.get("sha256")
         if record["kind"] != kind:
             raise TrainError(f"--init {cfg.init} holds {record['kind']}, not {kind}")
         if getattr(warm, "folded_batchnorms", None):  # weights read back from a policy's ONNX file
@@ -475,6 +477,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             "stopped_early": False,
             "dataset_sha256": file_sha256(cfg.data),
             "pose_from_sha256": pose_source["sha256"] if pose_source else None,
+            "init_sha256": init_sha256,
             "started": _now(),
         }
         log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
@@ -581,6 +584,7 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "augment": cfg.augment,
         "pose_head": cfg.pose_head,
         "init": cfg.init,
+        "init_sha256": state.get("init_sha256"),
         "pose_from": cfg.pose_from,
         "pose_from_sha256": state.get("pose_from_sha256"),
         "epochs": state["epoch"],
