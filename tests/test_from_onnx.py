@@ -95,6 +95,10 @@ def test_a_run_can_start_from_a_policy_folder(shipped, tmp_path):
     provenance = T.load_trained(tmp_path / "a1-0")[1]["provenance"]
     assert provenance["init_sha256"] == load_manifest(root / "a1-0").models["m1"].sha256
     assert T.load_trained(tmp_path / "m1-0")[1]["provenance"]["init_sha256"] is None
+    manifest = E.export_policy("A1", {"m1": tmp_path / "a1-0"}, tmp_path / "warm", metrics=False, echo=lambda line: None)
+    assert manifest.provenance.training["m1"].lr == 1e-9
+    card = (tmp_path / "warm" / "README.md").read_text()
+    assert "Initial learning rate m1 1e-09 instead of 1e-3" in card and f"from `{root / 'a1-0'}` (sha256" in card
     fresh = T.train(T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "fresh"), epochs_max=1, batch_size=16,
                                   pose_head="polar", seed=7, lr=1e-9), **QUIET).best_val
     # The same start up to the BatchNorm statistics (a toy run's are far from converged; measured here

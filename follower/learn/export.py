@@ -247,7 +247,8 @@ def _io_entry(kind: str, path: Path, parameters: int) -> ModelEntry:
 
 
 def _training_provenance(record: dict) -> TrainingProvenance:
-    p = record["provenance"]
+    # lr: a run's config holds it (runs before 2026-12-21 did not copy it into their provenance)
+    p = {"lr": record.get("config", {}).get("lr"), **record["provenance"]}
     keys = TrainingProvenance.model_fields
     return TrainingProvenance(**{k: v for k, v in p.items() if k in keys})
 
@@ -428,6 +429,9 @@ def model_card(m: Manifest) -> str:
         extra += " Warm start: " + ", ".join(
             f"{r} from `{t.init}`" + (f" (sha256 `{t.init_sha256[:12]}`)" if t.init_sha256 else "")
             for r, t in m.provenance.training.items() if t.init) + "."
+    rates = {r: t.lr for r, t in m.provenance.training.items() if t.lr is not None and t.lr != 1e-3} if m.provenance else {}
+    if rates:
+        extra += " Initial learning rate " + ", ".join(f"{r} {v:g}" for r, v in rates.items()) + " instead of 1e-3."
     lines += ["## Training", "",
               "Summed per-output MAE, Adam 1e-3, batch 64, LR x0.316 after 5 epochs without improvement, early "
               "stopping after 10, at most 200 epochs, horizontal flip p=0.5 (negating y, theta, vy, ay, wz), L2 1e-4 "

@@ -585,6 +585,7 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "pose_head": cfg.pose_head,
         "init": cfg.init,
         "init_sha256": state.get("init_sha256"),
+        "lr": cfg.lr,
         "pose_from": cfg.pose_from,
         "pose_from_sha256": state.get("pose_from_sha256"),
         "epochs": state["epoch"],

@@ -157,6 +157,7 @@ class TrainingProvenance(_Model):
     pose_head: str | None = None  # M1's output encoding while training (follower.learn.models.POSE_HEADS)
     init: str | None = None  # the run (or policy folder) whose weights training started from
     init_sha256: str | None = None  # that policy's model file, which a later export may replace
+    lr: float | None = None  # Adam's initial learning rate
     pose_from: str | None = None  # M3: the policy whose M1 estimates were its pose input (else true poses)
     pose_from_sha256: str | None = None  # that M1's ONNX file
     stop_reason: str | None = None
