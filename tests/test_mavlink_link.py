@@ -15,6 +15,7 @@ import pytest
 from pymavlink.quaternion import Quaternion
 
 from follower.config import MavlinkLink as MavlinkConfig
+from follower.config import SupervisorSection
 from follower.links.mavlink import frames
 from follower.links.mavlink.autopilots import PX4, ArduPilotCopter, Sequence, VehicleState
 from follower.links.mavlink.codec import Codec, mavlink
@@ -628,7 +629,12 @@ def test_ardupilot_flight():
         h = link.health(now())
         assert h.connection.value == "connected" and h.accepts_commands
         assert now() - link.latest().received < 0.1
-        assert len(set(times_seen)) > 0.8 * min(len(times_seen), 30 * lasted)  # odometry flowed throughout
+        # Odometry flowed throughout: it never went stale for the supervisor, and most of the vehicle's
+        # 30 Hz came through (a slow 2-core machine saw 19 of 26 in 0.86 s).
+        received_at = sorted(set(times_seen))
+        gaps = np.diff([began, *received_at, began + lasted])
+        assert gaps.max() < SupervisorSection().odometry_max_age_ms / 1000.0, gaps
+        assert len(received_at) > 0.5 * min(len(times_seen), 30 * lasted)
         assert h.detail["codec"]["dropped"] >= 8_000, h.detail["codec"]
         hovers = received(vehicle.truth(), "SET_ATTITUDE_TARGET")  # the dead-man's, while we were quiet
         await until(lambda: received(vehicle.truth(), "SET_ATTITUDE_TARGET") > hovers, 1.0, "our replies at the vehicle")
