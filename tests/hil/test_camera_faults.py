@@ -63,7 +63,9 @@ class Recorder:
         self.vehicle = vehicle
         self.console = ConsoleClient(daemon.console.endpoint, timeout=2.0)
         self.setpoints: dict[float, tuple[bool, int]] = {}  # vehicle time -> (hover, setpoints counted)
-        self.status: list[tuple[float, str, tuple[str, ...]]] = []  # (our clock, state, faults)
+        # (our clock at the reply, state, faults, our clock at the request): the state held at some
+        # moment between the two, and a loaded machine can make that span long
+        self.status: list[tuple[float, str, tuple[str, ...], float]] = []
         self.offset = float("inf")  # our clock minus the vehicle's (an upper bound, tight to a few ms)
         self.errors: list[str] = []
         self._stop = threading.Event()
@@ -86,12 +88,13 @@ class Recorder:
 
     def _daemon_loop(self):
         while not self._stop.is_set():
+            asked = time.monotonic()
             try:
                 st = self.console.request({"cmd": "status"})
             except Exception as exc:  # a timeout: recorded, the test decides
                 self.errors.append(repr(exc))
                 continue
-            self.status.append((time.monotonic(), st["state"], tuple(st["faults"])))
+            self.status.append((time.monotonic(), st["state"], tuple(st["faults"]), asked))
             time.sleep(0.01)
 
     def stop(self):
@@ -169,7 +172,7 @@ def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
 
         # HOLD must come within the frame limit: fail fast (with what the vehicle got) if it does not.
         def held():
-            return any(state == "hold" for t, state, _ in list(recorder.status) if t > since)
+            return any(state == "hold" for t, state, _, _ in list(recorder.status) if t > since)
         deadline = since + FRAME_MAX_AGE + HOVER_MARGIN + 0.5
         while time.monotonic() < deadline and not held():
             time.sleep(0.02)
@@ -200,8 +203,10 @@ def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
     held = setpoints[first_hover:resume]  # all hover, by construction: the question is how long it lasted
 
     # Status during the hold: HOLD with the fault, and when the video came back (no faults any more).
-    during = [(recorder.to_vehicle(t), state, faults) for t, state, faults in recorder.status
-              if t_hover + CLOCK_SLACK <= recorder.to_vehicle(t) < t_resume - CLOCK_SLACK]
+    # Only statuses asked and answered inside the hold: a reply that came back late may describe the
+    # moment before it (seen on a fresh clone's first HIL flight).
+    during = [(recorder.to_vehicle(t), state, faults) for t, state, faults, asked in recorder.status
+              if t_hover + CLOCK_SLACK <= recorder.to_vehicle(asked) and recorder.to_vehicle(t) < t_resume - CLOCK_SLACK]
     assert during, f"{fault}: no daemon status sampled during the hold"
     assert all(state == "hold" for _, state, _ in during), \
         f"{fault}: the daemon said {sorted({s for _, s, _ in during})} while the vehicle hovered"
