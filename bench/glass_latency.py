@@ -103,7 +103,7 @@ def network(path: str, seconds: float, policy: str, tmp: Path) -> tuple[list, in
         time.sleep(seconds)
         end = time.monotonic()
         video = daemon.status()["video"]
-        receives = [t for t, name in vehicle.truth.commands() if name == COMMAND_NAMES[protocol] and start <= t <= end]
+        receives = [t for t, name, _ in vehicle.truth.commands() if name == COMMAND_NAMES[protocol] and start <= t <= end]
     finally:
         daemon.process.stop()  # SIGTERM: the flight log is closed
         vehicle.process.stop()

@@ -709,6 +709,14 @@ def test_ardupilot_process_over_udp_streams_flies_and_obeys_the_pilot():
         assert truth["velocity"][2] > 0.8 and truth["mode"] == "GUIDED_NOGPS" and truth["armed"]
         assert truth["received"]["SET_ATTITUDE_TARGET"] >= 20 and truth["malformed"] >= 1
         assert truth["setpoint"]["type_mask"] == 7 and truth["setpoint"]["thrust"] == pytest.approx(0.75)
+        # The side channel's log holds every setpoint with its fields, on our clock; `since` cuts it.
+        log = vehicle.truth.commands()
+        assert len(log) == truth["received"]["SET_ATTITUDE_TARGET"]
+        assert all(name == "SET_ATTITUDE_TARGET" and f["thrust"] == pytest.approx(0.75) for _, name, f in log)
+        assert log[0][0] > t_end - 2.0 and log[-1][0] <= time.monotonic() and np.all(np.diff([t for t, _, _ in log]) >= 0)
+        assert vehicle.truth.commands(since=log[-6][0]) == log[-5:]
+        bad = vehicle.truth.request({"cmd": "commands", "since": "yesterday"})
+        assert not bad["ok"] and "since" in bad["error"]
 
         ok = vehicle.truth.pilot("LOITER")
         assert ok["ok"], ok

@@ -7,7 +7,9 @@ policy's commands streaming. For each fault, from the vehicle's side: within the
 (150 ms, measured from the render time each frame carries) plus a margin it receives only hover
 setpoints (ArduPilot: a level attitude target with thrust 0.5; Bebop: PCMD with flag 0),
 until the video has been back for the hold-off (500 ms); the daemon's status meanwhile says HOLD with
-the fault. The measured figures are printed (pytest -s) and kept in FIGURES.
+the fault. What the vehicle received comes from its own log of every command (the side channel's
+"commands"), so a loaded machine cannot make the test miss one. The measured figures are printed
+(pytest -s) and kept in FIGURES.
 """
 
 from __future__ import annotations
@@ -29,62 +31,50 @@ HOLDOFF = 0.500  # s: supervisor.holdoff_ms
 # one tick (33 ms), the link, and this test's bracket of the injection time (up to 60 ms, counted
 # against the daemon), on a 2-core machine shared with other tests (one flat-grey run took 387 ms).
 HOVER_MARGIN = 0.250
-RESUME_SLACK = 0.060  # s: the status poll's granularity and the clock-offset estimate, in both directions
+RESUME_SLACK = 0.060  # s: the status poll's granularity, in both directions
 RESUME_LATE = 0.400  # s: how much later than the hold-off the vehicle may see the policy again
-CLOCK_SLACK = 0.020  # s: our estimate of the vehicle's clock (the status samples' times on it)
-MIN_COVERAGE = 0.7  # of the setpoints received during the hold, the share this test saw (and checked)
+# s: a command's way from the daemon's tick to the vehicle's log (loopback, then the vehicle's event
+# loop, which a loaded machine can delay): a status answered this long before the vehicle logged the
+# policy's first command again may already say ENGAGED
+RECEIVE_SLACK = 0.050
+MAX_GAP = 0.250  # s: the longest the vehicle may go without a setpoint during the hold (the dead-man is 0.5 s)
 
 FIGURES: dict[str, dict] = {}
 
-
-def is_hover(setpoint: dict | None) -> bool:
-    """ArduPilot's hover from the daemon: SET_ATTITUDE_TARGET, zero roll and pitch, thrust 0.5 (hold
-    altitude). The policy's commands are never exactly level with exactly zero climb."""
-    if not setpoint or setpoint.get("type") != "SET_ATTITUDE_TARGET":
-        return False
-    q = setpoint["q"]
-    return abs(q[1]) < 1e-6 and abs(q[2]) < 1e-6 and abs(setpoint["thrust"] - 0.5) < 1e-6
+# The movement command each vehicle logs; the daemon's hover and the policy's commands both are one.
+MOVEMENT = {"ardupilot": "SET_ATTITUDE_TARGET", "bebop": "ardrone3.Piloting.PCMD"}
 
 
-def last_setpoint(s: dict) -> tuple[float | None, bool, int]:
-    """(vehicle time, hover?, count) of the last movement command the vehicle received. The Bebop's
-    hover from the daemon is PCMD flag 0; the policy's commands always carry flag 1."""
-    if "bebop" in s:
-        b = s["bebop"]
-        return b["last_pcmd_time"], bool(b["last_pcmd"] and b["last_pcmd"]["flag"] == 0), b["pcmd_count"]
-    return s["setpoint_time"], is_hover(s["setpoint"]), s["received"].get("SET_ATTITUDE_TARGET", 0)
+def is_hover(name: str, fields: dict) -> bool:
+    """The daemon's hover as the vehicle received it. ArduPilot: SET_ATTITUDE_TARGET, zero roll and
+    pitch, thrust 0.5 (hold altitude); the policy's commands are never exactly level with exactly zero
+    climb. Bebop: PCMD with flag 0; the policy's commands always carry flag 1."""
+    if name == "ardrone3.Piloting.PCMD":
+        return fields["flag"] == 0
+    q = fields["q"]
+    return abs(q[1]) < 1e-6 and abs(q[2]) < 1e-6 and abs(fields["thrust"] - 0.5) < 1e-6
+
+
+def setpoints(vehicle, since: float) -> list[tuple[float, bool]]:
+    """(our clock at receipt, hover?) of every movement command the vehicle received after `since`,
+    from the vehicle's own log: nothing is missed, however loaded the machine."""
+    name = MOVEMENT[vehicle.protocol]
+    return [(t, is_hover(n, f)) for t, n, f in vehicle.truth.commands(since=since) if n == name]
 
 
 class Recorder:
-    """Samples, each in a thread of its own until stop(): the vehicle's last setpoint (as fast as its
-    side channel answers, about 50 Hz, against setpoints at 30 Hz) and the daemon's status."""
+    """The daemon's status, sampled in a thread of its own until stop() (the vehicle keeps its own log
+    of what it received: see setpoints())."""
 
-    def __init__(self, vehicle, daemon):
-        self.vehicle = vehicle
+    def __init__(self, daemon):
         self.console = ConsoleClient(daemon.console.endpoint, timeout=2.0)
-        self.setpoints: dict[float, tuple[bool, int]] = {}  # vehicle time -> (hover, setpoints counted)
         # (our clock at the reply, state, faults, our clock at the request): the state held at some
         # moment between the two, and a loaded machine can make that span long
         self.status: list[tuple[float, str, tuple[str, ...], float]] = []
-        self.offset = float("inf")  # our clock minus the vehicle's (an upper bound, tight to a few ms)
         self.errors: list[str] = []
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._vehicle_loop, daemon=True),
-                         threading.Thread(target=self._daemon_loop, daemon=True)]
-        for t in self._threads:
-            t.start()
-
-    def _vehicle_loop(self):
-        while not self._stop.is_set():
-            try:
-                s = self.vehicle.state()
-            except TimeoutError as exc:
-                self.errors.append(str(exc))
-                continue
-            self.offset = min(self.offset, time.monotonic() - s["t"])
-            at, hover, count = last_setpoint(s)
-            if at is not None:
-                self.setpoints.setdefault(at, (hover, count))
+        self._thread = threading.Thread(target=self._daemon_loop, daemon=True)
+        self._thread.start()
 
     def _daemon_loop(self):
         while not self._stop.is_set():
@@ -99,12 +89,8 @@ class Recorder:
 
     def stop(self):
         self._stop.set()
-        for t in self._threads:
-            t.join(5.0)
+        self._thread.join(5.0)
         self.console.close()
-
-    def to_vehicle(self, t: float) -> float:
-        return t - self.offset
 
 
 @pytest.fixture(scope="module")
@@ -137,16 +123,18 @@ def fly(tmp_path_factory, request, protocol: str):
             print(f"{name}: " + ", ".join(f"{k} {v}" for k, v in f.items()))
 
 
-def engaged_and_moving(vehicle, daemon, recorder: Recorder, seconds: float = 1.0) -> None:
+def engaged_and_moving(vehicle, daemon, seconds: float = 1.0) -> None:
     """ENGAGED (engaging again if needed), then the policy's commands reach the vehicle for `seconds`:
     the check below can tell them from a hover."""
     if daemon.status()["state"] != "engaged":
         wait_for(lambda: daemon.request("engage")["ok"], 10, "engage to be accepted")
         wait_for(lambda: daemon.status()["state"] == "engaged", 5, "the daemon to engage")
-    start = vehicle.state()["t"]
+    start = time.monotonic()
     time.sleep(seconds)
-    moving = [t for t, (hover, _) in list(recorder.setpoints.items()) if t > start and not hover]
-    assert len(moving) >= 10, f"only {len(moving)} policy setpoints in {seconds:g} s before the fault"
+    received = setpoints(vehicle, start)
+    moving = sum(1 for _, hover in received if not hover)
+    assert moving >= 10, (f"only {moving} policy setpoints (of {len(received)}) in {seconds:g} s before the fault; "
+                          f"the daemon: {daemon.status()['reason']}")
 
 
 # (fault, its arguments, the supervisor fault the daemon must report)
@@ -162,24 +150,23 @@ CASES = {
 # these pass and the marker must go.
 def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
     vehicle, daemon = flying
-    recorder = Recorder(vehicle, daemon)
+    recorder = Recorder(daemon)
     try:
-        engaged_and_moving(vehicle, daemon, recorder)
-        t_pre, since = vehicle.state()["t"], time.monotonic()  # the fault starts after these
+        engaged_and_moving(vehicle, daemon)
+        t_pre = time.monotonic()  # the fault starts after this
         reply = vehicle.truth.fault("camera", fault, **args)
-        t_post = vehicle.state()["t"]  # ... and before this
+        t_post = time.monotonic()  # ... and before this
         assert reply["ok"], reply
 
         # HOLD must come within the frame limit: fail fast (with what the vehicle got) if it does not.
         def held():
-            return any(state == "hold" for t, state, _, _ in list(recorder.status) if t > since)
-        deadline = since + FRAME_MAX_AGE + HOVER_MARGIN + 0.5
+            return any(state == "hold" for t, state, _, _ in list(recorder.status) if t > t_pre)
+        deadline = t_pre + FRAME_MAX_AGE + HOVER_MARGIN + 0.5
         while time.monotonic() < deadline and not held():
             time.sleep(0.02)
         if not held():
-            time.sleep(max(0.0, since + args["seconds"] - time.monotonic()))  # let the fault end first
-            moving = sum(1 for t, (hover, _) in list(recorder.setpoints.items())
-                         if t_pre + 0.3 < t < t_pre + args["seconds"] and not hover)
+            time.sleep(max(0.0, t_pre + args["seconds"] - time.monotonic()))  # let the fault end first
+            moving = sum(1 for t, hover in setpoints(vehicle, t_pre + 0.3) if t < t_pre + args["seconds"] and not hover)
             message = (f"{fault} {args}: the daemon did not hold; the vehicle received {moving} policy "
                        f"setpoints from 0.3 s into the fault to its end")
             print(f"\n{message}")
@@ -193,23 +180,24 @@ def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
         recorder.stop()
     assert not recorder.errors, recorder.errors[:3]
 
-    setpoints = sorted((t, hover, n) for t, (hover, n) in recorder.setpoints.items() if t > t_pre)
-    first_hover = next((i for i, (_, hover, _) in enumerate(setpoints) if hover), None)
+    received = setpoints(vehicle, t_pre)
+    first_hover = next((i for i, (_, hover) in enumerate(received) if hover), None)
     assert first_hover is not None, f"{fault}: the vehicle never received a hover"
-    t_hover = setpoints[first_hover][0]
-    resume = next((i for i in range(first_hover, len(setpoints)) if not setpoints[i][1]), None)
+    t_hover = received[first_hover][0]
+    resume = next((i for i in range(first_hover, len(received)) if not received[i][1]), None)
     assert resume is not None, f"{fault}: the vehicle never received the policy's commands again"
-    t_resume = setpoints[resume][0]
-    held = setpoints[first_hover:resume]  # all hover, by construction: the question is how long it lasted
+    t_resume = received[resume][0]
+    hold = [t for t, _ in received[first_hover:resume + 1]]  # hovers, then the policy's first command
 
     # Status during the hold: HOLD with the fault, and when the video came back (no faults any more).
-    # Only statuses asked and answered inside the hold: a reply that came back late may describe the
-    # moment before it (seen on a fresh clone's first HIL flight).
-    during = [(recorder.to_vehicle(t), state, faults) for t, state, faults, asked in recorder.status
-              if t_hover + CLOCK_SLACK <= recorder.to_vehicle(asked) and recorder.to_vehicle(t) < t_resume - CLOCK_SLACK]
+    # Only statuses asked after the vehicle received the first hover and answered before the policy's
+    # first command again could have reached it.
+    during = [(t, state, faults) for t, state, faults, asked in recorder.status
+              if t_hover <= asked and t < t_resume - RECEIVE_SLACK]
     assert during, f"{fault}: no daemon status sampled during the hold"
     assert all(state == "hold" for _, state, _ in during), \
-        f"{fault}: the daemon said {sorted({s for _, s, _ in during})} while the vehicle hovered"
+        f"{fault}: the daemon said {sorted({s for _, s, _ in during})} while the vehicle hovered: " + ", ".join(
+            f"{state} {1000 * (t - t_hover):.0f} ms into it" for t, state, _ in during if state != "hold")
     assert any(expected in faults for _, _, faults in during), \
         f"{fault}: the daemon never reported {expected} (saw {sorted({f for _, _, fs in during for f in fs})})"
     faulted = [t for t, _, faults in during if faults]
@@ -224,8 +212,7 @@ def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
         "video_back_after_end_ms": round(1000 * (clear - (t_pre + seconds))),
         "resume_after_video_ms": round(1000 * (t_resume - clear)),
         "resume_after_end_ms": round(1000 * (t_resume - (t_pre + seconds))),
-        # Setpoints this test saw during the hold, over those the vehicle counted (SET_ATTITUDE_TARGET).
-        "coverage": round(len(held) / (held[-1][2] - held[0][2] + 1), 2),
+        "max_gap_ms": round(1000 * max(b - a for a, b in zip(hold, hold[1:]))),  # the hover kept streaming
     }
     FIGURES[f"{vehicle.protocol} " + (fault if fault != "corrupt" else f"corrupt-{args['kind']}")] = figures
     print(f"\n{fault} {args}: {figures}")
@@ -236,7 +223,7 @@ def fly_through(flying, fault: str, args: dict, expected: str) -> dict:
         f"{fault}: the policy flew {figures['resume_after_end_ms']} ms after the end"
     assert HOLDOFF - RESUME_SLACK <= t_resume - clear <= HOLDOFF + RESUME_LATE, \
         f"{fault}: resumed {figures['resume_after_video_ms']} ms after the video came back"
-    assert figures["coverage"] >= MIN_COVERAGE, f"{fault}: saw only {figures['coverage']:.0%} of the hold's setpoints"
+    assert figures["max_gap_ms"] <= 1000 * MAX_GAP, f"{fault}: the vehicle went {figures['max_gap_ms']} ms without a setpoint"
     return figures
 
 

@@ -10,7 +10,6 @@ tests send nothing beyond this machine.
 from __future__ import annotations
 
 import socket
-import time
 import tomllib
 
 import numpy as np
@@ -20,7 +19,8 @@ from follower.config import load_config
 from follower.daemon.console import ConsoleClient, ConsoleTimeout
 from follower.sim.vehicles.world import TruthClient
 from tests.hil.conftest import FOLLOWER, ROOT, Daemon, Process, Vehicle, free_port, wait_for, write_config
-from tests.hil.test_vehicles import take_off_and_engage
+from tests.hil.test_vehicles import fly_engaged, take_off_and_engage
+from tests.sockets import port_is_free
 
 pytestmark = pytest.mark.slow
 
@@ -32,10 +32,16 @@ def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
     if protocol == "bebop":
         listen = f"127.0.0.1:{config.link.discovery_port}"
         camera = ["--camera-port", str(free_port(socket.SOCK_DGRAM)), "--sdp", config.video.url]
+        fixed = [(config.link.discovery_port, socket.SOCK_STREAM), (config.link.d2c_port, socket.SOCK_DGRAM)]
     else:
         _, host, port = config.link.address.split(":")
         listen = f"udpout:{host}:{port}"  # the daemon listens (udpin): the vehicle sends to it, as SITL's --out
         camera = ["--camera-port", config.video.url.split(":")[2].split("/")[0]]
+        fixed = [(int(camera[1]), socket.SOCK_STREAM), (int(port), socket.SOCK_DGRAM)]
+    # The shipped configs' ports are fixed, and any client socket of an earlier test may hold one as its
+    # ephemeral port for a while (one CI run: "Address already in use" on the Bebop's 44444).
+    for port_number, kind in fixed:
+        wait_for(lambda: port_is_free(port_number, kind), 30, f"port {port_number} of configs/{config_path.stem}.toml to be free")
     vehicle = Process(f"vehicle-{protocol}", FOLLOWER + ["sim", "vehicle", "--protocol", protocol, "--listen", listen,
                                                          "--truth", truth, *camera], tmp_path)
     vehicle.wait_line("ready", timeout=60)
@@ -47,13 +53,13 @@ def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
 def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, protocol, tmp_path):
     """The README's walkthrough: the vehicle, `follower run --config configs/NAME.toml`, then the operator's
     take-off, guided and engage; the vehicle (its truth, not the daemon's account) follows the user."""
-    path = ROOT / "configs" / f"{name}.toml"
+    data = tomllib.loads((ROOT / "configs" / f"{name}.toml").read_text())
+    data.setdefault("log", {})["dir"] = str(tmp_path / "flights")  # not the checkout's runs/flights
     if name == "bebop":
-        data = tomllib.loads(path.read_text())
         data["link"].update(host="127.0.0.1", discovery_port=free_port())
         data["link"]["d2c_port"] = free_port()
         data["video"]["url"] = str(tmp_path / "bebop.sdp")  # written by the simulated Bebop
-        path = write_config(tmp_path / "bebop.toml", data)
+    path = write_config(tmp_path / f"{name}.toml", data)
     config = load_config(path)
     truth = f"tcp://127.0.0.1:{free_port()}"
     process = vehicle_for(path, tmp_path, protocol, truth)
@@ -75,11 +81,7 @@ def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, 
             vehicle = Vehicle(protocol, process, TruthClient(truth), {}, {})
             daemon = Daemon(daemon_process, console, path)
             take_off_and_engage(vehicle, daemon)
-            errors = []
-            for _ in range(40):  # 4 s of flight
-                errors.append(vehicle.state()["errors"]["distance"])
-                time.sleep(0.1)
-            assert daemon.status()["state"] == "engaged"
+            errors = [t["errors"]["distance"] for t in fly_engaged(vehicle, daemon, 4.0)]
             assert np.median(errors) < 0.6, f"median distance error {np.median(errors):.2f} m"
     finally:
         daemon_process.stop()

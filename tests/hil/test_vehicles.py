@@ -56,6 +56,30 @@ def take_off_and_engage(vehicle, daemon) -> None:
     wait_for(lambda: daemon.status()["state"] == "engaged", 5, "the daemon to engage")
 
 
+ENGAGED_SHARE = 0.9  # of the status samples in a flight; the rest may be holds that resume by themselves
+
+
+def fly_engaged(vehicle, daemon, seconds: float) -> list[dict]:
+    """Fly for `seconds` and return the vehicle's truth at 10 Hz. The daemon must say ENGAGED in at least
+    ENGAGED_SHARE of the status samples taken beside them, and be ENGAGED at the end: a passing fault
+    on a loaded machine (a late frame or inference) may hold it for a hold-off, but it resumes on its
+    own (a fault that needs the operator, such as the fence's margin, fails here), and the failure
+    names what held it."""
+    truths, states = [], []
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        truths.append(vehicle.state())
+        status = daemon.status()
+        states.append((status["state"], status["reason"]))
+        time.sleep(0.1)
+    holds = sorted({reason for state, reason in states if state != "engaged"})
+    engaged = sum(state == "engaged" for state, _ in states) / len(states)
+    assert engaged >= ENGAGED_SHARE, f"engaged in {engaged:.0%} of the flight; held for: {holds}"
+    wait_for(lambda: daemon.status()["state"] == "engaged", 2.0,
+             f"the daemon to be engaged again at the end (held for: {holds})")
+    return truths
+
+
 @pytest.mark.parametrize("protocol", PROTOCOLS)
 def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
     vehicle = hil.vehicle(protocol)
@@ -94,14 +118,8 @@ def test_a2_flies_the_vehicle_and_the_dead_man_hovers_it_when_the_daemon_is_kill
     take_off_and_engage(vehicle, daemon)
 
     # Fly: the user stands 1.5 m ahead; A2 must keep them in view and near the target distance.
-    samples = []
-    t_end = time.monotonic() + 12.0
-    while time.monotonic() < t_end:
-        truth = vehicle.state()
-        samples.append((truth["errors"]["distance"], truth["errors"]["azimuth"]))
-        time.sleep(0.1)
-    errors = np.array(samples)
-    assert daemon.status()["state"] == "engaged"
+    truths = fly_engaged(vehicle, daemon, 12.0)
+    errors = np.array([(t["errors"]["distance"], t["errors"]["azimuth"]) for t in truths])
     assert np.median(errors[:, 0]) < 0.6, f"median distance error {np.median(errors[:, 0]):.2f} m"
     assert np.percentile(errors[:, 1], 90) < math.radians(35), "the user left the middle of the view"
     before = vehicle.state()
@@ -241,7 +259,7 @@ def test_a_console_flood_of_garbage_leaves_the_commands_streaming(hil):
     finally:
         context.term()
     t1 = time.monotonic()
-    received = [t for t, _ in vehicle.truth.commands() if t0 <= t <= t1]
+    received = [t for t, _, _ in vehicle.truth.commands() if t0 <= t <= t1]
     gaps = np.diff(received)
     assert answered == sent and t1 - t0 > 1.0
     assert len(received) >= 27 * (t1 - t0), f"{len(received)} commands in {t1 - t0:.1f} s of flood"

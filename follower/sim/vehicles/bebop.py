@@ -257,7 +257,7 @@ class SimBebop:
         self._received[name] += 1
         if name == "ardrone3.Piloting.PCMD":
             self._pcmd, self._pcmd_time = dict(args), self.world.now()
-            self.world.received(name)
+            self.world.received(name, dict(args))
             self._pcmd_flag0 += args["flag"] == 0
         elif name == "ardrone3.Piloting.TakeOff":
             self._take_off()

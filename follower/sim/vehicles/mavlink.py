@@ -758,7 +758,7 @@ class MavlinkVehicle:
         self.setpoint = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
         self.setpoint["type"] = msg.get_type()
         self.setpoint_time = now
-        self.world.received(self.setpoint["type"])
+        self.world.received(self.setpoint["type"], self.setpoint)
         self.setpoint_received(msg, now)
 
     # -- parameters --------------------------------------------------------------------------------

@@ -76,8 +76,9 @@ class VehicleWorld:
         self.motors = not on_ground
         self._command = np.zeros(4)
         self._command_time: float | None = None
-        # (host monotonic time, message name) of each movement command received, for latency benches
-        self.received_commands: collections.deque[tuple[float, str]] = collections.deque(maxlen=COMMAND_LOG)
+        # (host monotonic time, message name, its fields) of each movement command received: the latency
+        # benches and the HIL tests read every command from here instead of sampling the last one
+        self.received_commands: collections.deque[tuple[float, str, dict]] = collections.deque(maxlen=COMMAND_LOG)
         self._t0 = time.monotonic()
         self._closed = asyncio.Event()
         self.flight.advance_to(0.0)  # anchors the flight's time 0 at the world's time 0
@@ -97,10 +98,11 @@ class VehicleWorld:
         self._command = u.copy() if np.all(np.isfinite(u)) else np.zeros(4)
         self._command_time = self.now()
 
-    def received(self, name: str) -> None:
-        """A protocol got a movement command (`name`, e.g. SET_ATTITUDE_TARGET): log its receive time on
-        the host's monotonic clock, the clock the daemon's flight log and the camera's time code use."""
-        self.received_commands.append((time.monotonic(), name))
+    def received(self, name: str, fields: dict) -> None:
+        """A protocol got a movement command (`name`, e.g. SET_ATTITUDE_TARGET, and its decoded `fields`):
+        log it with its receive time on the host's monotonic clock, the clock the daemon's flight log
+        and the camera's time code use."""
+        self.received_commands.append((time.monotonic(), name, fields))
 
     @property
     def on_ground(self) -> bool:
@@ -174,8 +176,9 @@ class TruthServer:
     {"cmd": "fault", "target": "vehicle" | "camera", "fault": NAME, ...}
                                     -> {"ok": bool, "message": str} from target.inject(NAME, the request):
                                        fault injection for the hardware-in-the-loop tests
-    {"cmd": "commands"}             -> {"ok": true, "commands": [[t, name], ...]}: the receive times of the
-                                       last movement commands, on the host's CLOCK_MONOTONIC
+    {"cmd": "commands", "since": T} -> {"ok": true, "commands": [[t, name, fields], ...]}: the last movement
+                                       commands received after T (optional), with their receive times on
+                                       the host's CLOCK_MONOTONIC
     Anything else gets {"ok": false, "error": ...}; poll() never blocks and never raises.
     """
 
@@ -208,7 +211,10 @@ class TruthServer:
             if cmd == "truth":
                 return {**self.world.truth(), **self.protocol.truth_extra()}
             if cmd == "commands":
-                return {"ok": True, "commands": [list(c) for c in self.world.received_commands]}
+                since = request.get("since", float("-inf"))
+                if isinstance(since, bool) or not isinstance(since, (int, float)):
+                    return {"ok": False, "error": "since: a number (host monotonic seconds)"}
+                return {"ok": True, "commands": [list(c) for c in self.world.received_commands if c[0] > since]}
             if cmd == "pilot" and isinstance(request.get("mode"), str):
                 ok, message = self.protocol.pilot(request["mode"])
                 return {"ok": bool(ok), "message": str(message)}
@@ -269,6 +275,8 @@ class TruthClient:
     def fault(self, target: str, fault: str, **args) -> dict:
         return self.request({"cmd": "fault", "target": target, "fault": fault, **args})
 
-    def commands(self) -> list[tuple[float, str]]:
-        """(host monotonic receive time, message name) of the vehicle's last movement commands."""
-        return [(float(t), str(name)) for t, name in self.request({"cmd": "commands"})["commands"]]
+    def commands(self, since: float | None = None) -> list[tuple[float, str, dict]]:
+        """(host monotonic receive time, message name, fields) of the vehicle's last movement commands
+        (those received after `since`, when given)."""
+        request = {"cmd": "commands"} if since is None else {"cmd": "commands", "since": since}
+        return [(float(t), str(name), dict(fields)) for t, name, fields in self.request(request)["commands"]]
