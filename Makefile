@@ -26,7 +26,7 @@ demo: $(STAMP) system-deps
 	$(VENV)/bin/follower demo --force
 
 test: $(STAMP) system-deps peers
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q --durations=15  # the slowest tests, to keep the suite well under 15 min
 
 clean-venv:
 	rm -rf $(VENV) .peers
