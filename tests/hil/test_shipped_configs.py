@@ -39,7 +39,7 @@ def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
         camera = ["--camera-port", config.video.url.split(":")[2].split("/")[0]]
         fixed = [(int(camera[1]), socket.SOCK_STREAM), (int(port), socket.SOCK_DGRAM)]
     # The shipped configs' ports are fixed, and any client socket of an earlier test may hold one as its
-    # ephemeral port for a while (one CI run: "Address already in use" on the Bebop's 44444).
+    # ephemeral port for a while (seen once here: "Address already in use" on the Bebop's 44444).
     for port_number, kind in fixed:
         wait_for(lambda: port_is_free(port_number, kind), 30, f"port {port_number} of configs/{config_path.stem}.toml to be free")
     vehicle = Process(f"vehicle-{protocol}", FOLLOWER + ["sim", "vehicle", "--protocol", protocol, "--listen", listen,
