@@ -42,6 +42,19 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
     pytest.fail(f"timed out after {timeout:g} s waiting for {what} (last: {last!r})")
 
 
+def is_hover(name: str, fields: dict) -> bool:
+    """Whether a movement command, as the vehicle received it (its name and decoded fields), is the
+    daemon's hover. ArduPilot: SET_ATTITUDE_TARGET, zero roll and pitch, thrust 0.5 (hold altitude);
+    PX4: zero velocity and yaw rate; Bebop: PCMD with flag 0. The policy's commands are never exactly
+    level with exactly zero climb, and the Bebop's always carry flag 1."""
+    if name == "ardrone3.Piloting.PCMD":
+        return fields["flag"] == 0
+    if name == "SET_ATTITUDE_TARGET":
+        q = fields["q"]
+        return abs(q[1]) < 1e-6 and abs(q[2]) < 1e-6 and abs(fields["thrust"] - 0.5) < 1e-6
+    return max(abs(fields["vx"]), abs(fields["vy"]), abs(fields["vz"]), abs(fields["yaw_rate"])) < 1e-6
+
+
 class Process:
     """A child process whose output goes to a log file (shown when a test fails)."""
 

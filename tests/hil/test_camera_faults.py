@@ -20,7 +20,7 @@ import time
 import pytest
 
 from follower.daemon.console import ConsoleClient
-from tests.hil.conftest import start_daemon, start_vehicle, wait_for
+from tests.hil.conftest import is_hover, start_daemon, start_vehicle, wait_for
 from tests.hil.test_vehicles import take_off_and_engage
 
 pytestmark = pytest.mark.slow
@@ -43,16 +43,6 @@ FIGURES: dict[str, dict] = {}
 
 # The movement command each vehicle logs; the daemon's hover and the policy's commands both are one.
 MOVEMENT = {"ardupilot": "SET_ATTITUDE_TARGET", "bebop": "ardrone3.Piloting.PCMD"}
-
-
-def is_hover(name: str, fields: dict) -> bool:
-    """The daemon's hover as the vehicle received it. ArduPilot: SET_ATTITUDE_TARGET, zero roll and
-    pitch, thrust 0.5 (hold altitude); the policy's commands are never exactly level with exactly zero
-    climb. Bebop: PCMD with flag 0; the policy's commands always carry flag 1."""
-    if name == "ardrone3.Piloting.PCMD":
-        return fields["flag"] == 0
-    q = fields["q"]
-    return abs(q[1]) < 1e-6 and abs(q[2]) < 1e-6 and abs(fields["thrust"] - 0.5) < 1e-6
 
 
 def setpoints(vehicle, since: float) -> list[tuple[float, bool]]:

@@ -25,7 +25,7 @@ import time
 import pytest
 
 from follower.links.mavlink.codec import mavlink
-from follower.sim.vehicles.mavlink import euler_from_quaternion
+from tests.hil.conftest import is_hover
 from tests.hil.test_vehicles import take_off_and_engage
 
 pytestmark = pytest.mark.slow
@@ -50,13 +50,9 @@ def decode(datagram: bytes) -> list:
         return []
 
 
-def is_hover(msg) -> bool:
-    """Whether a setpoint asks for the vehicle's hover: level with climb-rate thrust 0.5 (ArduPilot),
-    zero velocity and yaw rate (PX4)."""
-    if msg.get_type() == "SET_ATTITUDE_TARGET":
-        roll, pitch, _ = euler_from_quaternion(msg.q)
-        return abs(roll) < 1e-4 and abs(pitch) < 1e-4 and abs(msg.thrust - 0.5) < 1e-4
-    return max(abs(msg.vx), abs(msg.vy), abs(msg.vz), abs(msg.yaw_rate)) < 1e-6
+def hover(msg) -> bool:
+    """Whether a decoded setpoint is the daemon's hover (conftest.is_hover)."""
+    return is_hover(msg.get_type(), msg.to_dict())
 
 
 class Wire:
@@ -86,7 +82,7 @@ class Wire:
         return world_t + self.offset
 
     def moving(self, since: float = -math.inf, until: float = math.inf) -> list:
-        return [(s, d, m) for s, d, m in self.setpoints if since <= s < until and not is_hover(m)]
+        return [(s, d, m) for s, d, m in self.setpoints if since <= s < until and not hover(m)]
 
     def odometry_age_at(self, t: float) -> float:
         """Age at `t` of the newest odometry the daemon had (the last delivered before t, by its stamp)."""
@@ -204,7 +200,7 @@ def report(name: str, **figures) -> None:
 def hover_times(wire: Wire, watch: Watch, onset: float) -> dict:
     """From the onset: the first hover setpoint delivered to the vehicle, and the vehicle settled in a
     hover with that setpoint (or none) in force."""
-    first_hover = next((d for s, d, m in wire.setpoints if d >= onset and is_hover(m)), None)
+    first_hover = next((d for s, d, m in wire.setpoints if d >= onset and hover(m)), None)
     still = watch.first(onset, lambda s: settled(s[2]) and (s[2]["setpoint"] is None or (
         s[2]["setpoint_time"] is not None and wire.vehicle_time(s[2]["setpoint_time"]) >= (first_hover or math.inf))))
     return {"hover_setpoint": None if first_hover is None else first_hover - onset,
@@ -292,14 +288,14 @@ def test_blackhole_both_ways_for_2s_holds_then_resumes_only_after_the_holdoff(hi
     assert received_during - received_before <= 2  # at most what was already in flight
     # ... and after it, hover first; a moving command only once the link had been back for the hold-off.
     after = [(s, d, m) for s, d, m in wire.setpoints if d >= back]
-    assert after and is_hover(after[0][2]), "the first setpoint after the blackhole was not a hover"
+    assert after and hover(after[0][2]), "the first setpoint after the blackhole was not a hover"
     heartbeat = next((t for t in wire.heartbeats if t >= back), None)
     assert heartbeat is not None, "no HEARTBEAT reached the daemon after the blackhole"
     moving = wire.moving(since=back)
     assert moving, f"the daemon never resumed: {len(after)} setpoints after the link came back, all hovers"
     assert moving[0][0] - heartbeat >= HOLDOFF - 0.02, \
         f"moved {moving[0][0] - heartbeat:.3f} s after the link came back (hold-off {HOLDOFF} s)"
-    assert all(is_hover(m) for s, _, m in wire.setpoints if back <= s < moving[0][0])
+    assert all(hover(m) for s, _, m in wire.setpoints if back <= s < moving[0][0])
     assert wire.stale_moving(since=onset) == []
     truth = vehicle.state()
     assert truth["position"][2] > 0.5 and not truth["on_ground"] and truth["mode"] == "GUIDED_NOGPS"
