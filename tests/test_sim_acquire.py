@@ -157,7 +157,10 @@ def test_interrupted_acquire_leaves_no_file(tmp_path, sig, workers):
     out = tmp_path / "big.h5"
     cmd = [sys.executable, "-m", "follower.cli", "sim", "acquire", "--users", "4", "--minutes", "2",
            "--workers", str(workers), "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=Path(__file__).parents[1])
+    # A process that inherits an ignored SIGINT keeps it ignored (pytest-xdist's workers ignore it), as
+    # a shell's background job would; give the child the default a terminal's Ctrl-C meets.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=Path(__file__).parents[1],
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 20
     partial = out.with_name(out.name + ".partial")
     while not partial.exists() and time.monotonic() < deadline:

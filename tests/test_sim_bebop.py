@@ -175,7 +175,7 @@ def heading_frame(truth) -> tuple[np.ndarray, np.ndarray]:
 
 def test_handshake_answers_as_the_drone_does(sim):
     with socket.create_connection(("127.0.0.1", sim.discovery_port), timeout=2.0) as tcp:
-        tcp.sendall(json.dumps({"d2c_port": 43210, "controller_type": "computer", "controller_name": "x"}).encode())
+        tcp.sendall(json.dumps({"d2c_port": free_port(socket.SOCK_DGRAM), "controller_type": "computer", "controller_name": "x"}).encode())
         data = tcp.recv(4096)
     assert data.endswith(b"\0")
     answer = json.loads(data[:-1])

@@ -26,6 +26,16 @@ from tests.sockets import free_port
 ROOT = Path(__file__).resolve().parents[2]
 FOLLOWER = [sys.executable, "-m", "follower.cli"]
 PROTOCOLS = ("ardupilot", "px4", "bebop")
+HERE = Path(__file__).resolve().parent
+
+
+def pytest_collection_modifyitems(items):
+    """With pytest-xdist (`make test` runs two workers), every HIL test runs on the same worker, one
+    after another: two flights at once would share the 2-core machine's time and the shipped configs'
+    fixed ports. The rest of the suite runs beside them on the other worker."""
+    for item in items:
+        if HERE in item.path.parents:
+            item.add_marker(pytest.mark.xdist_group("hil"))
 
 
 

@@ -418,8 +418,9 @@ def test_frozen_odometry_holds_within_the_age_limit_and_the_vehicle_hovers(hil, 
 
     stale = wire.stale_moving(since=onset)
     assert stale == [], f"moving commands from stale odometry (send time, age): {stale[:3]} ({len(stale)})"
-    hold = watch.first(onset, lambda s: s[1]["state"] == "hold")
-    assert hold is not None and "odometry_stale" in hold[1]["faults"], "no HOLD for stale odometry"
+    # Another fault may hold it first (a late frame on a loaded machine); the odometry's must follow.
+    hold = watch.first(onset, lambda s: s[1]["state"] == "hold" and "odometry_stale" in s[1]["faults"])
+    assert hold is not None, "no HOLD for stale odometry"
     assert hold[0] - onset < ODOMETRY_MAX_AGE + 0.15, f"HOLD {hold[0] - onset:.3f} s after the onset"
     assert "passive" not in watch.states(onset)
     times = hover_times(wire, watch, onset)
