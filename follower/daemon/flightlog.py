@@ -31,7 +31,7 @@ from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from follower.daemon.topics import (ANNOTATIONS, FRAME, SCHEMAS, TICK, TRANSITION, decode, encode_tick_messages,
+from follower.daemon.topics import (ANNOTATIONS, FRAME, JPEG_QUALITY, SCHEMAS, TICK, TRANSITION, decode, encode_tick_messages,
                                     encode_transition, schema_bytes, topics)
 
 __all__ = ["ANNOTATIONS", "FRAME", "TICK", "TRANSITION", "FlightLog", "FlightReader", "flight_path",
@@ -108,7 +108,7 @@ class FlightLog:
     give it one that fails like a full disk)."""
 
     def __init__(self, path: str | Path, frames: bool = True, *, metadata: dict[str, str] | None = None,
-                 flush_interval: float = 0.5, chunk_bytes: int = 256 * 1024, jpeg_quality: int = 90,
+                 flush_interval: float = 0.5, chunk_bytes: int = 256 * 1024, jpeg_quality: int = JPEG_QUALITY,
                  fsync: bool = False, open_stream: Callable[[Path, bool], Any] | None = None) -> None:
         self.path = Path(path)
         self.frames = frames

@@ -131,14 +131,22 @@ def encode_transition(transition: Any) -> bytes:
     return dumps(plain(transition))
 
 
-def encode_frame(frame: Any, log_time_ns: int, quality: int = 90) -> bytes | None:
-    """The frame as a CompressedImage message, or None if it is not an RGB uint8 image."""
+# The logged frame is what `follower replay` feeds a policy. At 108x60, JPEG's default 4:2:0 chroma
+# halves the colour resolution: quality 90 moved A2's replayed ax and ay by 0.06-0.08 m/s² on the
+# test users' frames; 4:4:4 at 95 by 0.02, for 3.0 KB a frame instead of 2.0 (docs/operations.md).
+JPEG_QUALITY = 95
+
+
+def encode_frame(frame: Any, log_time_ns: int, quality: int = JPEG_QUALITY) -> bytes | None:
+    """The frame as a CompressedImage message (JPEG, full-resolution chroma), or None if it is not an
+    RGB uint8 image."""
     import cv2
 
     if not (isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3
             and frame.shape[2] == 3 and frame.shape[0] > 0 and frame.shape[1] > 0):
         return None
-    ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(frame[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(frame[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality,
+                            cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
     if not ok:
         return None
     return dumps({"timestamp": _stamp(log_time_ns), "frame_id": FRAME_ID,
@@ -152,7 +160,7 @@ def encode_annotations(record: Mapping[str, Any], log_time_ns: int, frame_shape=
     return dumps(annotations(record, _stamp(log_time_ns), frame_shape))
 
 
-def encode_tick_messages(record: Mapping[str, Any], frame: Any, log_time_ns: int, quality: int = 90,
+def encode_tick_messages(record: Mapping[str, Any], frame: Any, log_time_ns: int, quality: int = JPEG_QUALITY,
                          transitions=(), on_bad_frame=None) -> list[tuple[str, bytes]]:
     """One tick's messages, (topic, data) in order: its transitions, /tick, and with a frame (None:
     no frame, or frames off) /frame and /annotations. A frame that is not an RGB uint8 image is left
