@@ -1,0 +1,108 @@
+"""Does averaging a policy with its mirror image help on people it never saw?
+
+For every frame the policy also runs on the mirrored frame (image left-right, vy negated); its answer
+is mirrored back (y, theta of the pose and ay, wz of the control negated) and averaged with the
+plain answer. For the mediated approaches the poses are averaged (theta on the circle), then the
+approach's controller (C for A1, M3 for A3) runs on the average; A2's controls are averaged.
+
+Prints the pooled R² per variable, plain and averaged, and M1's pose R², on the sessions asked for.
+Choose with it on validation users (never on the test set), e.g. the held-out sessions of a
+training run:
+
+    .venv/bin/python bench/flip_average.py --policy policies/a1 --data data/fresh-240d.h5 --sessions-from runs/m1-ft240
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from follower.core.controller import control
+from follower.learn import metrics as M
+from follower.learn.dataset import Dataset, split
+from follower.policy.registry import load_policy
+
+POSE_SIGN = np.array([1.0, -1.0, 1.0, -1.0])  # x, y, z, theta
+CONTROL_SIGN = np.array([1.0, -1.0, 1.0, -1.0])  # ax, ay, vz, wz
+ODOM_SIGN = np.array([1.0, -1.0], dtype=np.float32)  # vx, vy
+
+
+def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = (a + b) / 2
+    out[:, 3] = np.arctan2(np.sin(a[:, 3]) + np.sin(b[:, 3]), np.cos(a[:, 3]) + np.cos(b[:, 3]))
+    return out
+
+
+def run(policy, images, odom):
+    """(plain control, averaged control, plain pose, averaged pose) for a batch."""
+    mirrored = images[:, :, ::-1].copy()
+    modom = odom * ODOM_SIGN
+    if policy.manifest.approach == "A2":
+        u = policy.infer(images, odom).control
+        um = policy.infer(mirrored, modom).control * CONTROL_SIGN
+        return u, (u + um) / 2, None, None
+    m1 = policy.models["m1"]
+    pose = m1.run(image=images)["pose"].astype(np.float64)
+    pose_avg = average_poses(pose, m1.run(image=mirrored)["pose"].astype(np.float64) * POSE_SIGN)
+    if policy.manifest.approach == "A1":
+        params = policy.controller_params()
+        u = control(pose, odom.astype(np.float64), **params)
+        ua = control(pose_avg, odom.astype(np.float64), **params)
+    else:
+        m3 = policy.models["m3"]
+        u = m3.run(pose=pose.astype(np.float32), odom=odom)["control"].astype(np.float64)
+        ua = m3.run(pose=pose_avg.astype(np.float32), odom=odom)["control"].astype(np.float64)
+    return u, ua, pose, pose_avg
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--data", required=True)
+    group = ap.add_mutually_exclusive_group(required=True)
+    group.add_argument("--sessions-from", help="a training run: its held-out validation users (its run.json)")
+    group.add_argument("--all", action="store_true", help="every session of the file")
+    ap.add_argument("--stride", type=int, default=3, help="every N-th frame")
+    args = ap.parse_args()
+
+    policy = load_policy(args.policy)
+    with Dataset(args.data) as ds:
+        if args.all:
+            sessions = ds.sessions
+        else:
+            cfg = json.loads((Path(args.sessions_from) / "run.json").read_text())["config"]
+            if cfg["val_mode"] != "sessions":
+                raise SystemExit(f"{args.sessions_from} validated on frames, not on held-out users")
+            held = split(ds, val_mode="sessions", val_sessions=cfg["val_sessions"], seed=cfg["split_seed"])
+            sessions = [s for s, _ in held.val]
+        rows: dict[str, list] = {k: [] for k in ("y", "u", "ua", "pose", "p", "pa")}
+        for s in sessions:
+            sl = slice(0, ds.session_length(s), args.stride)
+            images, odom = ds.read(s, "image", sl), ds.read(s, "odom", sl).astype(np.float32)
+            u, ua, p, pa = run(policy, images, odom)
+            rows["y"].append(ds.read(s, "control", sl).astype(np.float64))
+            rows["u"].append(u)
+            rows["ua"].append(ua)
+            if p is not None:
+                rows["pose"].append(ds.read(s, "pose", sl).astype(np.float64))
+                rows["p"].append(p)
+                rows["pa"].append(pa)
+    y = np.concatenate(rows["y"])
+    print(f"{args.policy} on {len(sessions)} sessions of {args.data}, {len(y)} frames (every {args.stride}th)")
+    print("             ax     ay     vz     wz")
+    for name, key in (("plain", "u"), ("averaged", "ua")):
+        r2 = M.r2(y, np.concatenate(rows[key]))
+        print(f"{name:10s} " + " ".join(f"{v:6.3f}" for v in r2))
+    if rows["pose"]:
+        truth = np.concatenate(rows["pose"])
+        print("pose         x      y      z  theta")
+        for name, key in (("plain", "p"), ("averaged", "pa")):
+            r2 = M.pose_r2(truth, np.concatenate(rows[key]))
+            print(f"{name:10s} " + " ".join(f"{v:6.3f}" for v in r2))
+
+
+if __name__ == "__main__":
+    main()
