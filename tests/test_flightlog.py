@@ -231,3 +231,17 @@ def test_the_tick_schema_documents_exactly_what_a_tick_record_carries():
     from follower.daemon.topics import TICK_SCHEMA
 
     assert set(TICK_SCHEMA["properties"]) == {f.name for f in dataclasses.fields(TickRecord)}
+
+
+def test_logged_frames_keep_colour_at_full_resolution(tmp_path):
+    """Replay feeds the logged frames to a policy: one-pixel colour detail must survive the JPEG (JPEG's
+    default 4:2:0 chroma averages each 2x2 block's colour and turns red/blue columns purple)."""
+    img = np.zeros((60, 108, 3), np.uint8)
+    img[:, 0::2] = (200, 30, 30)
+    img[:, 1::2] = (30, 30, 200)
+    path = tmp_path / "f.mcap"
+    with FlightLog(path) as log:
+        log.tick(record(0), img, 0)
+    [logged] = [v for topic, _, v in FlightReader(path) if topic == FRAME]
+    error = np.abs(logged.astype(int) - img).mean()
+    assert error < 6.0, error
