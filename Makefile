@@ -25,10 +25,10 @@ peers:
 demo: $(STAMP) system-deps
 	$(VENV)/bin/follower demo --force
 
+# Two workers: most tests wait on real sockets and clocks, so the suite takes about 60 % of its serial
+# time; the HIL flights keep to one worker, in turn (tests/hil/conftest.py). The slowest tests are
+# listed, to keep the suite well under 15 min.
 test: $(STAMP) system-deps peers
-	# Two workers: most tests wait on real sockets and clocks, so the suite takes about 60 % of its
-	# serial time; the HIL flights keep to one worker, in turn (tests/hil/conftest.py). The slowest
-	# tests are listed, to keep the suite well under 15 min.
 	$(VENV)/bin/python -m pytest -q -n 2 --dist loadgroup --durations=15
 
 clean-venv:
