@@ -23,11 +23,20 @@ import numpy as np
 from follower.core.controller import control
 from follower.learn import metrics as M
 from follower.learn.dataset import Dataset, split
+from follower.learn.train import FLIP_COLUMNS
 from follower.policy.registry import load_policy
 
-POSE_SIGN = np.array([1.0, -1.0, 1.0, -1.0])  # x, y, z, theta
-CONTROL_SIGN = np.array([1.0, -1.0, 1.0, -1.0])  # ax, ay, vz, wz
-ODOM_SIGN = np.array([1.0, -1.0], dtype=np.float32)  # vx, vy
+
+
+def mirror_sign(array: str, width: int) -> np.ndarray:
+    """The signs the horizontal flip puts on an array's columns (training's FLIP_COLUMNS)."""
+    sign = np.ones(width)
+    sign[list(FLIP_COLUMNS[array])] = -1
+    return sign
+
+
+POSE_SIGN, CONTROL_SIGN = mirror_sign("pose", 4), mirror_sign("control", 4)
+ODOM_SIGN = mirror_sign("odom", 2).astype(np.float32)
 
 
 def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -37,25 +46,20 @@ def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def run(policy, images, odom):
-    """(plain control, averaged control, plain pose, averaged pose) for a batch."""
+    """(plain control, averaged control, plain pose, averaged pose) for a batch. The plain answer is
+    the policy's own `infer`, as it flies."""
     mirrored = images[:, :, ::-1].copy()
-    modom = odom * ODOM_SIGN
+    plain = policy.infer(images, odom)
     if policy.manifest.approach == "A2":
-        u = policy.infer(images, odom).control
-        um = policy.infer(mirrored, modom).control * CONTROL_SIGN
-        return u, (u + um) / 2, None, None
-    m1 = policy.models["m1"]
-    pose = m1.run(image=images)["pose"].astype(np.float64)
-    pose_avg = average_poses(pose, m1.run(image=mirrored)["pose"].astype(np.float64) * POSE_SIGN)
+        um = policy.infer(mirrored, odom * ODOM_SIGN).control * CONTROL_SIGN
+        return plain.control, (plain.control + um) / 2, None, None
+    mirrored_pose = policy.models["m1"].run(image=mirrored)["pose"].astype(np.float64) * POSE_SIGN
+    pose_avg = average_poses(plain.pose, mirrored_pose)
     if policy.manifest.approach == "A1":
-        params = policy.controller_params()
-        u = control(pose, odom.astype(np.float64), **params)
-        ua = control(pose_avg, odom.astype(np.float64), **params)
+        ua = control(pose_avg, odom.astype(np.float64), **policy.controller_params())
     else:
-        m3 = policy.models["m3"]
-        u = m3.run(pose=pose.astype(np.float32), odom=odom)["control"].astype(np.float64)
-        ua = m3.run(pose=pose_avg.astype(np.float32), odom=odom)["control"].astype(np.float64)
-    return u, ua, pose, pose_avg
+        ua = policy.models["m3"].run(pose=pose_avg.astype(np.float32), odom=odom)["control"].astype(np.float64)
+    return plain.control, ua, plain.pose, pose_avg
 
 
 def main() -> None:
