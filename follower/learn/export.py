@@ -422,6 +422,10 @@ def model_card(m: Manifest) -> str:
     if any(t.pose_head == "polar" for t in training):
         extra += (" M1 learnt range, bearing, z and theta (polar pose head, wrap-aware theta loss; not the paper's);"
                   " the graph turns them into x, y, z, theta.")
+    if any(t.control_loss for t in training):
+        extra += (" M1's loss added controller C's error on its pose against the control labels, weighted "
+                  + ", ".join(f"{t.control_loss:g}" for t in training if t.control_loss)
+                  + " (not the paper's): M1 learnt the pose that makes A1's commands right.")
     if any(t.pose_from for t in training):
         extra += (" M3 learnt from the estimates of the M1 in " + ", ".join(f"`{t.pose_from}`" for t in training if t.pose_from)
                   + " on users that M1 never saw, not from the true poses (not the paper's): what A3 feeds it in flight.")

@@ -105,6 +105,12 @@ def to_polar(pose: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.hypot(x, y), torch.atan2(y, x), z, theta], dim=-1)
 
 
+def from_polar(raw: torch.Tensor) -> torch.Tensor:
+    """(range, bearing, z, theta) -> (x, y, z, theta wrapped to [-pi, pi))."""
+    rng, bearing, z, theta = raw.float().unbind(-1)
+    return torch.stack([rng * torch.cos(bearing), rng * torch.sin(bearing), z, wrap(theta)], dim=-1)
+
+
 class M1(nn.Module):
     """image (N, 60, 108, 3) uint8 RGB -> pose (N, 4) = (x, y, z, theta)."""
 
@@ -126,10 +132,7 @@ class M1(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         out = self.raw(image)
-        if self.pose_head == "cartesian":
-            return out
-        rng, bearing, z, theta = out.float().unbind(-1)
-        return torch.stack([rng * torch.cos(bearing), rng * torch.sin(bearing), z, wrap(theta)], dim=-1)
+        return out if self.pose_head == "cartesian" else from_polar(out)
 
 
 class M2(nn.Module):

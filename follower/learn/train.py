@@ -14,6 +14,9 @@ Procedure (Mantegazza et al. 2019, and the authors' script):
 - optionally (`pose_head = "polar"`, not the paper's) M1 predicts range, bearing, z and theta, and its loss
   is |range error| + range * |bearing error| + |z error| + |theta error wrapped to [-pi, pi)|: the
   lateral error in metres without the range's share, and no 2 pi penalty for a head seen from behind;
+- optionally (`control_loss` w > 0, M1 only, not the paper's) the loss adds w times the summed absolute
+  error of controller C fed with M1's pose against the control labels: M1 learns the pose that makes A1's
+  commands right, for instance a heading it cannot see well pulled towards what costs the least;
 - optionally (`init`) the weights start from another run's best ones (a warm start, recorded);
 - unlike the authors' script, which kept the last epoch's weights, the best validation epoch is restored.
 
@@ -44,6 +47,7 @@ import torch
 
 from follower.core.jsonable import to_json
 from follower.learn import models
+from follower.learn.control_loss import control_errors
 from follower.learn.dataset import TEST_SEED, Dataset, DatasetError, Index, split
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
@@ -88,6 +92,7 @@ class TrainConfig:
     flip_p: float = 0.5
     augment: str = "none"  # "photometric": see `photometric` (a deviation from the paper, off in its recipe)
     pose_head: str = "cartesian"  # M1's output encoding, models.POSE_HEADS ("polar": not the paper's)
+    control_loss: float = 0.0  # M1: weight of controller C's error on its pose in the loss (not the paper's)
     init: str | None = None  # a run or policy folder whose best weights this run starts from
     # M3 only: a policy folder with an M1 whose estimates, on this data's images, replace the true pose
     # as M3's input (not the paper's: M3 then learns the control from what A3 will really see)
@@ -104,6 +109,10 @@ class TrainConfig:
             raise TrainError(f"pose_head must be one of {models.POSE_HEADS}, got {self.pose_head!r}")
         if self.pose_head != "cartesian" and self.model != "m1":
             raise TrainError(f"pose_head {self.pose_head!r} applies to m1 only")
+        if not (math.isfinite(self.control_loss) and self.control_loss >= 0):
+            raise TrainError(f"control_loss must be a finite weight >= 0, got {self.control_loss}")
+        if self.control_loss and self.model != "m1":
+            raise TrainError("control_loss applies to m1 only")
         if self.pose_from is not None and self.model != "m3":
             raise TrainError("pose_from applies to m3 only")
         if self.precision == "auto":
@@ -141,13 +150,22 @@ def polar_pose_errors(raw: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     ], dim=1)
 
 
-def sample_losses(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+def sample_losses(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor],
+                  control_loss: float = 0.0) -> torch.Tensor:
     """Per-sample loss (N,): the sum over outputs of the absolute errors the model is trained on (the
-    paper's summed MAE is their batch mean)."""
+    paper's summed MAE is their batch mean), plus `control_loss` times controller C's summed absolute
+    error on M1's pose (the batch then needs "odom" and "control")."""
     target = batch[TARGET[kind]].float()
     if getattr(model, "pose_head", "cartesian") == "polar":
-        return polar_pose_errors(model.raw(batch["image"]), target).sum(dim=1)
-    return (forward(model, kind, batch).float() - target).abs().sum(dim=1)
+        raw = model.raw(batch["image"])
+        loss = polar_pose_errors(raw, target).sum(dim=1)
+        pose = models.from_polar(raw) if control_loss else None
+    else:
+        pose = forward(model, kind, batch).float()
+        loss = (pose - target).abs().sum(dim=1)
+    if control_loss:
+        loss = loss + control_loss * control_errors(pose, batch["odom"], batch["control"]).sum(dim=1)
+    return loss
 
 
 def autocast(precision: str):
@@ -301,15 +319,16 @@ def forward(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor]) -
     return model(*(batch[k] for k in INPUTS[kind]))
 
 
-def evaluate(model, kind: str, arrays: dict[str, torch.Tensor], precision: str, batch_size: int = 256) -> float:
-    """Summed MAE over `arrays` (eval mode, no augmentation)."""
+def evaluate(model, kind: str, arrays: dict[str, torch.Tensor], precision: str, batch_size: int = 256,
+             control_loss: float = 0.0) -> float:
+    """The training loss over `arrays` (eval mode, no augmentation): summed MAE, and C's error if weighted."""
     model.eval()
     n = len(arrays[TARGET[kind]])
     total = 0.0
     with torch.no_grad(), autocast(precision):
         for i in range(0, n, batch_size):
             b = {k: v[i : i + batch_size] for k, v in arrays.items()}
-            total += float(sample_losses(model, kind, b).sum())
+            total += float(sample_losses(model, kind, b, control_loss).sum())
     return total / n
 
 
@@ -432,7 +451,8 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
                    seed=cfg.split_seed)
         train_index = subsample(sp.train, cfg.size, cfg.seed)
-        keys = tuple(INPUTS[kind]) + (TARGET[kind],) + (("image",) if cfg.pose_from else ())
+        keys = (tuple(INPUTS[kind]) + (TARGET[kind],) + (("image",) if cfg.pose_from else ())
+                + (("odom", "control") if cfg.control_loss else ()))
         keys = tuple(dict.fromkeys(keys))
         t0 = time.perf_counter()
         train_arrays, val_arrays = load_many(ds, [train_index, sp.val], keys)
@@ -482,7 +502,8 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         }
         log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
             f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s"
-            + (f", pose head {cfg.pose_head}" if kind == "m1" else "") + (f", weights from {cfg.init}" if cfg.init else ""))
+            + (f", pose head {cfg.pose_head}" if kind == "m1" else "")
+            + (f", control loss x{cfg.control_loss:g}" if cfg.control_loss else "") + (f", weights from {cfg.init}" if cfg.init else ""))
     else:
         digest = file_sha256(cfg.data)
         if digest != state["dataset_sha256"]:
@@ -530,7 +551,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             if cfg.augment == "photometric" and "image" in batch:
                 batch["image"] = photometric(batch["image"], rng)
             with autocast(cfg.precision):
-                loss = sample_losses(model, kind, batch).mean()
+                loss = sample_losses(model, kind, batch, cfg.control_loss).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -542,7 +563,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
                             ips=f"{seen / max(step_time, 1e-9):.0f}", refresh=False)
         bar.close()
         train_loss = loss_sum / max(seen, 1)
-        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch)
+        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch, cfg.control_loss)
         sched.step(val_loss)
         seconds = time.perf_counter() - e0
         improved = val_loss < state["best_val"]
@@ -583,6 +604,7 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "val_mode": cfg.val_mode,
         "augment": cfg.augment,
         "pose_head": cfg.pose_head,
+        "control_loss": cfg.control_loss,
         "init": cfg.init,
         "init_sha256": state.get("init_sha256"),
         "lr": cfg.lr,
