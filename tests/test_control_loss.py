@@ -55,16 +55,36 @@ def test_the_control_loss_adds_its_weighted_error_to_the_pose_loss(tmp_path):
         model = T.models.build("m1", head).eval()
         with torch.no_grad():
             plain = T.sample_losses(model, "m1", batch)
-            weighted = T.sample_losses(model, "m1", batch, 2.5)
+            weighted = T.sample_losses(model, "m1", batch, CL.make_control_loss(2.5, "abs", batch["control"]))
             extra = CL.control_errors(model(batch["image"]), batch["odom"], batch["control"]).sum(dim=1)
         torch.testing.assert_close(weighted, plain + 2.5 * extra, atol=1e-4, rtol=1e-5)
         assert bool((extra > 0).all())
+
+
+def test_the_r2_control_loss_is_the_sum_of_one_minus_r2():
+    from follower.learn.metrics import r2
+
+    pose, odom = random_poses(2000, seed=1)
+    labels = torch.from_numpy(control(pose, odom)).float()
+    rng = np.random.default_rng(2)
+    guess = torch.from_numpy(pose + rng.normal(0, [0.3, 0.3, 0.1, 0.5], pose.shape).astype(np.float32))
+    loss = CL.make_control_loss(1.0, "r2", labels)(guess, torch.from_numpy(odom), labels).mean()
+    want = (1 - r2(labels.numpy(), CL.control(guess, torch.from_numpy(odom)).numpy())).sum()
+    assert float(loss) == pytest.approx(want, rel=1e-4)
+    assert 0.3 < want < 3.5  # a real error, not a vanishing one
+    with pytest.raises(ValueError, match="control error"):
+        CL.make_control_loss(1.0, "mse", labels)
 
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
 def test_a_bad_control_loss_weight_is_refused(bad):
     with pytest.raises(T.TrainError, match="control_loss"):
         T.TrainConfig(model="m1", data="d.h5", out="o", control_loss=bad)
+
+
+def test_an_unknown_control_error_is_refused():
+    with pytest.raises(T.TrainError, match="control_error"):
+        T.TrainConfig(model="m1", data="d.h5", out="o", control_loss=1.0, control_error="l2")
 
 
 def test_the_control_loss_is_for_m1_only():
@@ -78,8 +98,9 @@ def test_an_m1_trained_with_the_control_loss_says_so_in_its_policy(tmp_path):
 
     data = write_toy_dataset(tmp_path / "toy.h5", sessions=3, frames=16, test=0)
     T.train(T.TrainConfig(model="m1", data=str(data), out=str(tmp_path / "r"), epochs_max=1, batch_size=16,
-                          pose_head="polar", control_loss=0.5), progress=False, echo=None)
-    assert "control loss x0.5" in (tmp_path / "r" / "train.log").read_text()
+                          pose_head="polar", control_loss=0.5, control_error="r2"), progress=False, echo=None)
+    assert "control loss x0.5 (r2)" in (tmp_path / "r" / "train.log").read_text()
     manifest = export_policy("A1", {"m1": tmp_path / "r"}, tmp_path / "a1", metrics=False, echo=lambda line: None)
     assert manifest.provenance.training["m1"].control_loss == 0.5
+    assert manifest.provenance.training["m1"].control_error == "r2"
     assert "controller C's error on its pose" in (tmp_path / "a1" / "README.md").read_text()

@@ -35,6 +35,9 @@ def register(sub) -> None:
     p.add_argument("--control-loss", type=Number(float, 0, 100), default=0.0, metavar="W",
                    help="m1: add W times controller C's summed absolute error on M1's pose to the loss, so "
                         "that M1 learns the pose that makes A1's commands right (not the paper's; 0: off)")
+    p.add_argument("--control-error", choices=["abs", "r2"], default="abs",
+                   help="--control-loss's error: abs, summed in SI units; r2, squared over each command's "
+                        "variance (the sum of 1 - R²)")
     p.add_argument("--init", type=InputDir(), default=None, metavar="RUN",
                    help="start from the best weights of this finished run, or this policy folder's model, of "
                         "the same kind (a warm start)")
@@ -102,7 +105,7 @@ def _train(args) -> int:
         cfg = TrainConfig(
             model=args.model, data=str(args.data), out=str(args.out), size=args.size, seed=args.seed,
             val_mode=args.val_mode, val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment,
-            pose_head=args.pose_head, control_loss=args.control_loss, init=str(args.init) if args.init else None,
+            pose_head=args.pose_head, control_loss=args.control_loss, control_error=args.control_error, init=str(args.init) if args.init else None,
             pose_from=str(args.pose_from) if args.pose_from else None, time_budget_min=args.time_budget,
             epochs_max=args.epochs_max, precision=args.precision, threads=args.threads, lr=args.lr,
         )

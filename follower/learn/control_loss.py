@@ -7,6 +7,8 @@ against the numpy original in tests/test_control_loss.py; the daemon flies the o
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from follower.core import controller as C
@@ -29,3 +31,30 @@ def control(pose: torch.Tensor, odom: torch.Tensor) -> torch.Tensor:
 def control_errors(pose: torch.Tensor, odom: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per-sample absolute errors (N, 4) of controller C fed with `pose` against the control labels."""
     return (control(pose, odom) - target.float()).abs()
+
+
+ERRORS = ("abs", "r2")
+
+
+@dataclass(frozen=True)
+class ControlLoss:
+    """Per-sample control loss: `weights` (4,) times the absolute errors, or their squares ("r2")."""
+
+    weights: torch.Tensor
+    squared: bool
+
+    def __call__(self, pose: torch.Tensor, odom: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        e = control_errors(pose, odom, target)
+        return (e.square() if self.squared else e) @ self.weights
+
+
+def make_control_loss(weight: float, error: str, labels: torch.Tensor) -> ControlLoss:
+    """`weight` times the summed absolute errors ("abs", in SI units like the pose loss), or times the
+    squared errors over each command's variance in `labels` (the training labels), whose mean is the sum
+    over the four commands of 1 - R², the figure A1 is judged by ("r2")."""
+    if error not in ERRORS:
+        raise ValueError(f"control error must be one of {ERRORS}, got {error!r}")
+    if error == "abs":
+        return ControlLoss(torch.full((4,), float(weight)), squared=False)
+    var = labels.double().var(dim=0, correction=0).clamp_min(1e-6)
+    return ControlLoss((weight / var).float(), squared=True)

@@ -424,7 +424,7 @@ def model_card(m: Manifest) -> str:
                   " the graph turns them into x, y, z, theta.")
     if any(t.control_loss for t in training):
         extra += (" M1's loss added controller C's error on its pose against the control labels, weighted "
-                  + ", ".join(f"{t.control_loss:g}" for t in training if t.control_loss)
+                  + ", ".join(f"{t.control_loss:g} ({t.control_error or 'abs'})" for t in training if t.control_loss)
                   + " (not the paper's): M1 learnt the pose that makes A1's commands right.")
     if any(t.pose_from for t in training):
         extra += (" M3 learnt from the estimates of the M1 in " + ", ".join(f"`{t.pose_from}`" for t in training if t.pose_from)

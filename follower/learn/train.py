@@ -14,9 +14,11 @@ Procedure (Mantegazza et al. 2019, and the authors' script):
 - optionally (`pose_head = "polar"`, not the paper's) M1 predicts range, bearing, z and theta, and its loss
   is |range error| + range * |bearing error| + |z error| + |theta error wrapped to [-pi, pi)|: the
   lateral error in metres without the range's share, and no 2 pi penalty for a head seen from behind;
-- optionally (`control_loss` w > 0, M1 only, not the paper's) the loss adds w times the summed absolute
-  error of controller C fed with M1's pose against the control labels: M1 learns the pose that makes A1's
-  commands right, for instance a heading it cannot see well pulled towards what costs the least;
+- optionally (`control_loss` w > 0, M1 only, not the paper's) the loss adds w times the error of
+  controller C fed with M1's pose against the control labels (`control_error`: the summed absolute
+  errors, or "r2" the squared errors over each command's variance, i.e. the sum of 1 - R²): M1 learns
+  the pose that makes A1's commands right, for instance a heading it cannot see well pulled towards
+  what costs the least;
 - optionally (`init`) the weights start from another run's best ones (a warm start, recorded);
 - unlike the authors' script, which kept the last epoch's weights, the best validation epoch is restored.
 
@@ -47,7 +49,8 @@ import torch
 
 from follower.core.jsonable import to_json
 from follower.learn import models
-from follower.learn.control_loss import control_errors
+from follower.learn.control_loss import ERRORS as CONTROL_ERRORS
+from follower.learn.control_loss import ControlLoss, make_control_loss
 from follower.learn.dataset import TEST_SEED, Dataset, DatasetError, Index, split
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
@@ -93,6 +96,7 @@ class TrainConfig:
     augment: str = "none"  # "photometric": see `photometric` (a deviation from the paper, off in its recipe)
     pose_head: str = "cartesian"  # M1's output encoding, models.POSE_HEADS ("polar": not the paper's)
     control_loss: float = 0.0  # M1: weight of controller C's error on its pose in the loss (not the paper's)
+    control_error: str = "abs"  # that error: control_loss.ERRORS ("abs" summed, "r2" squared over variance)
     init: str | None = None  # a run or policy folder whose best weights this run starts from
     # M3 only: a policy folder with an M1 whose estimates, on this data's images, replace the true pose
     # as M3's input (not the paper's: M3 then learns the control from what A3 will really see)
@@ -111,6 +115,8 @@ class TrainConfig:
             raise TrainError(f"pose_head {self.pose_head!r} applies to m1 only")
         if not (math.isfinite(self.control_loss) and self.control_loss >= 0):
             raise TrainError(f"control_loss must be a finite weight >= 0, got {self.control_loss}")
+        if self.control_error not in CONTROL_ERRORS:
+            raise TrainError(f"control_error must be one of {CONTROL_ERRORS}, got {self.control_error!r}")
         if self.control_loss and self.model != "m1":
             raise TrainError("control_loss applies to m1 only")
         if self.pose_from is not None and self.model != "m3":
@@ -151,20 +157,20 @@ def polar_pose_errors(raw: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
 
 
 def sample_losses(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor],
-                  control_loss: float = 0.0) -> torch.Tensor:
+                  control: ControlLoss | None = None) -> torch.Tensor:
     """Per-sample loss (N,): the sum over outputs of the absolute errors the model is trained on (the
-    paper's summed MAE is their batch mean), plus `control_loss` times controller C's summed absolute
-    error on M1's pose (the batch then needs "odom" and "control")."""
+    paper's summed MAE is their batch mean), plus, for M1, `control` of controller C fed with its pose
+    (the batch then needs "odom" and "control")."""
     target = batch[TARGET[kind]].float()
     if getattr(model, "pose_head", "cartesian") == "polar":
         raw = model.raw(batch["image"])
         loss = polar_pose_errors(raw, target).sum(dim=1)
-        pose = models.from_polar(raw) if control_loss else None
+        pose = models.from_polar(raw) if control is not None else None
     else:
         pose = forward(model, kind, batch).float()
         loss = (pose - target).abs().sum(dim=1)
-    if control_loss:
-        loss = loss + control_loss * control_errors(pose, batch["odom"], batch["control"]).sum(dim=1)
+    if control is not None:
+        loss = loss + control(pose, batch["odom"], batch["control"])
     return loss
 
 
@@ -320,7 +326,7 @@ def forward(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tensor]) -
 
 
 def evaluate(model, kind: str, arrays: dict[str, torch.Tensor], precision: str, batch_size: int = 256,
-             control_loss: float = 0.0) -> float:
+             control: ControlLoss | None = None) -> float:
     """The training loss over `arrays` (eval mode, no augmentation): summed MAE, and C's error if weighted."""
     model.eval()
     n = len(arrays[TARGET[kind]])
@@ -328,7 +334,7 @@ def evaluate(model, kind: str, arrays: dict[str, torch.Tensor], precision: str, 
     with torch.no_grad(), autocast(precision):
         for i in range(0, n, batch_size):
             b = {k: v[i : i + batch_size] for k, v in arrays.items()}
-            total += float(sample_losses(model, kind, b, control_loss).sum())
+            total += float(sample_losses(model, kind, b, control).sum())
     return total / n
 
 
@@ -461,6 +467,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
     if cfg.pose_from:
         pose_source = estimated_poses(cfg.pose_from, [train_arrays, val_arrays], log)
     n_train, n_val = len(train_arrays[TARGET[kind]]), len(val_arrays[TARGET[kind]])
+    control = make_control_loss(cfg.control_loss, cfg.control_error, train_arrays["control"]) if cfg.control_loss else None
 
     if state is None:
         torch.manual_seed(cfg.seed)  # the initial weights follow the seed
@@ -503,7 +510,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
             f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s"
             + (f", pose head {cfg.pose_head}" if kind == "m1" else "")
-            + (f", control loss x{cfg.control_loss:g}" if cfg.control_loss else "") + (f", weights from {cfg.init}" if cfg.init else ""))
+            + (f", control loss x{cfg.control_loss:g} ({cfg.control_error})" if cfg.control_loss else "") + (f", weights from {cfg.init}" if cfg.init else ""))
     else:
         digest = file_sha256(cfg.data)
         if digest != state["dataset_sha256"]:
@@ -551,7 +558,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             if cfg.augment == "photometric" and "image" in batch:
                 batch["image"] = photometric(batch["image"], rng)
             with autocast(cfg.precision):
-                loss = sample_losses(model, kind, batch, cfg.control_loss).mean()
+                loss = sample_losses(model, kind, batch, control).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -563,7 +570,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
                             ips=f"{seen / max(step_time, 1e-9):.0f}", refresh=False)
         bar.close()
         train_loss = loss_sum / max(seen, 1)
-        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch, cfg.control_loss)
+        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch, control)
         sched.step(val_loss)
         seconds = time.perf_counter() - e0
         improved = val_loss < state["best_val"]
@@ -605,6 +612,7 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "augment": cfg.augment,
         "pose_head": cfg.pose_head,
         "control_loss": cfg.control_loss,
+        "control_error": cfg.control_error if cfg.control_loss else None,
         "init": cfg.init,
         "init_sha256": state.get("init_sha256"),
         "lr": cfg.lr,

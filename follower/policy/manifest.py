@@ -156,6 +156,7 @@ class TrainingProvenance(_Model):
     augment: str | None = None
     pose_head: str | None = None  # M1's output encoding while training (follower.learn.models.POSE_HEADS)
     control_loss: float | None = None  # M1: weight of controller C's error in its loss (0 or None: pose only)
+    control_error: str | None = None  # that error (follower.learn.control_loss.ERRORS)
     init: str | None = None  # the run (or policy folder) whose weights training started from
     init_sha256: str | None = None  # that policy's model file, which a later export may replace
     lr: float | None = None  # Adam's initial learning rate
