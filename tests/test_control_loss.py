@@ -85,6 +85,8 @@ def test_a_bad_control_loss_weight_is_refused(bad):
 def test_an_unknown_control_error_is_refused():
     with pytest.raises(T.TrainError, match="control_error"):
         T.TrainConfig(model="m1", data="d.h5", out="o", control_loss=1.0, control_error="l2")
+    with pytest.raises(T.TrainError, match="needs a control_loss weight"):  # else it would do nothing
+        T.TrainConfig(model="m1", data="d.h5", out="o", control_error="r2")
 
 
 def test_the_control_loss_is_for_m1_only():

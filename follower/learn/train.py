@@ -117,6 +117,8 @@ class TrainConfig:
             raise TrainError(f"control_loss must be a finite weight >= 0, got {self.control_loss}")
         if self.control_error not in CONTROL_ERRORS:
             raise TrainError(f"control_error must be one of {CONTROL_ERRORS}, got {self.control_error!r}")
+        if self.control_error != "abs" and not self.control_loss:
+            raise TrainError(f"control_error {self.control_error!r} needs a control_loss weight above 0")
         if self.control_loss and self.model != "m1":
             raise TrainError("control_loss applies to m1 only")
         if self.pose_from is not None and self.model != "m3":
