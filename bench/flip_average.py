@@ -27,7 +27,6 @@ from follower.learn.train import FLIP_COLUMNS
 from follower.policy.registry import load_policy
 
 
-
 def mirror_sign(array: str, width: int) -> np.ndarray:
     """The signs the horizontal flip puts on an array's columns (training's FLIP_COLUMNS)."""
     sign = np.ones(width)

@@ -33,7 +33,7 @@ def register(sub) -> None:
     p.add_argument("--pose-head", choices=["cartesian", "polar"], default="cartesian",
                    help="M1's outputs: x, y, z, theta (paper) or range, bearing, z, theta with a wrap-aware loss")
     p.add_argument("--control-loss", type=Number(float, 0, 100), default=0.0, metavar="W",
-                   help="m1: add W times controller C's summed absolute error on M1's pose to the loss, so "
+                   help="m1: add W times controller C's error on M1's pose (--control-error) to the loss, so "
                         "that M1 learns the pose that makes A1's commands right (not the paper's; 0: off)")
     p.add_argument("--control-error", choices=["abs", "r2"], default="abs",
                    help="--control-loss's error: abs, summed in SI units; r2, squared over each command's "

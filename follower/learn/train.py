@@ -167,12 +167,12 @@ def sample_losses(model: torch.nn.Module, kind: str, batch: dict[str, torch.Tens
     if getattr(model, "pose_head", "cartesian") == "polar":
         raw = model.raw(batch["image"])
         loss = polar_pose_errors(raw, target).sum(dim=1)
-        pose = models.from_polar(raw) if control is not None else None
+        prediction = models.from_polar(raw) if control is not None else None
     else:
-        pose = forward(model, kind, batch).float()
-        loss = (pose - target).abs().sum(dim=1)
-    if control is not None:
-        loss = loss + control(pose, batch["odom"], batch["control"])
+        prediction = forward(model, kind, batch).float()
+        loss = (prediction - target).abs().sum(dim=1)
+    if control is not None:  # M1 only (TrainConfig): the prediction is a pose
+        loss = loss + control(prediction, batch["odom"], batch["control"])
     return loss
 
 
