@@ -25,11 +25,13 @@ peers:
 demo: $(STAMP) system-deps
 	$(VENV)/bin/follower demo --force
 
-# Two workers: most tests wait on real sockets and clocks, so the suite takes about 60 % of its serial
-# time; the HIL flights keep to one worker, in turn (tests/hil/conftest.py). The slowest tests are
-# listed, to keep the suite well under 15 min.
+# Two workers for all but the HIL flights: most tests wait on real sockets and clocks. Then the flights,
+# one at a time and alone: they run in real time and a test beside them would take the CPU their frame
+# age and inference deadline need (tests/hil/conftest.py). The slowest tests are listed, to keep the
+# suite well under 15 min.
 test: $(STAMP) system-deps peers
-	$(VENV)/bin/python -m pytest -q -n 2 --dist loadgroup --durations=15
+	$(VENV)/bin/python -m pytest -q -n 2 -m "not hil" --durations=15
+	$(VENV)/bin/python -m pytest -q -m hil --durations=5
 
 clean-venv:
 	rm -rf $(VENV) .peers

@@ -30,14 +30,14 @@ HERE = Path(__file__).resolve().parent
 
 
 def pytest_collection_modifyitems(items):
-    """With pytest-xdist (`make test` runs two workers), every HIL test runs on the same worker, one
-    after another: two flights at once would share the 2-core machine's time and the shipped configs'
-    fixed ports. The rest of the suite runs beside them on the other worker."""
+    """Every HIL test is marked `hil`. `make test` runs them on their own, one after another, after the
+    rest of the suite: a flight keeps a 150 ms frame age and a 25 ms inference deadline, which a
+    training test on the other core of a 2-core machine takes from it; and two flights at once would
+    share the shipped configs' fixed ports. Under pytest-xdist they also keep to one worker."""
     for item in items:
         if HERE in item.path.parents:
+            item.add_marker(pytest.mark.hil)
             item.add_marker(pytest.mark.xdist_group("hil"))
-
-
 
 
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
