@@ -7,7 +7,7 @@ approach's controller (C for A1, M3 for A3) runs on the average; A2's controls a
 
 Prints the pooled R² per variable, plain and averaged, and M1's pose R², on the sessions asked for.
 Choose with it on validation users (never on the test set), e.g. the held-out sessions of a
-training run:
+training run; a policy exported with `--mirror-average` flies the averaged row:
 
     .venv/bin/python bench/flip_average.py --policy policies/a1 --data data/fresh-240d.h5 --sessions-from runs/m1-ft240
 """
@@ -21,44 +21,33 @@ from pathlib import Path
 import numpy as np
 
 from follower.core.controller import control
+from follower.core.mirror import average_poses, mirror, mirror_images
 from follower.learn import metrics as M
 from follower.learn.dataset import Dataset, split
-from follower.learn.train import FLIP_COLUMNS
 from follower.policy.registry import load_policy
 
 
-def mirror_sign(array: str, width: int) -> np.ndarray:
-    """The signs the horizontal flip puts on an array's columns (training's FLIP_COLUMNS)."""
-    sign = np.ones(width)
-    sign[list(FLIP_COLUMNS[array])] = -1
-    return sign
-
-
-POSE_SIGN, CONTROL_SIGN = mirror_sign("pose", 4), mirror_sign("control", 4)
-ODOM_SIGN = mirror_sign("odom", 2).astype(np.float32)
-
-
-def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = (a + b) / 2
-    out[:, 3] = np.arctan2(np.sin(a[:, 3]) + np.sin(b[:, 3]), np.cos(a[:, 3]) + np.cos(b[:, 3]))
-    return out
+ODOM_SIGN = mirror(np.ones(2), "odom").astype(np.float32)
 
 
 def run(policy, images, odom):
-    """(plain control, averaged control, plain pose, averaged pose) for a batch. The plain answer is
-    the policy's own `infer`, as it flies."""
-    mirrored = images[:, :, ::-1].copy()
-    plain = policy.infer(images, odom)
+    """(plain control, averaged control, plain pose, averaged pose) for a batch. Plain is the policy
+    without mirror averaging (whatever its manifest says); averaged is what `mirror_average` flies."""
+    mirrored = mirror_images(images).copy()
     if policy.manifest.approach == "A2":
-        um = policy.infer(mirrored, odom * ODOM_SIGN).control * CONTROL_SIGN
-        return plain.control, (plain.control + um) / 2, None, None
-    mirrored_pose = policy.models["m1"].run(image=mirrored)["pose"].astype(np.float64) * POSE_SIGN
-    pose_avg = average_poses(plain.pose, mirrored_pose)
-    if policy.manifest.approach == "A1":
-        ua = control(pose_avg, odom.astype(np.float64), **policy.controller_params())
-    else:
-        ua = policy.models["m3"].run(pose=pose_avg.astype(np.float32), odom=odom)["control"].astype(np.float64)
-    return plain.control, ua, plain.pose, pose_avg
+        plain = policy.infer(images, odom).control
+        um = mirror(policy.infer(mirrored, odom * ODOM_SIGN).control, "control")
+        return plain, (plain + um) / 2, None, None
+    m1 = policy.models["m1"]
+    pose = m1.run(image=images)["pose"].astype(np.float64)
+    pose_avg = average_poses(pose, mirror(m1.run(image=mirrored)["pose"].astype(np.float64), "pose"))
+
+    def commands(p):
+        if policy.manifest.approach == "A1":
+            return control(p, odom.astype(np.float64), **policy.controller_params())
+        return policy.models["m3"].run(pose=p.astype(np.float32), odom=odom)["control"].astype(np.float64)
+
+    return commands(pose), commands(pose_avg), pose, pose_avg
 
 
 def main() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import shutil
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -203,3 +204,62 @@ def test_subnormal_weights_are_flushed_to_zero_without_changing_the_outputs(tmp_
     got = session(path).run(None, {"image": image, "odom": odom})[0]
     np.testing.assert_allclose(got, expected, atol=1e-5)
     assert E.flush_subnormals(path) == 0  # nothing left to flush
+
+
+def test_a_mirror_averaged_policy_averages_m1_on_the_frame_and_its_mirror(runs, a3, tmp_path):
+    """With mirror_average, A1's and A3's pose is the mean of M1 on the frame and of M1 on the mirrored
+    frame with y and theta negated back, and their controls follow from that pose; the card says so, and
+    an approach without M1 cannot ask for it."""
+    from follower.core.controller import control
+    from follower.core.mirror import average_poses, mirror
+    from follower.policy.registry import load_policy
+
+    root, data, r = runs
+    users = write_toy_dataset(tmp_path / "users.h5", sessions=2, frames=12, test=0, seed=4)
+    E.export_policy("A1", {"m1": r["m1"]}, tmp_path / "a1m", test_data=users, mirror_average=True, echo=lambda m: None)
+    E.export_policy("A3", {"m1": r["m1"], "m3": r["m3"]}, tmp_path / "a3m", mirror_average=True, metrics=False,
+                    echo=lambda m: None)
+    plain_a1 = load_policy(E.export_policy("A1", {"m1": r["m1"]}, tmp_path / "a1", metrics=False, echo=lambda m: None).folder)
+    a1, a3m, plain_a3 = load_policy(tmp_path / "a1m"), load_policy(tmp_path / "a3m"), load_policy(a3[0])
+    assert a1.manifest.mirror_average and not plain_a1.manifest.mirror_average
+    with Dataset(users) as ds:
+        images, odom = ds.read("s00", "image"), ds.read("s00", "odom")
+    m1 = plain_a1.models["m1"]
+    here = m1.run(image=images)["pose"].astype(np.float64)
+    there = mirror(m1.run(image=images[:, :, ::-1].copy())["pose"].astype(np.float64), "pose")
+    expected = average_poses(here, there)
+    assert np.abs(expected - here).max() > 1e-3  # the mirror changes the answer: the test can tell
+    np.testing.assert_allclose(a1.infer(images, odom).pose, expected, atol=1e-5)
+    np.testing.assert_allclose(a1.infer(images, odom).control, control(expected, odom.astype(np.float64)), atol=1e-5)
+    np.testing.assert_allclose(plain_a1.infer(images, odom).pose, here, atol=1e-6)
+    u3 = a3m.models["m3"].run(pose=expected.astype(np.float32), odom=odom)["control"]
+    np.testing.assert_allclose(a3m.infer(images, odom).control, u3, atol=1e-5)
+    assert not np.allclose(plain_a3.infer(images, odom).control, u3, atol=1e-4)
+    step = a1.step(images[0], odom[0])  # the tick's single frame: M1 on a batch of two
+    np.testing.assert_allclose(step.pose, expected[0], atol=1e-5)
+    assert "## Mirror averaging" in (tmp_path / "a1m" / "README.md").read_text()
+    assert "Mirror averaging" not in (tmp_path / "a1" / "README.md").read_text()
+    with pytest.raises(E.ExportError, match="no M1"):
+        E.export_policy("A2", {"m2": r["m1"]}, tmp_path / "a2m", mirror_average=True, echo=lambda m: None)
+    text = (tmp_path / "a1m" / "policy.toml").read_text()
+    assert "mirror_average = true" in text
+    a2 = tomllib.loads((Path(__file__).resolve().parents[1] / "policies" / "a2" / "policy.toml").read_text())
+    assert parse_manifest(a2).mirror_average is False  # manifests written before the option read as before
+    with pytest.raises(PolicyError, match="mirror_average needs an m1 model"):
+        parse_manifest({**a2, "mirror_average": True}, "policy.toml")
+
+
+def test_the_mirror_negates_y_theta_vy_ay_wz_and_averages_theta_as_a_direction():
+    from follower.core.mirror import average_poses, mirror, mirror_images
+
+    pose = np.array([[1.5, 0.2, -0.1, 0.4]])
+    np.testing.assert_array_equal(mirror(pose, "pose"), [[1.5, -0.2, -0.1, -0.4]])
+    np.testing.assert_array_equal(mirror(np.array([0.3, 0.5]), "odom"), [0.3, -0.5])
+    np.testing.assert_array_equal(mirror(np.array([1.0, 2.0, 3.0, 4.0]), "control"), [1.0, -2.0, 3.0, -4.0])
+    np.testing.assert_array_equal(mirror(mirror(pose, "pose"), "pose"), pose)
+    a, b = np.array([[1.0, 0.0, 0.0, 3.1]]), np.array([[2.0, 1.0, 0.0, -3.1]])
+    mean = average_poses(a, b)
+    np.testing.assert_allclose(mean[0, :3], [1.5, 0.5, 0.0])
+    assert abs(abs(mean[0, 3]) - np.pi) < 1e-9  # not 0: 3.1 and -3.1 rad point almost the same way
+    images = np.arange(2 * 2 * 3 * 3).reshape(2, 2, 3, 3)
+    np.testing.assert_array_equal(mirror_images(images)[:, :, 0], images[:, :, 2])

@@ -250,3 +250,68 @@ def test_a_checkpoint_from_before_a_config_key_existed_resumes(data, tmp_path):
         del state["identity"][key]
     torch.save(state, ckpt)
     assert T.train(T.TrainConfig(epochs_max=2, **base), progress=False, echo=None).epochs == 2
+
+
+def test_several_files_train_as_one_on_the_first_ones_split(tmp_path):
+    """The first file's split (its test session, the same held-out user as when it is trained on alone);
+    the other file's non-test users added to training under "<stem>/<session>"; the run records each file."""
+    from follower.learn.dataset import CombinedDataset
+    from follower.learn.export import export_policy
+
+    a = write_toy_dataset(tmp_path / "a.h5", sessions=4, frames=12, test=1, seed=0)
+    b = write_toy_dataset(tmp_path / "b.h5", sessions=3, frames=10, test=1, seed=1)
+    with Dataset(a) as one:
+        alone = split(one, val_mode="sessions", val_sessions=1)
+    with CombinedDataset([a, b]) as both:
+        sp = split(both, val_mode="sessions", val_sessions=1)
+        assert [s for s, _ in sp.val] == [s for s, _ in alone.val]
+        assert [s for s, _ in sp.test] == ["s03"]
+        assert [s for s, _ in sp.train] == [s for s, _ in alone.train] + ["b/s00", "b/s01"]
+        arrays = T.load_arrays(both, sp.train, ("image", "control"))
+    with Dataset(a) as da, Dataset(b) as db:
+        expected = [da.read(s, "image") for s, _ in alone.train] + [db.read(s, "image") for s in ("s00", "s01")]
+        labels = [db.read(s, "control") for s in ("s00", "s01")]
+    np.testing.assert_array_equal(arrays["image"].numpy(), np.concatenate(expected))
+    np.testing.assert_array_equal(arrays["control"].numpy()[-20:], np.concatenate(labels))
+
+    cfg = T.TrainConfig(model="m1", data=[str(a), str(b)], out=str(tmp_path / "r"), val_mode="sessions",
+                        val_sessions=1, epochs_max=1, batch_size=16)
+    assert T.train(cfg, progress=False, echo=None).epochs == 1
+    provenance = json.loads((tmp_path / "r" / "run.json").read_text())["provenance"]
+    assert provenance["train_size"] == 2 * 12 + 2 * 10 and provenance["dataset"] == f"{a} + {b}"
+    assert provenance["dataset_files"] == {str(a): T.file_sha256(a), str(b): T.file_sha256(b)}
+    cfg.epochs_max = 2
+    assert T.train(cfg, progress=False, echo=None).epochs == 2  # resumes
+    manifest = export_policy("A1", {"m1": tmp_path / "r"}, tmp_path / "a1", metrics=False, echo=lambda line: None)
+    assert manifest.provenance.dataset == str(a)  # the parity check ran on the first file
+    assert manifest.provenance.training["m1"].dataset_files == provenance["dataset_files"]
+    # the order of the files is part of the run: it says whose split it is
+    with pytest.raises(T.TrainError, match="holds a different run"):
+        T.train(T.TrainConfig(model="m1", data=[str(b), str(a)], out=str(tmp_path / "r"), val_mode="sessions",
+                              val_sessions=1, epochs_max=3, batch_size=16), progress=False, echo=None)
+    # one file in a list is the same run as the file alone
+    assert T.TrainConfig(model="m1", data=[str(a)], out="x").identity() == T.TrainConfig(model="m1", data=str(a), out="x").identity()
+
+
+def test_several_files_refuse_the_same_people_twice_and_the_test_set(tmp_path):
+    from follower.learn.dataset import TEST_SEED, CombinedDataset, DatasetError, write_dataset
+    from follower.learn.toydata import toy_session
+
+    def made_with(seed, name):
+        attrs = {"generator": "follower.sim.acquire", "seed": seed, "test_sessions": "[]"}
+        return write_dataset(tmp_path / f"{name}.h5", (toy_session(f"session_{i:02d}", 8, i) for i in range(3)), attrs)
+
+    a, again, other, test = made_with(5, "a"), made_with(5, "again"), made_with(6, "other"), made_with(TEST_SEED, "t")
+    with pytest.raises(DatasetError, match="same seed"):
+        CombinedDataset([a, other, again])
+    with pytest.raises(DatasetError, match="standard unseen-user test set"):
+        CombinedDataset([a, test])
+    with pytest.raises(DatasetError, match="no such file"):
+        CombinedDataset([a, tmp_path / "none.h5"])
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(DatasetError, match="also named"):
+        CombinedDataset([a, made_with(7, "sub/a")])
+    with CombinedDataset([a, other]) as both:
+        assert len(both.sessions) == 6
+        with pytest.raises(DatasetError, match="no session"):
+            both.read("nobody", "image")

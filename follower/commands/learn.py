@@ -19,7 +19,9 @@ from follower.commands.args import SEED, InputDir, InputFile, Number, OutputDir,
 def register(sub) -> None:
     p = sub.add_parser("train", help="train M1, M2 or M3 with the paper's procedure (resumable)")
     p.add_argument("--model", required=True, choices=["m1", "m2", "m3"])
-    p.add_argument("--data", required=True, type=InputFile(), help="dataset HDF5 file")
+    p.add_argument("--data", required=True, type=InputFile(), nargs="+", metavar="FILE",
+                   help="dataset HDF5 file; several: the first one's split (test, validation users), the others' "
+                        "users added to training")
     # No --force: an existing run folder is resumed, or refused if it holds another run (train.train).
     p.add_argument("--out", required=True, type=OutputDir(), help="run folder (checkpoint, model.pt, logs)")
     p.add_argument("--size", type=count(), default=None, help="train on T frames drawn at random (seeded)")
@@ -72,6 +74,9 @@ def register(sub) -> None:
     e.add_argument("--parity-frames", type=count(1, 100_000), default=64)
     e.add_argument("--eval-max", type=count(), default=None, help="evaluate R² on at most this many test frames")
     e.add_argument("--no-metrics", action="store_true", help="skip the test-set R² evaluation")
+    e.add_argument("--mirror-average", action="store_true",
+                   help="A1, A3: M1 also sees each frame mirrored and the two poses are averaged (one more M1 run "
+                        "a tick; not the paper's)")
     e.set_defaults(handler=_export)
 
     q = sub.add_parser("quantize", help="an int8 policy folder from an fp32 one (static QDQ, calibrated on training frames)")
@@ -103,7 +108,7 @@ def _train(args) -> int:
 
     try:
         cfg = TrainConfig(
-            model=args.model, data=str(args.data), out=str(args.out), size=args.size, seed=args.seed,
+            model=args.model, data=[str(d) for d in args.data], out=str(args.out), size=args.size, seed=args.seed,
             val_mode=args.val_mode, val_frames=args.val_frames, val_sessions=args.val_sessions, augment=args.augment,
             pose_head=args.pose_head, control_loss=args.control_loss, control_error=args.control_error, init=str(args.init) if args.init else None,
             pose_from=str(args.pose_from) if args.pose_from else None, time_budget_min=args.time_budget,
@@ -115,7 +120,8 @@ def _train(args) -> int:
     try:
         from tqdm import tqdm
 
-        warn_unchecked(args.data)
+        for path in args.data:
+            warn_unchecked(path)
         result = train(cfg, progress=not args.no_progress, echo=tqdm.write)
     except (TrainError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -134,7 +140,7 @@ def _export(args) -> int:
         manifest = export_policy(
             approach, runs, args.out, name=args.name, description=args.description, data=args.data,
             parity_frames=args.parity_frames, metrics=not args.no_metrics, eval_max=args.eval_max,
-            test_data=args.test_data,
+            test_data=args.test_data, mirror_average=args.mirror_average,
         )
     except (ExportError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)

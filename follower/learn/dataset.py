@@ -300,6 +300,94 @@ class Dataset:
         self.close()
 
 
+class CombinedDataset:
+    """Several dataset files read as one, for training on more users than one file holds.
+
+    The first file is the primary one: its sessions keep their names, and the split is its own (its
+    test sessions; with val_mode "sessions", the same held-out users as when it is trained on alone),
+    so runs on one file and on several validate on the same people. Every other file adds its
+    non-test sessions to training, named "<file stem>/<session>". Two files made with the same
+    generator seed hold the same people and are refused, as is the standard test set."""
+
+    def __init__(self, paths: Iterable[str | Path]):
+        self.parts: list[Dataset] = []
+        try:
+            for path in paths:
+                self.parts.append(Dataset(path))
+            if not self.parts:
+                raise DatasetError("no dataset files given")
+            seen: dict[object, Path] = {}
+            stems: set[str] = set()
+            for ds in self.parts:
+                attrs = ds.attrs
+                if attrs.get("generator") == "follower.sim.acquire" and int(attrs.get("seed", -1)) == TEST_SEED:
+                    raise DatasetError(f"{ds.path} is the standard unseen-user test set (seed {TEST_SEED}): "
+                                       "never train on it")
+                seed = attrs.get("seed")
+                if seed is not None and (attrs.get("generator"), int(seed)) in seen:
+                    raise DatasetError(f"{ds.path} and {seen[(attrs.get('generator'), int(seed))]} were generated "
+                                       f"with the same seed ({int(seed)}): the same people twice")
+                if seed is not None:
+                    seen[(attrs.get("generator"), int(seed))] = ds.path
+                if ds.path.stem in stems:
+                    raise DatasetError(f"{ds.path}: another file given is also named {ds.path.stem!r}")
+                stems.add(ds.path.stem)
+        except BaseException:
+            self.close()
+            raise
+        self.path = self.parts[0].path  # error messages name the primary file
+        self._where: dict[str, tuple[Dataset, str]] = {s: (self.parts[0], s) for s in self.parts[0].sessions}
+        for ds in self.parts[1:]:
+            test = set(ds.test_sessions())
+            for s in ds.sessions:
+                if s not in test:
+                    self._where[f"{ds.path.stem}/{s}"] = (ds, s)
+
+    @property
+    def primary(self) -> Dataset:
+        return self.parts[0]
+
+    @property
+    def extra_sessions(self) -> list[str]:
+        """The training sessions the files after the first add."""
+        return [s for s, (ds, _) in self._where.items() if ds is not self.parts[0]]
+
+    @property
+    def sessions(self) -> list[str]:
+        return list(self._where)
+
+    @property
+    def attrs(self) -> dict:
+        return self.parts[0].attrs
+
+    def session_length(self, name: str) -> int:
+        ds, s = self._part(name)
+        return ds.session_length(s)
+
+    def read(self, name: str, key: str, index=slice(None)) -> np.ndarray:
+        ds, s = self._part(name)
+        return ds.read(s, key, index)
+
+    def test_sessions(self) -> list[str]:
+        return self.parts[0].test_sessions()
+
+    def _part(self, name: str) -> tuple[Dataset, str]:
+        try:
+            return self._where[name]
+        except KeyError:
+            raise DatasetError(f"no session {name!r} in {', '.join(str(d.path) for d in self.parts)}") from None
+
+    def close(self) -> None:
+        for ds in self.parts:
+            ds.close()
+
+    def __enter__(self) -> "CombinedDataset":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 Index = list[tuple[str, np.ndarray]]  # (session, row indices) pairs
 
 
@@ -315,7 +403,7 @@ class Split:
 
 
 def split(
-    ds: Dataset,
+    ds: "Dataset | CombinedDataset",
     *,
     val_frames: int = 13_000,
     val_mode: str = "frames",
@@ -328,6 +416,10 @@ def split(
     did (validation frames then have neighbours in training, so it is optimistic); "sessions" holds out
     `val_sessions` whole training sessions instead, which measures generalisation to new users.
     """
+    if isinstance(ds, CombinedDataset):  # the primary file's split, then the other files' users to train on
+        sp = split(ds.primary, val_frames=val_frames, val_mode=val_mode, val_sessions=val_sessions, seed=seed)
+        extra = [(s, np.arange(ds.session_length(s))) for s in ds.extra_sessions]
+        return Split(sp.train + extra, sp.val, sp.test)
     test = ds.test_sessions()
     rest = [s for s in ds.sessions if s not in test]
     rng = np.random.default_rng(seed)

@@ -266,6 +266,7 @@ def export_policy(
     eval_max: int | None = None,
     test_data: str | Path | None = None,
     tolerance: float = TOLERANCE,
+    mirror_average: bool = False,
     echo=print,
 ) -> Manifest:
     """Export the runs (role -> run folder) as policy folder `out`; returns the manifest read back."""
@@ -273,6 +274,8 @@ def export_policy(
         raise ExportError(f"approach must be one of {sorted(ROLES)}, got {approach!r}")
     if set(runs) != set(ROLES[approach]):
         raise ExportError(f"{approach} needs run folders for {list(ROLES[approach])}, got {sorted(runs)}")
+    if mirror_average and "m1" not in ROLES[approach]:
+        raise ExportError(f"mirror averaging averages M1's poses: {approach} has no M1")
     out = Path(out)
     name = name or out.name
     trained = {}
@@ -286,13 +289,17 @@ def export_policy(
         trained[role] = (model, record)
     if "m3" in trained:
         check_pose_source(trained["m3"][1], trained["m1"][1], runs)
-    datasets = {Path(r["provenance"]["dataset"]) for _, r in trained.values() if r["provenance"].get("dataset")}
+    def files(record) -> dict[str, str]:  # each file a run trained on -> its sha256
+        p = record["provenance"]
+        return p.get("dataset_files") or ({p["dataset"]: p["dataset_sha256"]} if p.get("dataset") else {})
+
+    datasets = {Path(f) for _, r in trained.values() for f in files(r)}
     if data is None and not datasets:
         raise ExportError("no dataset known for the parity check: give --data")
     data = Path(data) if data is not None else sorted(datasets)[0]
     data_sha = file_sha256(data)
     for role, (_, record) in trained.items():
-        if record["provenance"]["dataset_sha256"] != data_sha:
+        if data_sha not in files(record).values():
             echo(f"note: {role} was trained on {record['provenance']['dataset']} "
                  f"(sha256 {record['provenance']['dataset_sha256'][:12]}), checking on {data} ({data_sha[:12]})")
 
@@ -321,7 +328,7 @@ def export_policy(
             name=name, approach=approach, description=description or DESCRIPTIONS[approach],
             input=InputSpec(width=108, height=60, color="rgb", resize=RESIZE, layout="NHWC", dtype="uint8",
                             scaling=models.INPUT_SCALING),
-            models=entries, controller=params,
+            models=entries, controller=params, mirror_average=mirror_average,
             provenance=Provenance(dataset=str(data), dataset_sha256=data_sha, commit=git_commit(), date=now,
                                   training={r: _training_provenance(rec) for r, (_, rec) in trained.items()}),
         )
@@ -373,6 +380,12 @@ def model_card(m: Manifest) -> str:
     lines += ["", "## Input", "",
               f"{i.width}x{i.height} {i.color.upper()} {i.dtype} {i.layout}, resized with `{i.resize}` "
               "(follower.video.preprocess). " + i.scaling + ".", ""]
+    if m.mirror_average:
+        lines += ["## Mirror averaging", "",
+                  "M1 runs on each frame and on the frame mirrored left-right, in one batch; the pose is the mean of "
+                  "the two (the mirrored estimate's y and theta negated, theta averaged as a direction). Not the "
+                  "paper's: one more M1 run a tick, for a pose that errs less on unseen people. The metrics below "
+                  "include it.", ""]
     if m.controller is not None:
         c = m.controller
         lines += ["## Controller C", "", ", ".join(f"{k} = {v}" for k, v in c.model_dump().items()), ""]
@@ -408,8 +421,10 @@ def model_card(m: Manifest) -> str:
         lines += ["## Provenance", "", f"- dataset: `{p.dataset}` (sha256 `{p.dataset_sha256}`)",
                   f"- exported {p.date} at commit `{p.commit}`"]
         for role, t in p.training.items():
+            several = t.dataset_files is not None and len(t.dataset_files) > 1
             lines.append(
-                f"- {role}: seed {t.seed}, {t.train_size} training frames, {t.epochs} epochs "
+                f"- {role}: seed {t.seed}, {t.train_size} training frames"
+                + (" of " + " + ".join(f"`{f}`" for f in t.dataset_files) if several else "") + f", {t.epochs} epochs "
                 f"(best {t.best_epoch}, restored; stopped by {t.stop_reason}), {t.training_seconds:.0f} s of training "
                 f"({t.precision}), commit `{t.commit}`, {t.date}")
         lines.append("")

@@ -48,17 +48,18 @@ import numpy as np
 import torch
 
 from follower.core.jsonable import to_json
+from follower.core.mirror import FLIPPED_COLUMNS
 from follower.learn import models
 from follower.learn.control_loss import ERRORS as CONTROL_ERRORS
 from follower.learn.control_loss import ControlLoss, make_control_loss
-from follower.learn.dataset import TEST_SEED, Dataset, DatasetError, Index, split
+from follower.learn.dataset import TEST_SEED, CombinedDataset, Dataset, DatasetError, Index, split
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
 PRECISION = "bf16"
 CHANNELS_LAST = True
 
 # Columns negated by the horizontal flip: pose (y, theta), odom (vy), control (ay, wz).
-FLIP_COLUMNS = {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
+FLIP_COLUMNS = FLIPPED_COLUMNS
 
 # Which arrays each model reads and what it predicts.
 INPUTS = {"m1": ("image",), "m2": ("image", "odom"), "m3": ("pose", "odom")}
@@ -76,7 +77,7 @@ class TrainError(Exception):
 @dataclass
 class TrainConfig:
     model: str
-    data: str
+    data: str | list[str]  # a dataset file, or several (CombinedDataset: the first one's split)
     out: str
     size: int | None = None  # training frames drawn at random (seeded); None = the whole training split
     seed: int = 0
@@ -107,6 +108,12 @@ class TrainConfig:
     eval_batch: int = 256
 
     def __post_init__(self):
+        if not isinstance(self.data, str):
+            self.data = [str(d) for d in self.data]
+            if not self.data:
+                raise TrainError("no dataset file given")
+            if len(self.data) == 1:  # the same run as the file given alone
+                self.data = self.data[0]
         if self.augment not in AUGMENTS:
             raise TrainError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
         if self.pose_head not in models.POSE_HEADS:
@@ -133,8 +140,12 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         for k in self.RESUMABLE_CHANGES:
             d.pop(k)
-        d["data"] = str(Path(self.data).resolve())
+        d["data"] = [str(Path(f).resolve()) for f in self.data] if isinstance(self.data, list) else str(Path(self.data).resolve())
         return d
+
+    @property
+    def data_files(self) -> list[str]:
+        return self.data if isinstance(self.data, list) else [self.data]
 
 
 # --- pieces (tested on their own) -------------------------------------------------------------------
@@ -243,38 +254,40 @@ def photometric(image: torch.Tensor, rng: np.random.Generator, p: float = 0.8) -
     return out
 
 
-def load_many(ds: Dataset, indexes: list[Index], keys: tuple[str, ...]) -> list[dict[str, torch.Tensor]]:
+def load_many(ds: Dataset | CombinedDataset, indexes: list[Index], keys: tuple[str, ...]) -> list[dict[str, torch.Tensor]]:
     """For each index, the rows of the arrays `keys` concatenated over sessions, as tensors (images stay
-    uint8). Each session is read once, whole (h5py's row selection costs ~7 ms a row on these files; a
-    whole 5k-frame session 0.4 s), unless only a handful of its rows are wanted."""
-    parts: list[dict[str, list[np.ndarray]]] = [{k: [] for k in keys} for _ in indexes]
+    uint8, the rest float32). Each session is read once, whole (h5py's row selection costs ~7 ms a row
+    on these files; a whole 5k-frame session 0.4 s), unless only a handful of its rows are wanted.
+    The outputs are allocated up front and filled, so the peak memory is theirs plus one session's."""
+    from follower.learn.dataset import FIELDS
+
     wanted: dict[str, list[tuple[int, np.ndarray]]] = {}
     for i, index in enumerate(indexes):
         for session, rows in index:
             if len(rows):
                 wanted.setdefault(session, []).append((i, np.asarray(rows)))
+    sizes = [sum(len(r) for _, r in index) for index in indexes]
+    out = [{k: np.empty((n, *FIELDS[k][0]), np.uint8 if k == "image" else np.float32) for k in keys} for n in sizes]
+    filled = [0] * len(indexes)
     for session, selections in wanted.items():
         total = sum(len(r) for _, r in selections)
         for k in keys:
-            if total <= 32:
-                for i, rows in selections:
+            whole = ds.read(session, k) if total > 32 else None
+            at = list(filled)
+            for i, rows in selections:
+                if whole is None:
                     order = np.argsort(rows)
-                    a = ds.read(session, k, np.sort(rows))  # h5py wants increasing indices
-                    parts[i][k].append(a[np.argsort(order)])
-            else:
-                whole = ds.read(session, k)
-                for i, rows in selections:
-                    parts[i][k].append(whole[rows])
-    out = []
-    for p in parts:
-        d = {}
-        for k in keys:
-            if not p[k]:
-                raise DatasetError(f"{ds.path}: the selection is empty")
-            a = np.concatenate(p[k])
-            d[k] = torch.from_numpy(np.ascontiguousarray(a if k == "image" else a.astype(np.float32)))
-        out.append(d)
-    return out
+                    a = ds.read(session, k, rows[order])  # h5py wants increasing indices
+                    a = a[np.argsort(order)]
+                else:
+                    a = whole[rows]
+                out[i][k][at[i] : at[i] + len(rows)] = a
+                at[i] += len(rows)
+        for i, rows in selections:
+            filled[i] += len(rows)
+    if not all(sizes):  # after the reads, so that a bad session is named first
+        raise DatasetError(f"{ds.path}: the selection is empty")
+    return [{k: torch.from_numpy(a) for k, a in d.items()} for d in out]
 
 
 def estimated_poses(policy: str | Path, arrays: list[dict[str, torch.Tensor]], log) -> dict:
@@ -349,6 +362,20 @@ def predict(model, kind: str, arrays: dict[str, torch.Tensor], precision: str = 
             b = {k: v[i : i + batch_size] for k, v in arrays.items()}
             outs.append(forward(model, kind, b).float().numpy())
     return np.concatenate(outs)
+
+
+def open_data(data: str | list[str]) -> Dataset | CombinedDataset:
+    """The training data: one file, or several read as one (follower.learn.dataset.CombinedDataset)."""
+    return Dataset(data) if isinstance(data, str) else CombinedDataset(data)
+
+
+def data_digests(files: list[str]) -> tuple[str, dict[str, str]]:
+    """The data's sha256 (a file's own; for several files, the sha256 of theirs, one a line, in order)
+    and each file's."""
+    each = {f: file_sha256(f) for f in files}
+    if len(files) == 1:
+        return each[files[0]], each
+    return hashlib.sha256("\n".join(each.values()).encode()).hexdigest(), each
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -453,7 +480,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             raise TrainError(f"{out} holds a different run (checkpoint vs now: {diff}); use another --out")
 
     # Data: the paper's split, then the training subsample; everything in memory.
-    with Dataset(cfg.data) as ds:
+    with open_data(cfg.data) as ds:
         if ds.attrs.get("generator") == "follower.sim.acquire" and int(ds.attrs.get("seed", -1)) == TEST_SEED:
             raise TrainError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
@@ -493,6 +520,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
 
     if state is None:
         rng = np.random.default_rng([cfg.seed, 2])
+        digest, files = data_digests(cfg.data_files)
         state = {
             "identity": cfg.identity(),
             "config": dataclasses.asdict(cfg),
@@ -504,19 +532,20 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
             "history": [],
             "train_seconds": 0.0,
             "stopped_early": False,
-            "dataset_sha256": file_sha256(cfg.data),
+            "dataset_sha256": digest,
+            "dataset_files": files,
             "pose_from_sha256": pose_source["sha256"] if pose_source else None,
             "init_sha256": init_sha256,
             "started": _now(),
         }
-        log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {cfg.data}, "
+        log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {' + '.join(cfg.data_files)}, "
             f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s"
             + (f", pose head {cfg.pose_head}" if kind == "m1" else "")
             + (f", control loss x{cfg.control_loss:g} ({cfg.control_error})" if cfg.control_loss else "") + (f", weights from {cfg.init}" if cfg.init else ""))
     else:
-        digest = file_sha256(cfg.data)
+        digest, _ = data_digests(cfg.data_files)
         if digest != state["dataset_sha256"]:
-            raise TrainError(f"{cfg.data} changed since the run in {out} started (sha256 {digest[:12]}, was "
+            raise TrainError(f"{' + '.join(cfg.data_files)} changed since the run in {out} started (sha256 {digest[:12]}, was "
                              f"{state['dataset_sha256'][:12]}); use another --out")
         if pose_source and state.get("pose_from_sha256") != pose_source["sha256"]:
             raise TrainError(f"{cfg.pose_from}'s M1 changed since the run in {out} started (sha256 "
@@ -605,8 +634,9 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
 def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val: int, log) -> TrainResult:
     out = Path(cfg.out)
     provenance = {
-        "dataset": str(cfg.data),
+        "dataset": " + ".join(cfg.data_files),
         "dataset_sha256": state["dataset_sha256"],
+        "dataset_files": state.get("dataset_files") or {cfg.data_files[0]: state["dataset_sha256"]},
         "seed": cfg.seed,
         "train_size": n_train,
         "val_size": n_val,

@@ -28,7 +28,7 @@ class A1(Policy):
         self._controller = dict(params)
 
     def infer(self, images, odom) -> Outputs:
-        pose = self.models["m1"].run(image=images)["pose"].astype(np.float64)
+        pose = self.estimate_pose(images)
         return Outputs(control(pose, np.asarray(odom, dtype=np.float64), **self._controller), pose)
 
 
@@ -50,6 +50,6 @@ class A3(Policy):
     roles = ("m1", "m3")
 
     def infer(self, images, odom) -> Outputs:
-        pose = self.models["m1"].run(image=images)["pose"]
+        pose = self.estimate_pose(images)
         u = self.models["m3"].run(pose=pose, odom=odom)["control"]
-        return Outputs(u.astype(np.float64), pose.astype(np.float64))
+        return Outputs(u.astype(np.float64), pose)

@@ -6,6 +6,7 @@ Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]
     name = "a1"
     approach = "A1"
     description = "M1 pose estimator + controller C"
+    mirror_average = false          # optional (A1, A3): M1 also on the mirrored frame, poses averaged
 
     [input]
     width = 108
@@ -164,8 +165,9 @@ class TrainingProvenance(_Model):
     pose_from_sha256: str | None = None  # that M1's ONNX file
     stop_reason: str | None = None
     precision: str | None = None
-    dataset: str | None = None
-    dataset_sha256: str | None = None
+    dataset: str | None = None  # several files: their paths joined by " + "
+    dataset_sha256: str | None = None  # several files: the sha256 of theirs (follower.learn.train.data_digests)
+    dataset_files: dict[str, str] | None = None  # each file trained on -> its sha256
 
 
 class Provenance(_Model):
@@ -227,6 +229,9 @@ class Manifest(_Model):
     provenance: Provenance | None = None
     metrics: Metrics | None = None
     quantization: Quantization | None = None
+    # M1 also runs on each frame mirrored left-right, and the two poses are averaged (follower.core.mirror):
+    # one more M1 run a tick, for a pose that errs less on people it has not seen (not the paper's)
+    mirror_average: bool = False
 
     _folder: Path | None = PrivateAttr(default=None)
 
@@ -240,6 +245,8 @@ class Manifest(_Model):
                 )
             if (self.approach == "A1") != (self.controller is not None):
                 raise ValueError("[controller] is required for A1 and only for A1")
+        if self.mirror_average and "m1" not in self.models:
+            raise ValueError("mirror_average needs an m1 model")
         int8 = sorted(r for r, e in self.models.items() if e.precision == "int8")
         if bool(int8) != (self.quantization is not None):
             raise ValueError(f"int8 models {int8} need [quantization], and [quantization] needs int8 models")

@@ -1,0 +1,34 @@
+"""The left-right mirror of a frame, and what it does to the quantities beside it.
+
+Mirroring the image about its vertical centre line mirrors the world about the drone's x-z plane:
+the head's y and yaw theta, the drone's vy, and the commands ay and wz change sign; x, z, vx, ax and
+vz do not. Training mirrors frames to augment (follower.learn.train.flip); a policy whose manifest
+says `mirror_average` runs M1 on each frame and on its mirror, and averages the two poses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# The columns that change sign under the mirror, per array.
+FLIPPED_COLUMNS: dict[str, tuple[int, ...]] = {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
+
+
+def mirror_images(images: np.ndarray) -> np.ndarray:
+    """A batch of frames (N, H, W, 3), each mirrored left-right (a view, not a copy)."""
+    return images[:, :, ::-1]
+
+
+def mirror(values: np.ndarray, array: str) -> np.ndarray:
+    """`values` (..., width) of `array` ("pose", "odom", "control") as the mirrored world has them."""
+    out = np.array(values, copy=True)
+    out[..., list(FLIPPED_COLUMNS[array])] *= -1
+    return out
+
+
+def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The mean of two pose estimates (..., 4) of the same head: x, y, z averaged, theta as the mean
+    direction (so 3.1 and -3.1 average to pi, not 0)."""
+    out = (np.asarray(a, np.float64) + np.asarray(b, np.float64)) / 2
+    out[..., 3] = np.arctan2(np.sin(a[..., 3]) + np.sin(b[..., 3]), np.cos(a[..., 3]) + np.cos(b[..., 3]))
+    return out
