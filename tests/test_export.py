@@ -232,6 +232,9 @@ def test_a_mirror_averaged_policy_averages_m1_on_the_frame_and_its_mirror(runs, 
     np.testing.assert_allclose(a1.infer(images, odom).pose, expected, atol=1e-5)
     np.testing.assert_allclose(a1.infer(images, odom).control, control(expected, odom.astype(np.float64)), atol=1e-5)
     np.testing.assert_allclose(plain_a1.infer(images, odom).pose, here, atol=1e-6)
+    from follower.learn.from_onnx import onnx_pose_predictions  # what an M3 learns from (--pose-from)
+
+    np.testing.assert_allclose(onnx_pose_predictions(a1.folder / "m1.onnx", images, mirror_average=True), expected, atol=1e-5)
     u3 = a3m.models["m3"].run(pose=expected.astype(np.float32), odom=odom)["control"]
     np.testing.assert_allclose(a3m.infer(images, odom).control, u3, atol=1e-5)
     assert not np.allclose(plain_a3.infer(images, odom).control, u3, atol=1e-4)

@@ -52,7 +52,7 @@ from follower.core.mirror import FLIPPED_COLUMNS
 from follower.learn import models
 from follower.learn.control_loss import ERRORS as CONTROL_ERRORS
 from follower.learn.control_loss import ControlLoss, make_control_loss
-from follower.learn.dataset import TEST_SEED, CombinedDataset, Dataset, DatasetError, Index, split
+from follower.learn.dataset import FIELDS, TEST_SEED, CombinedDataset, Dataset, DatasetError, Index, split
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
 PRECISION = "bf16"
@@ -259,8 +259,6 @@ def load_many(ds: Dataset | CombinedDataset, indexes: list[Index], keys: tuple[s
     uint8, the rest float32). Each session is read once, whole (h5py's row selection costs ~7 ms a row
     on these files; a whole 5k-frame session 0.4 s), unless only a handful of its rows are wanted.
     The outputs are allocated up front and filled, so the peak memory is theirs plus one session's."""
-    from follower.learn.dataset import FIELDS
-
     wanted: dict[str, list[tuple[int, np.ndarray]]] = {}
     for i, index in enumerate(indexes):
         for session, rows in index:
@@ -306,8 +304,10 @@ def estimated_poses(policy: str | Path, arrays: list[dict[str, torch.Tensor]], l
     path = Path(policy) / manifest.models["m1"].file
     t0 = time.perf_counter()
     for a in arrays:
-        a["pose"] = torch.from_numpy(onnx_pose_predictions(path, a.pop("image").numpy()))
-    log(f"pose input: M1 of {policy} ({manifest.models['m1'].sha256[:12]}) on {sum(len(a['pose']) for a in arrays)} "
+        a["pose"] = torch.from_numpy(onnx_pose_predictions(path, a.pop("image").numpy(),
+                                                           mirror_average=manifest.mirror_average))
+    log(f"pose input: M1 of {policy} ({manifest.models['m1'].sha256[:12]}"
+        f"{', mirror-averaged' if manifest.mirror_average else ''}) on {sum(len(a['pose']) for a in arrays)} "
         f"frames in {time.perf_counter() - t0:.0f} s")
     return {"source": str(path), "sha256": manifest.models["m1"].sha256}
 
