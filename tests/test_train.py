@@ -258,15 +258,15 @@ def test_several_files_train_as_one_on_the_first_ones_split(tmp_path):
     from follower.learn.dataset import CombinedDataset
     from follower.learn.export import export_policy
 
-    a = write_toy_dataset(tmp_path / "a.h5", sessions=4, frames=12, test=1, seed=0)
-    b = write_toy_dataset(tmp_path / "b.h5", sessions=3, frames=10, test=1, seed=1)
+    a = write_toy_dataset(tmp_path / "primary.h5", sessions=4, frames=12, test=1, seed=0)
+    b = write_toy_dataset(tmp_path / "extra.h5", sessions=3, frames=10, test=1, seed=1)
     with Dataset(a) as one:
         alone = split(one, val_mode="sessions", val_sessions=1)
     with CombinedDataset([a, b]) as both:
         sp = split(both, val_mode="sessions", val_sessions=1)
         assert [s for s, _ in sp.val] == [s for s, _ in alone.val]
         assert [s for s, _ in sp.test] == ["s03"]
-        assert [s for s, _ in sp.train] == [s for s, _ in alone.train] + ["b/s00", "b/s01"]
+        assert [s for s, _ in sp.train] == [s for s, _ in alone.train] + ["extra/s00", "extra/s01"]
         arrays = T.load_arrays(both, sp.train, ("image", "control"))
     with Dataset(a) as da, Dataset(b) as db:
         expected = [da.read(s, "image") for s, _ in alone.train] + [db.read(s, "image") for s in ("s00", "s01")]
@@ -283,7 +283,7 @@ def test_several_files_train_as_one_on_the_first_ones_split(tmp_path):
     cfg.epochs_max = 2
     assert T.train(cfg, progress=False, echo=None).epochs == 2  # resumes
     manifest = export_policy("A1", {"m1": tmp_path / "r"}, tmp_path / "a1", metrics=False, echo=lambda line: None)
-    assert manifest.provenance.dataset == str(a)  # the parity check ran on the first file
+    assert manifest.provenance.dataset == str(a)  # the parity check ran on the first file, not "extra"
     assert manifest.provenance.training["m1"].dataset_files == provenance["dataset_files"]
     # the order of the files is part of the run: it says whose split it is
     with pytest.raises(T.TrainError, match="holds a different run"):

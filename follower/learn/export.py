@@ -293,10 +293,10 @@ def export_policy(
         p = record["provenance"]
         return p.get("dataset_files") or ({p["dataset"]: p["dataset_sha256"]} if p.get("dataset") else {})
 
-    datasets = {Path(f) for _, r in trained.values() for f in files(r)}
+    datasets = [Path(f) for _, r in trained.values() for f in files(r)]  # the first: the first run's primary file
     if data is None and not datasets:
         raise ExportError("no dataset known for the parity check: give --data")
-    data = Path(data) if data is not None else sorted(datasets)[0]
+    data = Path(data) if data is not None else datasets[0]
     data_sha = file_sha256(data)
     for role, (_, record) in trained.items():
         if data_sha not in files(record).values():
