@@ -94,12 +94,17 @@ def _frames(n=8, seed=0):
 
 
 def test_each_approach_computes_what_the_paper_says(shipped):
+    from follower.core.mirror import average_poses, mirror
+
     images, odom = _frames()
-    m1_pose = shipped["a1"].models["m1"].run(image=images)["pose"]
+    m1 = shipped["a1"].models["m1"]
+    m1_pose = m1.run(image=images)["pose"].astype(float)
+    if shipped["a1"].manifest.mirror_average:  # the shipped A1 averages M1 with its mirror image
+        m1_pose = average_poses(m1_pose, mirror(m1.run(image=images[:, :, ::-1].copy())["pose"].astype(float), "pose"))
     a1 = shipped["a1"].infer(images, odom)
-    np.testing.assert_allclose(a1.pose, m1_pose, rtol=1e-6)
+    np.testing.assert_allclose(a1.pose, m1_pose, atol=1e-5)
     params = shipped["a1"].manifest.controller.model_dump()
-    np.testing.assert_allclose(a1.control, control(m1_pose.astype(float), odom.astype(float), **params), rtol=1e-6)
+    np.testing.assert_allclose(a1.control, control(m1_pose, odom.astype(float), **params), atol=1e-5)
     a2 = shipped["a2"].infer(images, odom)
     np.testing.assert_allclose(a2.control, shipped["a2"].models["m2"].run(image=images, odom=odom)["control"], rtol=1e-6)
     assert a2.pose is None
