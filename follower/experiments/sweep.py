@@ -233,10 +233,10 @@ def _check(cfg: SweepConfig) -> None:
     for p in (cfg.data, cfg.test_data):
         if not Path(p).is_file():
             raise SweepError(f"{p}: no such file")
-    from follower.learn.dataset import TEST_SEED, Dataset, split
+    from follower.learn.dataset import TEST_SEED, Dataset, is_standard_test_set, split
 
     with Dataset(cfg.data) as ds:  # refuse what training would refuse now, not hours into the sweep
-        if ds.attrs.get("generator") == "follower.sim.acquire" and int(ds.attrs.get("seed", -1)) == TEST_SEED:
+        if is_standard_test_set(ds.attrs):
             raise SweepError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions)
     available = sp.count(sp.train)

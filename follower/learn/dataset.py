@@ -59,6 +59,11 @@ class DatasetError(Exception):
     """A dataset file that cannot be used; the message names the file."""
 
 
+def is_standard_test_set(attrs: dict) -> bool:
+    """Whether a file's attributes say it is the standard unseen-user test set (TEST_SEED)."""
+    return attrs.get("generator") == "follower.sim.acquire" and int(attrs.get("seed", -1)) == TEST_SEED
+
+
 def _h5py():
     try:
         import h5py
@@ -320,15 +325,15 @@ class CombinedDataset:
             stems: set[str] = set()
             for ds in self.parts:
                 attrs = ds.attrs
-                if attrs.get("generator") == "follower.sim.acquire" and int(attrs.get("seed", -1)) == TEST_SEED:
+                if is_standard_test_set(attrs):
                     raise DatasetError(f"{ds.path} is the standard unseen-user test set (seed {TEST_SEED}): "
                                        "never train on it")
-                seed = attrs.get("seed")
-                if seed is not None and (attrs.get("generator"), int(seed)) in seen:
-                    raise DatasetError(f"{ds.path} and {seen[(attrs.get('generator'), int(seed))]} were generated "
-                                       f"with the same seed ({int(seed)}): the same people twice")
-                if seed is not None:
-                    seen[(attrs.get("generator"), int(seed))] = ds.path
+                if attrs.get("seed") is not None:
+                    people = (attrs.get("generator"), int(attrs["seed"]))
+                    if people in seen:
+                        raise DatasetError(f"{ds.path} and {seen[people]} were generated with the same seed "
+                                           f"({people[1]}): the same people twice")
+                    seen[people] = ds.path
                 if ds.path.stem in stems:
                     raise DatasetError(f"{ds.path}: another file given is also named {ds.path.stem!r}")
                 stems.add(ds.path.stem)

@@ -52,7 +52,8 @@ from follower.core.mirror import FLIPPED_COLUMNS
 from follower.learn import models
 from follower.learn.control_loss import ERRORS as CONTROL_ERRORS
 from follower.learn.control_loss import ControlLoss, make_control_loss
-from follower.learn.dataset import FIELDS, TEST_SEED, CombinedDataset, Dataset, DatasetError, Index, split
+from follower.learn.dataset import (FIELDS, TEST_SEED, CombinedDataset, Dataset, DatasetError, Index,
+                                    is_standard_test_set, split)
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
 PRECISION = "bf16"
@@ -481,7 +482,7 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
 
     # Data: the paper's split, then the training subsample; everything in memory.
     with open_data(cfg.data) as ds:
-        if ds.attrs.get("generator") == "follower.sim.acquire" and int(ds.attrs.get("seed", -1)) == TEST_SEED:
+        if is_standard_test_set(ds.attrs):
             raise TrainError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
                    seed=cfg.split_seed)
