@@ -8,6 +8,8 @@ says `mirror_average` runs M1 on each frame and on its mirror, and averages the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 # The columns that change sign under the mirror, per array.
@@ -32,3 +34,11 @@ def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = (np.asarray(a, np.float64) + np.asarray(b, np.float64)) / 2
     out[..., 3] = np.arctan2(np.sin(a[..., 3]) + np.sin(b[..., 3]), np.cos(a[..., 3]) + np.cos(b[..., 3]))
     return out
+
+
+def mirror_averaged(estimate: Callable[[np.ndarray], np.ndarray], images: np.ndarray) -> np.ndarray:
+    """`estimate` (frames (N, H, W, 3) -> poses (N, 4)) run once on the frames and their mirror images
+    together, the mirrored half mirrored back and averaged with the other: (N, 4) float64."""
+    n = len(images)
+    pose = np.asarray(estimate(np.concatenate([images, mirror_images(images)])), np.float64)
+    return average_poses(pose[:n], mirror(pose[n:], "pose"))

@@ -131,16 +131,16 @@ def onnx_pose_predictions(onnx_path: str | Path, image: np.ndarray, batch: int =
                           mirror_average: bool = False) -> np.ndarray:
     """M1's pose estimates (N, 4) float32 for uint8 images (N, 60, 108, 3), through ONNX Runtime as flown
     (with `mirror_average`, averaged with its estimates on the mirrored frames, as such a policy flies)."""
-    from follower.core.mirror import average_poses, mirror, mirror_images
+    from follower.core.mirror import mirror_averaged
     from follower.policy.onnx import session
 
     sess = session(str(onnx_path), threads=torch.get_num_threads())
     out = np.empty((len(image), 4), dtype=np.float32)
+
+    def m1(frames):
+        return sess.run(["pose"], {"image": np.ascontiguousarray(frames)})[0]
+
     for i in range(0, len(image), batch):
-        chunk = np.ascontiguousarray(image[i:i + batch])
-        pose = sess.run(["pose"], {"image": chunk})[0]
-        if mirror_average:
-            mirrored = sess.run(["pose"], {"image": np.ascontiguousarray(mirror_images(chunk))})[0]
-            pose = average_poses(pose.astype(np.float64), mirror(mirrored.astype(np.float64), "pose"))
-        out[i:i + batch] = pose
+        chunk = image[i:i + batch]
+        out[i:i + batch] = mirror_averaged(m1, chunk) if mirror_average else m1(chunk)
     return out

@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from follower.core.mirror import average_poses, mirror, mirror_images
+from follower.core.mirror import mirror_averaged
 from follower.core.types import IMAGE_SHAPE
 from follower.policy.onnx import OnnxModel
 
@@ -52,12 +52,12 @@ class Policy:
     def estimate_pose(self, images: np.ndarray) -> np.ndarray:
         """M1's head pose (N, 4) float64 for a batch of frames. With the manifest's `mirror_average`, M1
         also sees each frame mirrored, in the same run, and the two estimates are averaged."""
-        m1 = self.models["m1"]
+        def m1(frames):
+            return self.models["m1"].run(image=frames)["pose"]
+
         if not self.manifest.mirror_average:
-            return m1.run(image=images)["pose"].astype(np.float64)
-        n = len(images)
-        pose = m1.run(image=np.concatenate([images, mirror_images(images)]))["pose"].astype(np.float64)
-        return average_poses(pose[:n], mirror(pose[n:], "pose"))
+            return m1(images).astype(np.float64)
+        return mirror_averaged(m1, images)
 
     def controller_params(self) -> dict | None:
         """The parameters of the hand-designed controller C this policy runs, or None if it has none."""
