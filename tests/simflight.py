@@ -18,6 +18,17 @@ class NanPolicy(TruePosePolicy):
         return Outputs(np.full((len(images), 4), np.nan))
 
 
+class ResetCountingPolicy(TruePosePolicy):
+    """Flies the true pose and counts how often the daemon told it to forget (Policy.reset)."""
+
+    def __init__(self, flight, name: str = "counting"):
+        super().__init__(flight, name)
+        self.resets = 0
+
+    def reset(self):
+        self.resets += 1
+
+
 class SlowPolicy(TruePosePolicy):
     def __init__(self, flight, seconds: float, name: str = "slow"):
         super().__init__(flight, name)

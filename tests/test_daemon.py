@@ -9,7 +9,7 @@ import pytest
 from follower.config import parse_config
 from follower.daemon.runtime import Daemon
 from follower.sim.render import Renderer
-from tests.simflight import NanPolicy, SlowPolicy, TruePosePolicy, make_flight
+from tests.simflight import NanPolicy, ResetCountingPolicy, SlowPolicy, TruePosePolicy, make_flight
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +71,17 @@ def test_switching_policies_mid_flight_loses_no_tick(renderer):
     switch = names.index("other")
     assert engaged[switch].time - engaged[switch - 1].time == pytest.approx(1 / 30)
     assert daemon.use("nope")[0] is False and daemon.active == "truth"
+
+
+def test_a_policy_forgets_its_last_flight_when_engaged_or_switched_to(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    truth = daemon.policies["truth"] = ResetCountingPolicy(flight, name="truth")
+    other = daemon.policies["other"] = ResetCountingPolicy(flight, name="other")
+    script = [(0.2, lambda: daemon.request("engage")), (1.0, lambda: daemon.use("other")),
+              (1.5, lambda: daemon.use("other")), (2.0, lambda: daemon.use("truth"))]
+    asyncio.run(fly(daemon, clock, 3.0, script))
+    assert truth.resets == 2 and other.resets == 1  # at engaging and at each switch; not when asked again
+    assert records[-1].state == "engaged" and records[-1].policy == "truth"
 
 
 def test_nan_output_holds_and_latches_after_repeats(renderer):

@@ -2,8 +2,9 @@
 
 Mirroring the image about its vertical centre line mirrors the world about the drone's x-z plane:
 the head's y and yaw theta, the drone's vy, and the commands ay and wz change sign; x, z, vx, ax and
-vz do not. Training mirrors frames to augment (follower.learn.train.flip); a policy whose manifest
-says `mirror_average` runs M1 on each frame and on its mirror, and averages the two poses.
+vz do not; an M1's view probabilities swap left and right (follower.core.view). Training mirrors
+frames to augment (follower.learn.train.flip); a policy whose manifest says `mirror_average` runs M1
+on each frame and on its mirror, and averages the two estimates.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+
+from follower.core.view import mirror_view
 
 # The columns that change sign under the mirror, per array.
 FLIPPED_COLUMNS: dict[str, tuple[int, ...]] = {"pose": (1, 3), "odom": (1,), "control": (1, 3)}
@@ -36,9 +39,15 @@ def average_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def mirror_averaged(estimate: Callable[[np.ndarray], np.ndarray], images: np.ndarray) -> np.ndarray:
-    """`estimate` (frames (N, H, W, 3) -> poses (N, 4)) run once on the frames and their mirror images
-    together, the mirrored half mirrored back and averaged with the other: (N, 4) float64."""
+def mirror_averaged(estimate: Callable[[np.ndarray], dict[str, np.ndarray]], images: np.ndarray) -> dict[str, np.ndarray]:
+    """`estimate` (frames (N, H, W, 3) -> M1's outputs: "pose" (N, 4), and "view" (N, 3) where M1 has
+    it) run once on the frames and their mirror images together, the mirrored half mirrored back and
+    averaged with the other: the same outputs, float64."""
     n = len(images)
-    pose = np.asarray(estimate(np.concatenate([images, mirror_images(images)])), np.float64)
-    return average_poses(pose[:n], mirror(pose[n:], "pose"))
+    out = estimate(np.concatenate([images, mirror_images(images)]))
+    pose = np.asarray(out["pose"], np.float64)
+    averaged = {"pose": average_poses(pose[:n], mirror(pose[n:], "pose"))}
+    if "view" in out:
+        view = np.asarray(out["view"], np.float64)
+        averaged["view"] = (view[:n] + mirror_view(view[n:])) / 2
+    return averaged

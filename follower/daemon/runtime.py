@@ -126,6 +126,7 @@ class Daemon:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._busy: Future | None = None
         self._late_steps = 0  # steps that missed the deadline (each one ends in _report_late_step)
+        self._was_flying = False  # the supervisor's state at the last tick was a flying one
         self._collector = CollectorTimer()
         self._stop = asyncio.Event()
         # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
@@ -140,6 +141,8 @@ class Daemon:
     def use(self, name: str) -> tuple[bool, str]:
         if name not in self.policies:
             return False, f"unknown policy {name!r}; loaded: {sorted(self.policies)}"
+        if name != self.active:  # what it remembers is from when it last flew (not in flight now: not active)
+            self.policies[name].reset()
         self.active = name
         return True, f"using {name}"
 
@@ -299,7 +302,11 @@ class Daemon:
         outputs, inference_ms, inference_cpu_ms, late_output = None, None, None, False
         inputs_usable = frame is not None and verdict is not None and not (verdict.black or verdict.corrupt)
         inputs_usable = inputs_usable and odo is not None and odo.is_finite
-        if inputs_usable and self.supervisor.state in FLYING:
+        flying = self.supervisor.state in FLYING
+        if flying and not self._was_flying:  # engaged afresh: what the policy remembers is from an earlier flight
+            policy.reset()
+        self._was_flying = flying
+        if inputs_usable and flying:
             outputs, inference_ms, inference_cpu_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
         finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
 

@@ -81,6 +81,9 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
         bar = tqdm(total=-(-total // stride) * len(policies), desc="evaluate", unit="frame", disable=not progress)
         owner = []  # the session of every evaluated row
         for session, image, odom, pose, control in _rows(ds, sessions, stride):
+            if not owner or owner[-1] != session:  # a new user: a policy's memory of the last one goes
+                for p in policies:
+                    p.reset()
             owner += [session] * len(control)
             labels.append(control.astype(np.float64))
             poses.append(pose.astype(np.float64))

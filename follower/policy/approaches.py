@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from follower.core.controller import control
+from follower.core.controller import W_MAX, control
+from follower.core.view import LastSeenSide, toward_unseen_head
 from follower.policy.base import Outputs, Policy
 
 
@@ -20,6 +21,8 @@ class A1(Policy):
         # the daemon's config or the console's `set`.
         manifest_params = self.manifest.controller
         self._controller: dict = manifest_params.model_dump() if manifest_params is not None else {}
+        view = self.manifest.view
+        self._seen = LastSeenSide(view.seen_confidence, view.seen_bearing_deg) if view is not None else None
 
     def controller_params(self) -> dict:
         return dict(self._controller)
@@ -27,9 +30,19 @@ class A1(Policy):
     def configure_controller(self, params: dict) -> None:
         self._controller = dict(params)
 
+    def reset(self) -> None:
+        if self._seen is not None:
+            self._seen.reset()
+
     def infer(self, images, odom) -> Outputs:
-        pose = self.estimate_pose(images)
-        return Outputs(control(pose, np.asarray(odom, dtype=np.float64), **self._controller), pose)
+        head = self.estimate_head(images)
+        u = control(head["pose"], np.asarray(odom, dtype=np.float64), **self._controller)
+        view = head.get("view")
+        if view is not None and self._seen is not None:  # turn towards a head out of view
+            rate = min(self.manifest.view.turn_rate, self._controller.get("w_max", W_MAX))
+            u = toward_unseen_head(u, view, self._seen.update(view, head["pose"]), rate=rate,
+                                   ax_scale=self.manifest.view.ax_scale)
+        return Outputs(u, head["pose"], view)
 
 
 class A2(Policy):
@@ -50,6 +63,6 @@ class A3(Policy):
     roles = ("m1", "m3")
 
     def infer(self, images, odom) -> Outputs:
-        pose = self.estimate_pose(images)
+        pose = self.estimate_head(images)["pose"]  # M3 learnt from poses alone: a view head goes unused
         u = self.models["m3"].run(pose=pose, odom=odom)["control"]
         return Outputs(u.astype(np.float64), pose)

@@ -27,6 +27,7 @@ class PolicyError(Exception):
 class Outputs:
     control: np.ndarray  # (N, 4) or (4,) for step()
     pose: np.ndarray | None = None  # the estimated head pose, for approaches that have one
+    view: np.ndarray | None = None  # M1's view probabilities (follower.core.view), where M1 has them
 
 
 class Policy:
@@ -49,14 +50,15 @@ class Policy:
         models = {role: OnnxModel(folder / manifest.models[role].file) for role in cls.roles}
         return cls(manifest.name, folder, manifest, models)
 
-    def estimate_pose(self, images: np.ndarray) -> np.ndarray:
-        """M1's head pose (N, 4) float64 for a batch of frames. With the manifest's `mirror_average`, M1
-        also sees each frame mirrored, in the same run, and the two estimates are averaged."""
+    def estimate_head(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        """M1's outputs for a batch of frames, float64: "pose" (N, 4) and, where M1 has a view head,
+        "view" (N, 3). With the manifest's `mirror_average`, M1 also sees each frame mirrored, in the
+        same run, and the two estimates are averaged."""
         def m1(frames):
-            return self.models["m1"].run(image=frames)["pose"]
+            return self.models["m1"].run(image=frames)
 
         if not self.manifest.mirror_average:
-            return m1(images).astype(np.float64)
+            return {k: v.astype(np.float64) for k, v in m1(images).items()}
         return mirror_averaged(m1, images)
 
     def controller_params(self) -> dict | None:
@@ -68,20 +70,25 @@ class Policy:
         without controller C ignores them."""
 
     def infer(self, images: np.ndarray, odom: np.ndarray) -> Outputs:  # pragma: no cover - abstract
+        """Frames in time order (a policy may remember what it saw, until `reset`)."""
         raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget what earlier frames showed: a new flight, or this policy engaged again."""
 
     def step(self, image: np.ndarray, odom) -> Outputs:
         """One frame: image (60, 108, 3) uint8 RGB, odom (2,) -> control (4,) and pose (4,) or None."""
         if image.shape != IMAGE_SHAPE or image.dtype != np.uint8:
             raise ValueError(f"policy {self.name}: image must be {IMAGE_SHAPE} uint8, got {image.shape} {image.dtype}")
         out = self.infer(image[None], np.asarray(odom, dtype=np.float32).reshape(1, 2))
-        return Outputs(out.control[0], None if out.pose is None else out.pose[0])
+        return Outputs(*(None if a is None else a[0] for a in (out.control, out.pose, out.view)))
 
     def warm_up(self, steps: int = 5) -> None:
         """Run a few frames so that the first real tick pays no allocation or graph set-up cost."""
         frame = np.full(IMAGE_SHAPE, 128, dtype=np.uint8)
         for _ in range(steps):
             self.step(frame, (0.0, 0.0))
+        self.reset()
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r} from {self.folder}>"

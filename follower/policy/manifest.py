@@ -58,6 +58,10 @@ Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]
     calibration = { dataset = "data/synth-60.h5", dataset_sha256 = "...", frames = 1024, sessions = 60,
                     method = "percentile", percentile = 99.9, check_frames = 256, rms_difference = 0.18 }
 
+    [view]                          # M1 with a second output `view` only (follower.learn.view, follower.core.view)
+    turn_rate = 1.7557              # and the sighting, ax_scale, features, the fit's data and held-out figures
+    ...
+
 Shape entries are integers or a name for a dynamic dimension ("N", the batch). `load_manifest(folder)`
 validates the file (unknown keys are refused), the roles the approach needs (A1 {m1}, A2 {m2},
 A3 {m1, m3}), the role contracts (input and output names, shapes, dtypes the runtime feeds), and every
@@ -80,6 +84,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from follower.config import ControllerParams
 from follower.core.types import CONTROL_FIELDS, IMAGE_SHAPE, POSE_FIELDS
+from follower.core.view import VIEW_FIELDS
 from follower.policy.base import PolicyError
 from follower.tomlfile import read_toml
 
@@ -89,9 +94,11 @@ MANIFEST = "policy.toml"
 ROLES: dict[str, tuple[str, ...]] = {"A1": ("m1",), "A2": ("m2",), "A3": ("m1", "m3")}
 
 _IMAGE = (("N", *IMAGE_SHAPE), "uint8")
-# Role contracts: what the runtime feeds (name -> (shape, dtype)) and reads (name -> (shape, dtype, fields)).
+# Role contracts: what the runtime feeds (name -> (shape, dtype)) and reads (name -> (shape, dtype, fields)),
+# and the outputs a model of the role may have besides (an M1's view head, follower.learn.view).
 ROLE_IO: dict[str, dict] = {
-    "m1": {"inputs": {"image": _IMAGE}, "outputs": {"pose": (("N", 4), "float32", POSE_FIELDS)}},
+    "m1": {"inputs": {"image": _IMAGE}, "outputs": {"pose": (("N", 4), "float32", POSE_FIELDS)},
+           "optional_outputs": {"view": (("N", 3), "float32", VIEW_FIELDS)}},
     "m2": {
         "inputs": {"image": _IMAGE, "odom": (("N", 2), "float32")},
         "outputs": {"control": (("N", 4), "float32", CONTROL_FIELDS)},
@@ -219,6 +226,35 @@ class Quantization(_Model):
     date: str
 
 
+class ViewHead(_Model):
+    """M1's view head (follower.learn.view): how it was fitted on M1's features, and how A1 uses it."""
+
+    turn_rate: float = Field(gt=0, le=10)  # rad/s: A1's yaw rate towards a head out of view
+    ax_scale: float = Field(1.0, ge=0, le=1)  # C's forward acceleration times this, there
+    # A clear sighting, which sets the side a head out of view is on (follower.core.view.LastSeenSide):
+    seen_confidence: float = Field(gt=0, le=1)  # in-view probability at least this
+    seen_bearing_deg: float = Field(ge=0, lt=90)  # estimated |bearing| at least this
+    bearing_limit_deg: float = Field(gt=0, lt=180)  # |bearing| beyond which a head is out of view
+    features: Literal["pooled", "bands"] = "pooled"  # what of M1's it reads (follower.learn.view.add_features)
+    hidden: int = Field(ge=0)  # hidden units (0: multinomial logistic regression)
+    source_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")  # the M1 file it was added to
+    dataset: str  # several files: their paths joined by " + " (the first one's users held out)
+    dataset_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")  # several: follower.learn.train.data_digests
+    train_users: int = Field(gt=0)
+    train_frames: int = Field(gt=0)  # frames sampled (each also mirrored)
+    val_users: int = Field(ge=0)
+    val_frames: int = Field(ge=0)
+    # On the validation users, with A1's mirror averaging where the policy has it:
+    val_out_of_view: float | None = None  # fraction of frames with the head out of view
+    val_accuracy: float | None = None  # most probable class right
+    val_side_accuracy: float | None = None  # out-of-view frames whose side the view head alone gets right
+    val_seen_side_accuracy: float | None = None  # ... whose side the last clear sighting gets right
+    val_r2: dict[str, float] = Field(default_factory=dict)  # A1's R² with the view head
+    val_r2_without: dict[str, float] = Field(default_factory=dict)  # and with C alone
+    commit: str
+    date: str
+
+
 class Manifest(_Model):
     name: str = Field(min_length=1)
     approach: str = Field(min_length=1, description="A1, A2, A3 or a plugin's kind")
@@ -229,6 +265,7 @@ class Manifest(_Model):
     provenance: Provenance | None = None
     metrics: Metrics | None = None
     quantization: Quantization | None = None
+    view: ViewHead | None = None  # M1 has a `view` output, which A1 uses (follower.core.view)
     # M1 also runs on each frame mirrored left-right, and the two poses are averaged (follower.core.mirror):
     # one more M1 run a tick, for a pose that errs less on people it has not seen (not the paper's)
     mirror_average: bool = False
@@ -247,6 +284,9 @@ class Manifest(_Model):
                 raise ValueError("[controller] is required for A1 and only for A1")
         if self.mirror_average and "m1" not in self.models:
             raise ValueError("mirror_average needs an m1 model")
+        m1 = self.models.get("m1")
+        if (self.view is not None) != (m1 is not None and "view" in m1.outputs):
+            raise ValueError("[view] describes an m1 output `view`: one needs the other")
         int8 = sorted(r for r, e in self.models.items() if e.precision == "int8")
         if bool(int8) != (self.quantization is not None):
             raise ValueError(f"int8 models {int8} need [quantization], and [quantization] needs int8 models")
@@ -322,9 +362,12 @@ def _check_contract(source: str, role: str, entry: ModelEntry, input_spec: Input
         return
     for kind in ("inputs", "outputs"):
         declared = getattr(entry, kind)
-        expected = contract[kind]
+        optional = contract.get(f"optional_{kind}", {})
+        expected = {**contract[kind], **{k: v for k, v in optional.items() if k in declared}}
         if set(declared) != set(expected):
-            raise PolicyError(f"{source}: models.{role}.{kind} are {sorted(declared)}, role {role} needs {sorted(expected)}")
+            may = f" (and may have {sorted(optional)})" if optional else ""
+            raise PolicyError(f"{source}: models.{role}.{kind} are {sorted(declared)}, role {role} needs "
+                              f"{sorted(contract[kind])}{may}")
         for name, want in expected.items():
             spec = declared[name]
             if not _dims_match(list(want[0]), spec.shape) or any(
@@ -457,7 +500,7 @@ def _emit(d: dict, prefix: list[str], lines: list[str]) -> None:
     for k, v in scalars.items():
         lines.append(f"{_key(k)} = {_value(v)}")
     for k, v in tables.items():
-        if prefix and prefix[-1] == "metrics" or (v and _is_flat(v) and k in ("r2", "rmse", "pose_r2", "baseline_r2")):
+        if prefix and prefix[-1] == "metrics" or (v and _is_flat(v) and k in ("r2", "rmse", "pose_r2", "baseline_r2", "val_r2", "val_r2_without")):
             lines.append(f"{_key(k)} = {_value(v)}")  # small dicts of numbers read best inline
         else:
             _emit(v, prefix + [k], lines)

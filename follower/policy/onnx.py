@@ -65,10 +65,10 @@ def session_options(threads: int = 1) -> ort.SessionOptions:
     return options
 
 
-def session(path: str | Path, *, threads: int = 1, options: ort.SessionOptions | None = None) -> ort.InferenceSession:
+def session(path: str | Path | bytes, *, threads: int = 1, options: ort.SessionOptions | None = None) -> ort.InferenceSession:
     """An ONNX Runtime CPU session with the project's settings (`options`: session_options(threads) or
-    a benchmark's addition to them); raises what onnxruntime raises."""
-    return ort.InferenceSession(str(path), options or session_options(threads), providers=["CPUExecutionProvider"],
+    a benchmark's addition to them) for a model file (or a serialized model); raises what onnxruntime raises."""
+    return ort.InferenceSession(path if isinstance(path, bytes) else str(path), options or session_options(threads), providers=["CPUExecutionProvider"],
                                 disabled_optimizers=list(DISABLED_OPTIMIZERS))
 
 
