@@ -5,6 +5,7 @@
     follower export runs/m2 --out policies/a2                      # A2 = M2
     follower export --approach A3 --m1 runs/m1 --m3 runs/m3 --out policies/a3
     follower quantize policies/a1 --calibration data/synth-60.h5 --out policies/a1-int8   # int8 M1/M2
+    follower view-head policies/a1 --data data/view-120.h5 --out runs/a1-view   # M1 says when the head is out of view
 
 Running the same `train` command again resumes from DIR/checkpoint.pt.
 """
@@ -91,6 +92,20 @@ def register(sub) -> None:
     q.add_argument("--name", type=simple_name, help="policy name (default: the folder's name)")
     q.set_defaults(handler=_quantize)
 
+    v = sub.add_parser("view-head", help="a policy whose M1 also says whether the head is in view (follower.learn.view)")
+    v.add_argument("policy", type=InputDir(), help="the fp32 policy folder whose M1 gets the head, e.g. policies/a1")
+    v.add_argument("--data", required=True, type=InputFile(), nargs="+", metavar="FILE",
+                   help="dataset of users to fit on, best ones M1 never trained on (never the standard test set); "
+                        "several: the first one's users held out, the others' added")
+    v.add_argument("--out", required=True, type=OutputDir("*"), help="the new policy folder")
+    add_force(v, "the --out folder")
+    v.add_argument("--val-users", type=count(0, 1000), default=12, help="users held out to choose the head on")
+    v.add_argument("--test-data", type=InputFile(), help="unseen users to measure the new policy on ([metrics])")
+    v.add_argument("--features", choices=["pooled", "bands"], default="pooled",
+                   help="what of M1's the head reads: its 256 pooled features, or its last feature map in 3 vertical bands")
+    v.add_argument("--name", type=simple_name, help="policy name (default: the folder's name)")
+    v.set_defaults(handler=_view_head)
+
 
 def warn_unchecked(path) -> None:
     """A dataset written before checksums reads, but says once that corruption would go unseen."""
@@ -146,6 +161,22 @@ def _export(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{args.out}: policy {manifest.name!r} ({manifest.approach}) exported")
+    return 0
+
+
+def _view_head(args) -> int:
+    from follower.learn.dataset import DatasetError
+    from follower.learn.view import ViewError, fit_view_head
+
+    try:
+        manifest = fit_view_head(args.policy, args.out, data=args.data, test_data=args.test_data,
+                                 val_users=args.val_users, features=args.features, name=args.name)
+    except (ViewError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    v = manifest.view
+    print(f"{args.out}: policy {manifest.name!r} ({manifest.approach}) with a view head of {v.hidden} hidden units, "
+          f"turn rate {v.turn_rate} rad/s")
     return 0
 
 

@@ -236,13 +236,15 @@ def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None, spli
                    pose_r2_worst=over_users(pose_per_user, np.min), data=str(data))
 
 
-def _io_entry(kind: str, path: Path, parameters: int) -> ModelEntry:
+def _io_entry(kind: str, path: Path, parameters: int, optional: tuple[str, ...] = ()) -> ModelEntry:
+    """The role's contract as the manifest declares it, with the `optional` outputs the file has (a view head)."""
     io = ROLE_IO[kind]
+    outputs = {**io["outputs"], **{k: io["optional_outputs"][k] for k in optional}}
     return ModelEntry(
         file=path.name, sha256=sha256_file(path), parameters=parameters,
         inputs={k: TensorSpec(shape=list(shape), dtype=dtype) for k, (shape, dtype) in io["inputs"].items()},
         outputs={k: TensorSpec(shape=list(shape), dtype=dtype, fields=list(fields))
-                 for k, (shape, dtype, fields) in io["outputs"].items()},
+                 for k, (shape, dtype, fields) in outputs.items()},
     )
 
 
@@ -320,7 +322,7 @@ def export_policy(
                 echo(f"{role}: ONNX Runtime vs PyTorch on {len(frames['image'])} real frames: max |diff| = {diff:.3g}")
                 if not diff <= tolerance:
                     raise ExportError(f"{path.name}: ONNX Runtime differs from PyTorch by {diff:.3g} > {tolerance:g}")
-                entries[role] = _io_entry(role, path, models.count_parameters(model))
+                entries[role] = _io_entry(role, path, models.count_parameters(model), ("view",) if "view" in record else ())
             has_test = bool(ds.test_sessions())
         params = ControllerParams() if approach == "A1" else None
         now = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
@@ -329,6 +331,7 @@ def export_policy(
             input=InputSpec(width=108, height=60, color="rgb", resize=RESIZE, layout="NHWC", dtype="uint8",
                             scaling=models.INPUT_SCALING),
             models=entries, controller=params, mirror_average=mirror_average,
+            view=trained["m1"][1].get("view") if "m1" in trained else None,
             provenance=Provenance(dataset=str(data), dataset_sha256=data_sha, commit=git_commit(), date=now,
                                   training={r: _training_provenance(rec) for r, (_, rec) in trained.items()}),
         )
@@ -342,23 +345,30 @@ def export_policy(
         if result is not None:
             manifest = manifest.model_copy(update={"metrics": result})
             write_manifest(manifest, tmp)
-        (tmp / "README.md").write_text(model_card(manifest))
-        load_manifest(tmp)  # what the runtime will do
-        if out.exists():
-            old = out.with_name(out.name + ".old")
-            shutil.rmtree(old, ignore_errors=True)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp.rename(out)
+        publish(manifest, tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if result is not None:
         echo("test R²: " + ", ".join(f"{k} {v:.3f}" for k, v in result.r2.items()))
     return load_manifest(out)
+
+
+def publish(manifest: Manifest, tmp: Path, out: Path) -> None:
+    """Finish the policy folder `tmp` (its manifest written there): its model card, the check that it
+    loads as the runtime loads it, then rename it to `out`, replacing an older one only once the new
+    one is complete."""
+    (tmp / "README.md").write_text(model_card(manifest))
+    load_manifest(tmp)  # what the runtime will do
+    if out.exists():
+        old = out.with_name(out.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.rename(out)
 
 
 def _fmt(v) -> str:
@@ -386,6 +396,24 @@ def model_card(m: Manifest) -> str:
                   "the two (the mirrored estimate's y and theta negated, theta averaged as a direction). Not the "
                   "paper's: one more M1 run a tick, for a pose that errs less on unseen people. The metrics below "
                   "include it.", ""]
+    if m.view is not None:
+        v = m.view
+        val = (f" On {v.val_users} held-out users ({v.val_frames} frames, {v.val_out_of_view:.1%} of them out of view) "
+               f"it picks the right one of the three {v.val_accuracy:.1%} of the time and the right side for "
+               f"{v.val_side_accuracy:.1%} of the heads out of view (the last clear sighting: {v.val_seen_side_accuracy:.1%}); "
+               f"A1's ax and wz R² there are {v.val_r2['ax']:.3f} and {v.val_r2['wz']:.3f} with it, "
+               f"{v.val_r2_without['ax']:.3f} and {v.val_r2_without['wz']:.3f} with controller C alone." if v.val_r2 else "")
+        lines += ["## View head", "",
+                  f"M1 has a second output, `view`: whether the head is in view or out of it (|bearing| > "
+                  f"{v.bearing_limit_deg:g} degrees) to the left or right, from "
+                  + (f"{v.hidden} hidden units" if v.hidden else "a logistic regression")
+                  + f" on its {'pooled features' if v.features == 'pooled' else 'last feature map in three vertical bands'}, fitted on {v.train_frames} frames (and their mirrors) of {v.train_users} "
+                  f"users of `{v.dataset}` (sha256 `{v.dataset_sha256[:12]}`), added to the M1 with sha256 "
+                  f"`{v.source_sha256[:12]}` (its pose unchanged). By the probability that the head is out of view, A1 "
+                  f"blends controller C's yaw rate with {v.turn_rate} rad/s towards the side where it was last seen "
+                  f"clearly (in-view probability at least {v.seen_confidence:g}, |bearing| at least "
+                  f"{v.seen_bearing_deg:g} degrees), and C's forward acceleration with {v.ax_scale:g} times itself "
+                  "(follower.core.view; not the paper's)." + val, ""]
     if m.controller is not None:
         c = m.controller
         lines += ["## Controller C", "", ", ".join(f"{k} = {v}" for k, v in c.model_dump().items()), ""]

@@ -19,6 +19,8 @@ import torch
 
 from follower.learn import models
 
+VIEW_SCOPE = "/view/"  # the nodes of M1's view head (follower.learn.view)
+
 
 def module_from_onnx(path: str | Path, kind: str, pose_head: str = "cartesian") -> torch.nn.Module:
     """follower.learn.models' `kind` (M1 with `pose_head`) holding the weights of exported file `path` (eval mode).
@@ -34,8 +36,8 @@ def module_from_onnx(path: str | Path, kind: str, pose_head: str = "cartesian") 
     modules = dict(model.named_modules())
     loaded = set()
     for node in graph.node:
-        if node.op_type not in ("Conv", "Gemm", "BatchNormalization"):
-            continue
+        if node.op_type not in ("Conv", "Gemm", "BatchNormalization") or node.name.startswith(VIEW_SCOPE):
+            continue  # a view head (follower.learn.view) is no part of the trained M1
         name = node.name.strip("/").rsplit("/", 1)[0].replace("/", ".").replace("head.head.", "head.")
         module = modules.get(name)
         if module is None:
@@ -124,6 +126,8 @@ def load_from_policy(folder: str | Path, role: str | None = None) -> tuple[torch
     model = module_from_onnx(folder / entry.file, role, pose_head)
     record = {"kind": role, "config": {"pose_head": pose_head}, "provenance": provenance,
               "source": str(folder / entry.file), "sha256": entry.sha256}
+    if role == "m1" and manifest.view is not None:  # the file holds a view head: what describes it goes along
+        record["view"] = manifest.view.model_dump(mode="json", exclude_none=True)
     return model, record
 
 
@@ -138,9 +142,9 @@ def onnx_pose_predictions(onnx_path: str | Path, image: np.ndarray, batch: int =
     out = np.empty((len(image), 4), dtype=np.float32)
 
     def m1(frames):
-        return sess.run(["pose"], {"image": np.ascontiguousarray(frames)})[0]
+        return {"pose": sess.run(["pose"], {"image": np.ascontiguousarray(frames)})[0]}
 
     for i in range(0, len(image), batch):
         chunk = image[i:i + batch]
-        out[i:i + batch] = mirror_averaged(m1, chunk) if mirror_average else m1(chunk)
+        out[i:i + batch] = (mirror_averaged(m1, chunk) if mirror_average else m1(chunk))["pose"]
     return out

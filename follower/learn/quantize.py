@@ -80,7 +80,7 @@ class _Reader:
 def float_layers(path: Path) -> list[str]:
     """The layers that stay float, where one uint8 scale per tensor costs the most:
 
-    - the last dense layer: one scale over its four outputs gives the one with the smallest spread (z,
+    - the last dense layer (and a view head's): one scale over its four outputs gives the one with the smallest spread (z,
       or the climb rate) a step set by the largest (theta over 2 pi, the range); quantized, it cost vz
       about 0.2 of R² on the unseen users (0.86 -> 0.66 for A1, 0.84 -> 0.66 for A2). 128 x 4
       multiply-adds.
@@ -97,8 +97,10 @@ def float_layers(path: Path) -> list[str]:
     sums = [[producer[i].name for i in n.input if i in producer and producer[i].op_type == "Conv"]
             for n in graph.node if n.op_type == "Add"]  # graph order is topological
     last_sum = next((convs for convs in reversed(sums) if convs), [])
-    dense = [n.name for n in graph.node if n.op_type == "Gemm"]
-    return dense[-1:] + last_sum
+    # The last dense layers: those no ReLU follows (the pose's, and a view head's, follower.learn.view).
+    relu_inputs = {i for n in graph.node if n.op_type == "Relu" for i in n.input}
+    last_dense = [n.name for n in graph.node if n.op_type == "Gemm" and n.output[0] not in relu_inputs]
+    return last_dense + last_sum
 
 
 def quantize_model(src: Path, dst: Path, kind: str, arrays: dict[str, np.ndarray], method: str) -> None:
@@ -204,14 +206,9 @@ def quantize_policy(src: str | Path, out: str | Path, *, calibration: str | Path
             "description": f"{manifest.description} (int8)", "models": {r: e.model_dump(mode="json", exclude_none=True) for r, e in entries.items()},
             "metrics": None, "quantization": quant.model_dump(mode="json")}, str(tmp / "policy.toml"))
         write_manifest(int8, tmp)
-        from follower.learn.export import model_card
+        from follower.learn.export import publish
 
-        (tmp / "README.md").write_text(model_card(int8))
-        load_manifest(tmp)  # what the runtime will do
-        if out.exists():
-            shutil.rmtree(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp.rename(out)
+        publish(int8, tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
