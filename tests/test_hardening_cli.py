@@ -277,6 +277,7 @@ BASE = {
     ("sim", "card"): lambda i: [i["data"], "--out", "OUT"],
     ("export",): lambda i: [i["run"], "--out", "OUT"],
     ("quantize",): lambda i: [str(POLICIES / "a1"), "--calibration", i["data"], "--out", "OUT"],
+    ("view-head",): lambda i: [str(POLICIES / "a1"), "--data", i["data"], "--out", "OUT"],
     ("experiments", "r2"): lambda i: ["--data", i["data"], "--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "closed-loop"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "sweep-plot"): lambda i: [str(i["root"]), "--out", "OUT"],

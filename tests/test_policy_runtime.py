@@ -96,15 +96,26 @@ def _frames(n=8, seed=0):
 def test_each_approach_computes_what_the_paper_says(shipped):
     from follower.core.mirror import average_poses, mirror
 
+    from follower.core.view import LastSeenSide, toward_unseen_head
+
     images, odom = _frames()
     m1 = shipped["a1"].models["m1"]
-    m1_pose = m1.run(image=images)["pose"].astype(float)
+    out, mirrored = m1.run(image=images), m1.run(image=images[:, :, ::-1].copy())
+    m1_pose, view = out["pose"].astype(float), out.get("view")
     if shipped["a1"].manifest.mirror_average:  # the shipped A1 averages M1 with its mirror image
-        m1_pose = average_poses(m1_pose, mirror(m1.run(image=images[:, :, ::-1].copy())["pose"].astype(float), "pose"))
+        m1_pose = average_poses(m1_pose, mirror(mirrored["pose"].astype(float), "pose"))
+        if view is not None:  # left and right swap in the mirror
+            view = (view + mirrored["view"][:, [0, 2, 1]]) / 2
+    shipped["a1"].reset()
     a1 = shipped["a1"].infer(images, odom)
     np.testing.assert_allclose(a1.pose, m1_pose, atol=1e-5)
     params = shipped["a1"].manifest.controller.model_dump()
-    np.testing.assert_allclose(a1.control, control(m1_pose, odom.astype(float), **params), atol=1e-5)
+    expected = control(m1_pose, odom.astype(float), **params)
+    v = shipped["a1"].manifest.view
+    if v is not None:  # the shipped A1 turns towards a head out of view (follower.core.view)
+        side = LastSeenSide(v.seen_confidence, v.seen_bearing_deg).update(view, m1_pose)
+        expected = toward_unseen_head(expected, view, side, rate=min(v.turn_rate, params["w_max"]), ax_scale=v.ax_scale)
+    np.testing.assert_allclose(a1.control, expected, atol=1e-5)
     a2 = shipped["a2"].infer(images, odom)
     np.testing.assert_allclose(a2.control, shipped["a2"].models["m2"].run(image=images, odom=odom)["control"], rtol=1e-6)
     assert a2.pose is None
@@ -116,7 +127,9 @@ def test_each_approach_computes_what_the_paper_says(shipped):
 def test_step_equals_batch_and_checks_its_input(shipped):
     images, odom = _frames(3)
     for policy in shipped.values():
+        policy.reset()  # A1 remembers where it last saw the head: both runs start from nothing
         batch = policy.infer(images, odom).control
+        policy.reset()
         for i in range(3):
             np.testing.assert_allclose(policy.step(images[i], odom[i]).control, batch[i], rtol=1e-5, atol=1e-6)
         with pytest.raises(ValueError, match="uint8"):
