@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from follower.sim.acquire import session_seed
 from follower.sim.state import head_centre, project
@@ -85,3 +86,29 @@ def test_a_wider_standoff_range_puts_the_user_farther_away():
     far, last = distances(replace(AcqParams(), distance=(2.5, 3.0)))
     assert 2.5 <= last <= 3.0
     assert np.median(far) > np.median(near) + 0.7 and np.percentile(far, 90) > 2.4
+
+
+def test_look_away_spells_turn_the_camera_off_the_user_and_back():
+    from dataclasses import replace
+
+    from follower.sim.world import AcqParams
+
+    def bearings(params):
+        world = World(session_seed(5, 2), n_bystanders=0, acquisition=params)
+        out = []
+        for _ in range(int(60 / DT)):
+            p = world.pose()
+            out.append(abs(math.degrees(math.atan2(p[1], p[0]))))
+            world.step(world.acq_control(DT), DT)
+        return np.array(out)
+
+    plain, away = bearings(AcqParams()), bearings(replace(AcqParams(), look_away=6.0))
+    # six spells a minute of 1.5-4 s, turning 60-180 degrees: the room alone for a good part of the
+    # minute (without spells only the user's quickest moves leave the head that far out), and the user
+    # back in view between the spells
+    assert np.mean(away > 60) > np.mean(plain > 60) + 0.1 and np.mean(away < 40) > 0.5
+    assert np.array_equal(bearings(replace(AcqParams(), look_away=0.0)), plain)
+    from follower.sim.acquire import AcquireConfig
+
+    with pytest.raises(ValueError, match="look_away must be in"):
+        AcquireConfig(look_away=31.0)

@@ -30,6 +30,9 @@ def register(sub) -> None:
     a.add_argument("--standoff", nargs=2, type=Number(float, 0.0, 100.0, "m"), metavar=("MIN", "MAX"),
                    help="range the acquisition's standoff distance wanders in (default 1.0 2.0, as the standard "
                         "test set; follower.sim.acquire.STANDOFF_LIMITS bound it)")
+    a.add_argument("--look-away", type=Number(float, 0.0, 30.0, "spells/min"), default=0.0, metavar="RATE",
+                   help="spells per minute in which the drone turns 60-180 degrees away from the user for 1.5-4 s "
+                        "(default 0, as the standard test set): frames of the room without them")
     a.add_argument("--supersample", type=count(1, 8), default=2, help="render at this multiple, then shrink")
     a.add_argument("--out", required=True, type=OutputFile(), help="output .h5 (written atomically)")
     add_force(a, "--out")
@@ -125,7 +128,8 @@ def _acquire(args) -> int:
     try:
         standoff = {"standoff": tuple(args.standoff)} if args.standoff else {}
         config = AcquireConfig(users=args.users, minutes=args.minutes, seed=args.seed,
-                               test_sessions=args.test_sessions, supersample=args.supersample, **standoff)
+                               test_sessions=args.test_sessions, supersample=args.supersample,
+                               look_away=args.look_away, **standoff)
     except ValueError as exc:
         return _fail(str(exc))
     signal.signal(signal.SIGTERM, _on_sigterm)

@@ -37,6 +37,7 @@ from follower.sim.world import AcqParams, World
 # Standoff distances acquisition may be asked for, m: nearer than the controller's back-off distance or
 # farther than the rooms allow makes no sense.
 STANDOFF_LIMITS = (AcqParams.min_distance, 3.5)
+MAX_LOOK_AWAY = 30.0  # look-away spells per minute (each lasts 1.5-4 s)
 
 GENERATOR = "follower.sim.acquire"
 GENERATOR_VERSION = 2  # 2: richer people (head and build, hair styles, patterns, accessories, head tilt)
@@ -55,6 +56,7 @@ class AcquireConfig:
     test_sessions: int = 3
     supersample: int = 2
     standoff: tuple[float, float] = AcqParams.distance  # m, range of the acquisition's standoff distance
+    look_away: float = AcqParams.look_away  # look-away spells per minute (follower.sim.world.AcqParams)
 
     def __post_init__(self):
         if self.users < 1 or not (0 < self.minutes <= MAX_MINUTES) or self.supersample < 1:
@@ -65,6 +67,8 @@ class AcquireConfig:
         lo, hi = self.standoff
         if not (STANDOFF_LIMITS[0] <= lo < hi <= STANDOFF_LIMITS[1]):
             raise ValueError(f"standoff must be two distances MIN < MAX within {STANDOFF_LIMITS} m, got {lo:g} {hi:g}")
+        if not (0 <= self.look_away <= MAX_LOOK_AWAY):
+            raise ValueError(f"look_away must be in [0, {MAX_LOOK_AWAY}] spells per minute, got {self.look_away:g}")
 
     @property
     def frames(self) -> int:
@@ -107,7 +111,7 @@ def record_session(
     # so short sessions keep the share of bold and aggressive motion of long ones.
     caution = TARGET.caution_time * min(1.0, config.minutes / 3.0)
     world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)], caution_time=caution,
-                  acquisition=replace(AcqParams(), distance=tuple(config.standoff)))
+                  acquisition=replace(AcqParams(), distance=tuple(config.standoff), look_away=float(config.look_away)))
     renderer.new_session(world.looks, np.random.default_rng(world.render_seed))
     artifacts = Artifacts(np.random.default_rng(world.artifact_seed))
     n = config.frames
@@ -320,6 +324,7 @@ def acquire(
         "fps": FPS,
         "supersample": int(config.supersample),
         "standoff": json.dumps(list(map(float, config.standoff))),
+        "look_away": float(config.look_away),
         "code_sha256": code_digest(),
         "test_sessions": json.dumps(default_test_sessions(config)),
         "split": "test: whole sessions in test_sessions; validation: follower.learn.dataset.split "

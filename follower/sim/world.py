@@ -126,6 +126,9 @@ class AcqParams:
     tau_z: float = 0.6  # s
     min_distance: float = 0.9  # m, back off if the head is closer than this
     schedule: float = 8.0  # s, mean time between new offsets
+    # Look-away spells per minute (0: none, as in the standard test set): the drone turns 60-180 degrees
+    # away from the user for 1.5-4 s and back, so the camera sees the room and bystanders without them.
+    look_away: float = 0.0
 
 
 class AcquisitionController:
@@ -135,7 +138,8 @@ class AcquisitionController:
     It anticipates the head (feed-forward of its velocity, standoff point predicted `lead` ahead)
     and wanders: the standoff distance drifts between 1.0 and 2.0 m, and slow offsets of the
     viewing angle, height and heading make the head appear at many places in the image. It is
-    limited like the vehicle, so quick turns and dashes leave it behind for a while.
+    limited like the vehicle, so quick turns and dashes leave it behind for a while. With
+    `look_away` it also turns away from the user now and then (frames of the room without them).
     """
 
     def __init__(self, rng: np.random.Generator, params: AcqParams = AcqParams(), fence: Fence = ACQ_FENCE):
@@ -149,6 +153,10 @@ class AcquisitionController:
         self._goals = (self.distance, 0.0, 0.0, 0.0)
         self._next = 0.0
         self.t = 0.0
+        self.away = 0.0  # rad, the look-away heading offset (0 between spells)
+        self._away_until = 0.0
+        # No draws while look_away is 0: a session's data is what it was before look-away existed.
+        self._next_away = float(rng.exponential(60.0 / params.look_away)) if params.look_away > 0 else math.inf
 
     def _update_schedule(self, dt: float) -> None:
         r = self.rng
@@ -160,6 +168,12 @@ class AcquisitionController:
                 float(r.normal(0.0, 0.15)),
             )
             self._next = self.t + float(r.exponential(self.p.schedule))
+        if self.t >= self._next_away:  # a look-away spell begins
+            self.away = float(r.choice([-1.0, 1.0]) * r.uniform(math.radians(60), math.pi))
+            self._away_until = self.t + float(r.uniform(1.5, 4.0))
+            self._next_away = self._away_until + float(r.exponential(60.0 / self.p.look_away))
+        elif self.t >= self._away_until:
+            self.away = 0.0
         k = 1.0 - math.exp(-dt / 2.0)
         self.distance += (self._goals[0] - self.distance) * k
         self.side += (self._goals[1] - self.side) * k
@@ -195,7 +209,7 @@ class AcquisitionController:
         a_yaw = world_to_yaw(a, drone.yaw)
         vz = (head[2] + self.dz - pos[2]) / p.tau_z
         look = head[:2] + 0.3 * hv - pos[:2]
-        azimuth = math.atan2(look[1], look[0]) + self.dyaw
+        azimuth = math.atan2(look[1], look[0]) + self.dyaw + self.away
         wz = float(wrap_angle(azimuth - drone.yaw)) / p.tau_yaw
         u = np.array([a_yaw[0], a_yaw[1], vz, wz])
         return clamp(u, pos, vel, drone.yaw, self.fence)
