@@ -68,19 +68,25 @@ def test_world_is_deterministic_per_session_seed():
     assert not np.array_equal(run(session_seed(1, 0)), run(session_seed(1, 1)))
 
 
+def fly_acquisition(index: int, params, measure) -> tuple[np.ndarray, World]:
+    """A minute of the acquisition controller flying session `index` of seed 5, without bystanders:
+    `measure(pose)` of every frame, and the world at the end."""
+    world = World(session_seed(5, index), n_bystanders=0, acquisition=params)
+    out = []
+    for _ in range(int(60 / DT)):
+        out.append(measure(world.pose()))
+        world.step(world.acq_control(DT), DT)
+    return np.array(out), world
+
+
 def test_a_wider_standoff_range_puts_the_user_farther_away():
     from dataclasses import replace
 
     from follower.sim.world import AcqParams
 
     def distances(params):
-        world = World(session_seed(5, 1), n_bystanders=0, acquisition=params)
-        out = []
-        for _ in range(int(60 / DT)):
-            p = world.pose()
-            out.append(math.hypot(p[0], p[1]))
-            world.step(world.acq_control(DT), DT)
-        return np.array(out), world.acq.distance
+        out, world = fly_acquisition(1, params, lambda p: math.hypot(p[0], p[1]))
+        return out, world.acq.distance
 
     near, _ = distances(AcqParams())
     far, last = distances(replace(AcqParams(), distance=(2.5, 3.0)))
@@ -94,13 +100,7 @@ def test_look_away_spells_turn_the_camera_off_the_user_and_back():
     from follower.sim.world import AcqParams
 
     def bearings(params):
-        world = World(session_seed(5, 2), n_bystanders=0, acquisition=params)
-        out = []
-        for _ in range(int(60 / DT)):
-            p = world.pose()
-            out.append(abs(math.degrees(math.atan2(p[1], p[0]))))
-            world.step(world.acq_control(DT), DT)
-        return np.array(out)
+        return fly_acquisition(2, params, lambda p: abs(math.degrees(math.atan2(p[1], p[0]))))[0]
 
     plain, away = bearings(AcqParams()), bearings(replace(AcqParams(), look_away=6.0))
     # six spells a minute of 1.5-4 s, turning 60-180 degrees: the room alone for a good part of the

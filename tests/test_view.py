@@ -18,7 +18,7 @@ from follower.core.mirror import mirror_averaged, mirror_images  # noqa: E402
 from follower.core.view import VIEW_FIELDS, LastSeenSide, mirror_view, toward_unseen_head  # noqa: E402
 from follower.learn import export as E  # noqa: E402
 from follower.learn import train as T  # noqa: E402
-from follower.learn.dataset import Dataset  # noqa: E402
+from follower.learn.dataset import Dataset, DatasetError  # noqa: E402
 from follower.learn.from_onnx import load_from_policy  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
 from follower.learn.view import ViewError, fit_view_head, mirror_labels, view_labels  # noqa: E402
@@ -218,7 +218,7 @@ def test_the_command_refuses_what_it_cannot_fit_on(policies, tmp_path, capsys):
 
     test_set = write_dataset(tmp_path / "t.h5", [toy_session(f"s{i}", 8, i, wide=True) for i in range(2)],
                              {"generator": "follower.sim.acquire", "seed": 9001})  # as the standard test set's
-    with pytest.raises(ViewError, match="standard unseen-user test set"):
+    with pytest.raises(DatasetError, match="standard unseen-user test set"):  # CombinedDataset's refusal
         fit_view_head(a1, tmp_path / "y", data=test_set, val_users=0)
 
 

@@ -45,9 +45,16 @@ def mirror_averaged(estimate: Callable[[np.ndarray], dict[str, np.ndarray]], ima
     averaged with the other: the same outputs, float64."""
     n = len(images)
     out = estimate(np.concatenate([images, mirror_images(images)]))
-    pose = np.asarray(out["pose"], np.float64)
-    averaged = {"pose": average_poses(pose[:n], mirror(pose[n:], "pose"))}
-    if "view" in out:
-        view = np.asarray(out["view"], np.float64)
-        averaged["view"] = (view[:n] + mirror_view(view[n:])) / 2
+    return average_mirrored({k: v[:n] for k, v in out.items()}, {k: v[n:] for k, v in out.items()})
+
+
+def average_mirrored(outputs: dict[str, np.ndarray], mirrored: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """M1's outputs ("pose" and/or "view") on frames, averaged with its outputs on their mirror images
+    mirrored back: the same outputs, float64."""
+    averaged = {}
+    if "pose" in outputs:
+        averaged["pose"] = average_poses(np.asarray(outputs["pose"], np.float64),
+                                         mirror(np.asarray(mirrored["pose"], np.float64), "pose"))
+    if "view" in outputs:
+        averaged["view"] = (np.asarray(outputs["view"], np.float64) + mirror_view(np.asarray(mirrored["view"], np.float64))) / 2
     return averaged

@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from follower.core.controller import control as controller_c
-from follower.core.mirror import average_poses, mirror, mirror_images
+from follower.core.mirror import average_mirrored, mirror_images
 from follower.core.types import CONTROL_FIELDS
-from follower.core.view import VIEW_FIELDS, LastSeenSide, mirror_view, toward_unseen_head
-from follower.learn.dataset import CombinedDataset, Dataset, is_standard_test_set, split
+from follower.core.view import VIEW_FIELDS, LastSeenSide, toward_unseen_head
+from follower.learn.dataset import CombinedDataset, split
 from follower.learn.from_onnx import VIEW_SCOPE
 from follower.learn.metrics import r2
 from follower.learn.train import data_digests, git_commit
@@ -246,15 +246,9 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
     threads = threads or os.cpu_count() or 1
     params = manifest.controller.model_dump() if manifest.controller is not None else {}
     started = time.monotonic()
-    if features not in FEATURES:
-        raise ViewError(f"features must be one of {list(FEATURES)}, got {features!r}")
     extract = _Features(src / m1.file, threads, features)
     rng = np.random.default_rng(seed)
-    for f in files:
-        with Dataset(f) as ds:
-            if is_standard_test_set(ds.attrs):
-                raise ViewError(f"{f} is the standard unseen-user test set: fit on other users")
-    with CombinedDataset(files) as ds:
+    with CombinedDataset(files) as ds:  # refuses the standard test set
         sp = split(ds, val_mode="sessions", val_sessions=val_users, seed=seed)
         chosen = _sample(ds, sp.train, rng)
         rows = {"f": [], "y": [], "w": [], "wz": []}
@@ -284,7 +278,7 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
     rate = min(turn_rate, params.get("w_max", math.inf))
     if v is not None:
         users = np.cumsum([0] + [len(b["pose"]) for b in val])  # each held-out user's rows
-        pose = average_poses(v["pose"], mirror(v["pose_m"], "pose")) if manifest.mirror_average else v["pose"]
+        pose = average_mirrored({"pose": v["pose"]}, {"pose": v["pose_m"]})["pose"] if manifest.mirror_average else v["pose"]
         base = controller_c(pose, v["odom"], **params)
         labels = view_labels(v["true"])
         out_frames, truth = labels > 0, np.where(labels == 1, 1.0, -1.0)
@@ -295,7 +289,7 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
     def evaluate(head, confidence, bearing_deg, ax_scale=1.0):
         p = _probabilities(head, v["f"])
         if manifest.mirror_average:
-            p = (p + mirror_view(_probabilities(head, v["f_m"]))) / 2
+            p = average_mirrored({"view": p}, {"view": _probabilities(head, v["f_m"])})["view"]
         side = np.concatenate([LastSeenSide(confidence, bearing_deg).update(p[a:b], pose[a:b])
                                for a, b in zip(users[:-1], users[1:])])
         return {"r2": _r2(v["control"], toward_unseen_head(base, p, side, rate=rate, ax_scale=ax_scale)),
@@ -338,7 +332,7 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
     try:
         path = tmp / m1.file
         append_head(src / m1.file, path, head, features)
-        _check(src / m1.file, path, head, features)
+        _check(src / m1.file, path, head, extract)
         now = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
         view = ViewHead(
             turn_rate=turn_rate, ax_scale=ax_scale, seen_confidence=confidence, seen_bearing_deg=bearing_deg,
@@ -373,7 +367,7 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
     return load_manifest(out)
 
 
-def _check(src: Path, dst: Path, head, kind: str) -> None:
+def _check(src: Path, dst: Path, head, extract: "_Features") -> None:
     """The new graph's pose is the old one's, and its view what the fitted head computes (on noise
     frames: this compares graphs, not accuracy)."""
     images = np.random.default_rng(1).integers(0, 256, (64, 60, 108, 3), dtype=np.uint8)
@@ -383,7 +377,7 @@ def _check(src: Path, dst: Path, head, kind: str) -> None:
     if not np.array_equal(pose_old, pose_new):
         raise ViewError(f"{dst}: the pose changed when the view head was added (max |diff| "
                         f"{np.abs(pose_old - pose_new).max():.3g})")
-    f = _Features(src, 1, kind)(images)[1]
+    f = extract(images)[1]
     diff = float(np.abs(view - _probabilities(head, f.astype(np.float64))).max())
     if not diff <= 1e-4:
         raise ViewError(f"{dst}: the graph's view differs from the fitted head by {diff:.3g}")
