@@ -112,3 +112,35 @@ def test_look_away_spells_turn_the_camera_off_the_user_and_back():
 
     with pytest.raises(ValueError, match="look_away must be in"):
         AcquireConfig(look_away=31.0)
+
+
+def test_a_user_who_turns_their_back_is_flown_around_not_through():
+    from follower.sim.drone import Drone, DroneParams
+    from follower.sim.world import AcqParams, AcquisitionController
+
+    # The user faces +x; the drone starts 1.3 m behind them, so its standoff point is straight through
+    # their head. It must get there around them, never nearer than keep_out.
+    head = np.array([0.0, 0.0, 1.6])
+    ctl = AcquisitionController(np.random.default_rng(0))
+    drone = Drone(np.random.default_rng(1), DroneParams(), position=(-1.3, 0.05, 1.6), yaw=0.0)
+    ranges = []
+    for _ in range(int(8 / DT)):
+        drone.step(ctl.control(drone.state, head, np.zeros(2), 0.0, DT), DT)
+        ranges.append(math.hypot(*(drone.state.position[:2] - head[:2])))
+    assert min(ranges) >= AcqParams.keep_out
+    x, y = drone.state.position[:2]
+    assert x > 0.8 and abs(y) < 0.5  # in front of the face
+
+
+def test_go_around_limits_only_the_approach_it_cannot_stop_from():
+    from follower.sim.world import go_around
+
+    rel = np.array([1.0, 0.0])  # the drone 1 m from the head along +x
+    slow = np.array([-0.5, 0.2])  # closing at 0.5 m/s: it can stop in time
+    assert np.array_equal(go_around(slow, np.zeros(2), rel, 0.5, 2.0), slow)
+    fast = np.array([-3.0, 0.1])  # closing at 3 m/s, leaning to +y
+    v = go_around(fast, np.zeros(2), rel, 0.5, 2.0)
+    assert -v[0] == pytest.approx(math.sqrt(2 * 2.0 * 0.5))  # closes at the braking limit
+    assert v[1] > 0.1  # and the rest of the approach goes around, on the side it leaned to
+    # closing is relative to the head: a head walking away at 3 m/s is followed as fast
+    assert np.array_equal(go_around(fast, np.array([-3.0, 0.0]), rel, 0.5, 2.0), fast)

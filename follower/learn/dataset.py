@@ -37,7 +37,7 @@ from follower.core.types import IMAGE_SHAPE
 
 SCHEMA_VERSION = 1
 # The standard unseen-user test set (docs/learning.md) is generated with this seed, kept for testing:
-#   follower sim acquire --users 12 --minutes 1 --seed 9001 --test-sessions 0 --out data/test-users.h5
+#   follower sim acquire --users 36 --minutes 1 --seed 9001 --test-sessions 0 --out data/test-users.h5
 # Training refuses a file made with it, so no model ever sees those people.
 TEST_SEED = 9001
 ATTRS_CRC = "attrs_crc32"  # the attribute holding a group's attribute checksum

@@ -40,7 +40,9 @@ STANDOFF_LIMITS = (AcqParams.min_distance, 3.5)
 MAX_LOOK_AWAY = 30.0  # look-away spells per minute (each lasts 1.5-4 s)
 
 GENERATOR = "follower.sim.acquire"
-GENERATOR_VERSION = 2  # 2: richer people (head and build, hair styles, patterns, accessories, head tilt)
+# 2: richer people (head and build, hair styles, patterns, accessories, head tilt); 3: the drone is flown
+# around the user, never through their head (follower.sim.world.go_around)
+GENERATOR_VERSION = 3
 FPS = 30.0
 MAX_PEOPLE = 4
 ACTIVITIES = list(TARGET.weights)  # the user's activities, in the order frame_activity indexes them

@@ -125,10 +125,34 @@ class AcqParams:
     tau_yaw: float = 0.3  # s
     tau_z: float = 0.6  # s
     min_distance: float = 0.9  # m, back off if the head is closer than this
+    keep_out: float = 0.5  # m, asks to close on the head no faster than it could stop this far from it
     schedule: float = 8.0  # s, mean time between new offsets
     # Look-away spells per minute (0: none, as in the standard test set): the drone turns 60-180 degrees
     # away from the user for 1.5-4 s and back, so the camera sees the room and bystanders without them.
     look_away: float = 0.0
+
+
+def go_around(v_des: np.ndarray, head_vel: np.ndarray, rel: np.ndarray, keep_out: float, brake: float) -> np.ndarray:
+    """The desired velocity `v_des` (world xy) limited so that the drone, at `rel` from the head
+    (drone minus head, xy), closes on it no faster than it can stop `keep_out` from it braking at
+    `brake` (m/s^2); the approach it may not make turns into motion around the head, on the side the
+    desired velocity already leans to. Without it a goal on the far side of the user (they turned
+    their back) would be flown to in a straight line, through their head: a crash in the real world,
+    and frames from inside a head in the data."""
+    d = float(np.hypot(*rel))
+    if d < 1e-6:
+        return v_des
+    out = rel / d  # from the head towards the drone
+    v_rel = v_des - head_vel
+    closing = -float(v_rel @ out)
+    limit = math.sqrt(2.0 * brake * max(d - keep_out, 0.0))
+    if closing <= limit:
+        return v_des
+    tangent = np.array([-out[1], out[0]])
+    lean = float(v_rel @ tangent)
+    side = 1.0 if lean >= 0 else -1.0
+    excess = closing - limit
+    return v_des + excess * out + side * excess * tangent
 
 
 class AcquisitionController:
@@ -197,6 +221,7 @@ class AcquisitionController:
         v_des = hv + (goal - pos[:2]) / p.eta
         rel = pos[:2] - head[:2]
         d = float(np.hypot(*rel))
+        v_des = go_around(v_des, hv, rel, p.keep_out, 0.8 * p.a_max)
         if d < p.min_distance:  # too close to the face: back off first
             v_des = v_des + (p.min_distance - d) / 0.2 * rel / max(d, 1e-6)
         speed = float(np.hypot(*v_des))
