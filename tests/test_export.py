@@ -208,8 +208,7 @@ def test_subnormal_weights_are_flushed_to_zero_without_changing_the_outputs(tmp_
 
 def test_a_mirror_averaged_policy_averages_m1_on_the_frame_and_its_mirror(runs, a3, tmp_path):
     """With mirror_average, A1's and A3's pose is the mean of M1 on the frame and of M1 on the mirrored
-    frame with y and theta negated back, and their controls follow from that pose; the card says so, and
-    an approach without M1 cannot ask for it."""
+    frame with y and theta negated back, and their controls follow from that pose; the card says so."""
     from follower.core.controller import control
     from follower.core.mirror import average_poses, mirror
     from follower.policy.registry import load_policy
@@ -242,14 +241,10 @@ def test_a_mirror_averaged_policy_averages_m1_on_the_frame_and_its_mirror(runs, 
     np.testing.assert_allclose(step.pose, expected[0], atol=1e-5)
     assert "## Mirror averaging" in (tmp_path / "a1m" / "README.md").read_text()
     assert "Mirror averaging" not in (tmp_path / "a1" / "README.md").read_text()
-    with pytest.raises(E.ExportError, match="no M1"):
-        E.export_policy("A2", {"m2": r["m1"]}, tmp_path / "a2m", mirror_average=True, echo=lambda m: None)
     text = (tmp_path / "a1m" / "policy.toml").read_text()
     assert "mirror_average = true" in text
-    a2 = tomllib.loads((Path(__file__).resolve().parents[1] / "policies" / "a2" / "policy.toml").read_text())
-    assert parse_manifest(a2).mirror_average is False  # manifests written before the option read as before
-    with pytest.raises(PolicyError, match="mirror_average needs an m1 model"):
-        parse_manifest({**a2, "mirror_average": True}, "policy.toml")
+    a3 = tomllib.loads((Path(__file__).resolve().parents[1] / "policies" / "a3" / "policy.toml").read_text())
+    assert parse_manifest({k: v for k, v in a3.items() if k != "mirror_average"}).mirror_average is False  # as before the option
 
 
 def test_the_mirror_negates_y_theta_vy_ay_wz_and_averages_theta_as_a_direction():
@@ -266,3 +261,22 @@ def test_the_mirror_negates_y_theta_vy_ay_wz_and_averages_theta_as_a_direction()
     assert abs(abs(mean[0, 3]) - np.pi) < 1e-9  # not 0: 3.1 and -3.1 rad point almost the same way
     images = np.arange(2 * 2 * 3 * 3).reshape(2, 2, 3, 3)
     np.testing.assert_array_equal(mirror_images(images)[:, :, 0], images[:, :, 2])
+
+
+def test_remeasure_rewrites_the_metrics_and_card_on_new_users_and_leaves_the_models(runs, tmp_path):
+    from follower.cli import main
+
+    root, data, r = runs
+    first = write_toy_dataset(tmp_path / "first.h5", sessions=2, frames=12, test=0, seed=4)
+    second = write_toy_dataset(tmp_path / "second.h5", sessions=3, frames=10, test=0, seed=8)
+    folder = tmp_path / "a1"
+    before = E.export_policy("A1", {"m1": r["m1"]}, folder, test_data=first, echo=lambda m: None)
+    onnx_bytes = (folder / "m1.onnx").read_bytes()
+    assert before.metrics.users == 2 and before.metrics.data == str(first)
+    after = E.remeasure(folder, second, echo=lambda m: None)
+    assert after.metrics.users == 3 and after.metrics.data == str(second) and after.metrics.frames == 30
+    assert after.metrics.r2 != before.metrics.r2
+    assert (folder / "m1.onnx").read_bytes() == onnx_bytes and after.models == before.models
+    assert str(second) in (folder / "README.md").read_text()
+    assert not (tmp_path / "a1.partial").exists()
+    assert main(["remeasure", str(tmp_path / "nothing"), "--test-data", str(second)]) == 2

@@ -117,11 +117,42 @@ def test_each_approach_computes_what_the_paper_says(shipped):
         expected = toward_unseen_head(expected, view, side, rate=min(v.turn_rate, params["w_max"]), ax_scale=v.ax_scale)
     np.testing.assert_allclose(a1.control, expected, atol=1e-5)
     a2 = shipped["a2"].infer(images, odom)
-    np.testing.assert_allclose(a2.control, shipped["a2"].models["m2"].run(image=images, odom=odom)["control"], rtol=1e-6)
+    m2 = shipped["a2"].models["m2"]
+    u2 = m2.run(image=images, odom=odom)["control"].astype(float)
+    if shipped["a2"].manifest.mirror_average:  # the shipped A2 averages M2 with its mirror image
+        u2 = (u2 + mirror(m2.run(image=images[:, :, ::-1].copy(), odom=mirror(odom, "odom"))["control"], "control")) / 2
+    np.testing.assert_allclose(a2.control, u2, atol=1e-5)
     assert a2.pose is None
     a3 = shipped["a3"].infer(images, odom)
     m3 = shipped["a3"].models["m3"].run(pose=shipped["a3"].models["m1"].run(image=images)["pose"], odom=odom)["control"]
     np.testing.assert_allclose(a3.control, m3, rtol=1e-6)
+
+
+def test_a_mirror_averaged_a2_answers_a_mirrored_world_mirrored(tmp_path):
+    """With mirror_average, A2's control is the mean of M2 on the frame and of M2 on the mirrored frame
+    (vy negated) with ay and wz negated back; so a mirrored frame gets exactly the mirrored command,
+    which M2 alone does not give."""
+    import tomllib
+
+    from follower.core.mirror import mirror
+    from follower.policy.manifest import parse_manifest, write_manifest
+
+    policies = {}
+    for flag in (False, True):
+        folder = tmp_path / f"a2-{flag}"
+        shutil.copytree(POLICIES / "a2", folder)
+        data = tomllib.loads((folder / "policy.toml").read_text())
+        write_manifest(parse_manifest({**data, "mirror_average": flag}, str(folder / "policy.toml")), folder)
+        policies[flag] = load_policy(folder)
+    images, odom = _frames()
+    flipped, flipped_odom = images[:, :, ::-1].copy(), mirror(odom, "odom")
+    plain, averaged = policies[False], policies[True]
+    here, there = plain.infer(images, odom).control, plain.infer(flipped, flipped_odom).control
+    np.testing.assert_allclose(averaged.infer(images, odom).control, (here + mirror(there, "control")) / 2, atol=1e-6)
+    assert np.abs(mirror(there, "control") - here).max() > 1e-2  # M2 alone is not mirror-symmetric: the test can tell
+    np.testing.assert_allclose(averaged.infer(flipped, flipped_odom).control,
+                               mirror(averaged.infer(images, odom).control, "control"), atol=1e-6)
+    np.testing.assert_allclose(averaged.step(images[0], odom[0]).control, averaged.infer(images, odom).control[0], atol=1e-6)
 
 
 def test_step_equals_batch_and_checks_its_input(shipped):

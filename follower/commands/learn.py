@@ -76,8 +76,8 @@ def register(sub) -> None:
     e.add_argument("--eval-max", type=count(), default=None, help="evaluate R² on at most this many test frames")
     e.add_argument("--no-metrics", action="store_true", help="skip the test-set R² evaluation")
     e.add_argument("--mirror-average", action="store_true",
-                   help="A1, A3: M1 also sees each frame mirrored and the two poses are averaged (one more M1 run "
-                        "a tick; not the paper's)")
+                   help="M1 (A1, A3) or M2 (A2) also sees each frame mirrored and the two answers are averaged "
+                        "(one more run a tick; not the paper's)")
     e.set_defaults(handler=_export)
 
     q = sub.add_parser("quantize", help="an int8 policy folder from an fp32 one (static QDQ, calibrated on training frames)")
@@ -91,6 +91,11 @@ def register(sub) -> None:
                    help="how activation ranges are chosen (auto: minmax or percentile, whichever is closer to fp32)")
     q.add_argument("--name", type=simple_name, help="policy name (default: the folder's name)")
     q.set_defaults(handler=_quantize)
+
+    r = sub.add_parser("remeasure", help="measure policies anew on a test set of unseen users: their [metrics] and model cards")
+    r.add_argument("policy", type=InputDir(), nargs="+", help="policy folders, e.g. policies/a1 policies/a2")
+    r.add_argument("--test-data", required=True, type=InputFile(), help="the unseen users, e.g. data/test-users.h5")
+    r.set_defaults(handler=_remeasure)
 
     v = sub.add_parser("view-head", help="a policy whose M1 also says whether the head is in view (follower.learn.view)")
     v.add_argument("policy", type=InputDir(), help="the fp32 policy folder whose M1 gets the head, e.g. policies/a1")
@@ -177,6 +182,19 @@ def _view_head(args) -> int:
     v = manifest.view
     print(f"{args.out}: policy {manifest.name!r} ({manifest.approach}) with a view head of {v.hidden} hidden units, "
           f"turn rate {v.turn_rate} rad/s")
+    return 0
+
+
+def _remeasure(args) -> int:
+    from follower.learn.dataset import DatasetError
+    from follower.learn.export import ExportError, remeasure
+
+    for folder in args.policy:
+        try:
+            remeasure(folder, args.test_data)
+        except (ExportError, DatasetError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     return 0
 
 

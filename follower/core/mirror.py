@@ -3,8 +3,8 @@
 Mirroring the image about its vertical centre line mirrors the world about the drone's x-z plane:
 the head's y and yaw theta, the drone's vy, and the commands ay and wz change sign; x, z, vx, ax and
 vz do not; an M1's view probabilities swap left and right (follower.core.view). Training mirrors
-frames to augment (follower.learn.train.flip); a policy whose manifest says `mirror_average` runs M1
-on each frame and on its mirror, and averages the two estimates.
+frames to augment (follower.learn.train.flip); a policy whose manifest says `mirror_average` runs its
+network (M1, or A2's M2) on each frame and on its mirror, and averages the two answers.
 """
 
 from __future__ import annotations
@@ -58,3 +58,15 @@ def average_mirrored(outputs: dict[str, np.ndarray], mirrored: dict[str, np.ndar
     if "view" in outputs:
         averaged["view"] = (np.asarray(outputs["view"], np.float64) + mirror_view(np.asarray(mirrored["view"], np.float64))) / 2
     return averaged
+
+
+def mirror_averaged_control(run: Callable[[np.ndarray, np.ndarray], np.ndarray], images: np.ndarray,
+                            odom: np.ndarray) -> np.ndarray:
+    """An end-to-end network's control `run(frames, odom)` -> (N, 4) for frames (N, H, W, 3) and
+    odometry (N, 2), averaged with its control for the mirrored frames and odometry, mirrored back:
+    (N, 4) float64, in one run of 2N. The average answers a mirrored world mirrored, exactly."""
+    n = len(images)
+    odom = np.asarray(odom)
+    u = np.asarray(run(np.concatenate([images, mirror_images(images)]),
+                       np.concatenate([odom, mirror(odom, "odom")]).astype(odom.dtype)), np.float64)
+    return (u[:n] + mirror(u[n:], "control")) / 2

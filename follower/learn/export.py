@@ -41,9 +41,11 @@ from follower.policy.manifest import (
     TensorSpec,
     TrainingProvenance,
     load_manifest,
+    parse_manifest,
     sha256_file,
     write_manifest,
 )
+from follower.policy.base import PolicyError
 from follower.experiments.r2 import PAPER_R2
 from follower.video.preprocess import RESIZE
 
@@ -276,8 +278,6 @@ def export_policy(
         raise ExportError(f"approach must be one of {sorted(ROLES)}, got {approach!r}")
     if set(runs) != set(ROLES[approach]):
         raise ExportError(f"{approach} needs run folders for {list(ROLES[approach])}, got {sorted(runs)}")
-    if mirror_average and "m1" not in ROLES[approach]:
-        raise ExportError(f"mirror averaging averages M1's poses: {approach} has no M1")
     out = Path(out)
     name = name or out.name
     trained = {}
@@ -354,6 +354,31 @@ def export_policy(
     return load_manifest(out)
 
 
+def remeasure(folder: str | Path, test_data: str | Path, *, echo=print) -> Manifest:
+    """Measure the policy in `folder` anew on the unseen users of `test_data` and rewrite its [metrics]
+    and model card (after the standard test set changed, or the way the policy runs: its manifest's
+    `mirror_average`); its models are not touched. Returns the manifest read back."""
+    folder = Path(folder)
+    try:
+        manifest = load_manifest(folder)
+    except PolicyError as exc:
+        raise ExportError(str(exc)) from None
+    tmp = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(folder, tmp)
+    try:
+        metrics = _metrics(tmp, Path(test_data), manifest.approach, None, split_name="all")
+        data = {**manifest.model_dump(mode="json", exclude_none=True), "metrics": metrics.model_dump(mode="json", exclude_none=True)}
+        fresh = parse_manifest(data, str(tmp / "policy.toml"))  # validated afresh, not a copy of the loaded one
+        write_manifest(fresh, tmp)
+        publish(fresh, tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    echo(f"{folder}: " + ", ".join(f"{k} {x:.3f}" for k, x in metrics.r2.items()) + f" on {metrics.users} users of {test_data}")
+    return load_manifest(folder)
+
+
 def publish(manifest: Manifest, tmp: Path, out: Path) -> None:
     """Finish the policy folder `tmp` (its manifest written there): its model card, the check that it
     loads as the runtime loads it, then rename it to `out`, replacing an older one only once the new
@@ -390,11 +415,17 @@ def model_card(m: Manifest) -> str:
     lines += ["", "## Input", "",
               f"{i.width}x{i.height} {i.color.upper()} {i.dtype} {i.layout}, resized with `{i.resize}` "
               "(follower.video.preprocess). " + i.scaling + ".", ""]
-    if m.mirror_average:
+    if m.mirror_average and "m1" in m.models:
         lines += ["## Mirror averaging", "",
                   "M1 runs on each frame and on the frame mirrored left-right, in one batch; the pose is the mean of "
                   "the two (the mirrored estimate's y and theta negated, theta averaged as a direction). Not the "
                   "paper's: one more M1 run a tick, for a pose that errs less on unseen people. The metrics below "
+                  "include it.", ""]
+    elif m.mirror_average:
+        lines += ["## Mirror averaging", "",
+                  "M2 runs on each frame with its odometry and on the frame mirrored left-right with vy negated, in "
+                  "one batch; the control is the mean of the two (the mirrored control's ay and wz negated). Not the "
+                  "paper's: one more M2 run a tick, for commands that err less on unseen people. The metrics below "
                   "include it.", ""]
     if m.view is not None:
         v = m.view

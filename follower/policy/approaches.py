@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from follower.core.controller import W_MAX, control
+from follower.core.mirror import mirror_averaged_control
 from follower.core.view import LastSeenSide, toward_unseen_head
 from follower.policy.base import Outputs, Policy
 
@@ -52,8 +53,12 @@ class A2(Policy):
     roles = ("m2",)
 
     def infer(self, images, odom) -> Outputs:
-        u = self.models["m2"].run(image=images, odom=odom)["control"]
-        return Outputs(u.astype(np.float64))
+        def m2(frames, odometry):
+            return self.models["m2"].run(image=frames, odom=odometry)["control"]
+
+        if self.manifest.mirror_average:  # M2 also on the mirrored frame and odometry, controls averaged
+            return Outputs(mirror_averaged_control(m2, images, odom))
+        return Outputs(m2(images, odom).astype(np.float64))
 
 
 class A3(Policy):

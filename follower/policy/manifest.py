@@ -6,7 +6,7 @@ Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]
     name = "a1"
     approach = "A1"
     description = "M1 pose estimator + controller C"
-    mirror_average = false          # optional (A1, A3): M1 also on the mirrored frame, poses averaged
+    mirror_average = false          # optional: M1 (A1, A3) or M2 (A2) also on the mirrored frame, answers averaged
 
     [input]
     width = 108
@@ -282,8 +282,6 @@ class Manifest(_Model):
                 )
             if (self.approach == "A1") != (self.controller is not None):
                 raise ValueError("[controller] is required for A1 and only for A1")
-        if self.mirror_average and "m1" not in self.models:
-            raise ValueError("mirror_average needs an m1 model")
         m1 = self.models.get("m1")
         if (self.view is not None) != (m1 is not None and "view" in m1.outputs):
             raise ValueError("[view] describes an m1 output `view`: one needs the other")
