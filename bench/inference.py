@@ -8,9 +8,9 @@ For each policy, one step is what the daemon does with a camera frame: preproces
 step on the same frame in turn, one iteration each round, so a change of load on this machine hits all of
 them alike. PyTorch eager runs follower.learn.models with the weights read back from the fp32 ONNX file
 (follower.learn.from_onnx.module_from_onnx: the BatchNorms the export folded into their convolutions
-become identities), and its largest
-difference to ONNX is printed. Prints p50/p99 of the whole step and of the model alone, the ratios to
-PyTorch, and multiply-adds per frame over the model's p50 time as a fraction of one core's peak at --ghz,
+become identities), averaging with the mirror image where the policy does (a batch of two), and its
+largest difference to ONNX is printed. Prints p50/p99 of the whole step and of the model alone, the ratios to
+PyTorch, and multiply-adds per step over the model's p50 time as a fraction of one core's peak at --ghz,
 from the CPU's flags (fp32: 2 FMA ports x 16 lanes with AVX-512, x 8 with AVX2; int8: 2 ports x 64 with
 AVX-512, x 32 with AVX2's vpmaddubsw).
 OpenCV, PyTorch and ONNX Runtime each get one thread.
@@ -33,6 +33,7 @@ import onnxruntime as ort
 import torch
 
 from follower.core.controller import control
+from follower.core.mirror import mirror_averaged, mirror_averaged_control
 from follower.learn.from_onnx import module_from_onnx
 from follower.policy.onnx import DISABLED_OPTIMIZERS, cpu_flags
 from follower.policy.onnx import session as project_session
@@ -73,6 +74,7 @@ class TorchStep:
 
     def __init__(self, policy):
         self.approach = policy.manifest.approach
+        self.mirror = policy.manifest.mirror_average
         self.params = policy.controller_params()
         training = policy.manifest.provenance.training if policy.manifest.provenance else {}
         self.nets = {role: module_from_onnx(policy.folder / e.file, role,
@@ -81,12 +83,20 @@ class TorchStep:
 
     @torch.no_grad()
     def model(self, image: np.ndarray, odom: np.ndarray) -> np.ndarray:
-        x = torch.from_numpy(image[None])
-        o = torch.from_numpy(odom[None])
+        """The model(s) on one frame, mirror-averaged where the manifest says so, as the runtime does."""
+        def m1(frames):
+            return {"pose": self.nets["m1"](torch.from_numpy(np.ascontiguousarray(frames))).numpy()}
+
+        def m2(frames, odometry):
+            return self.nets["m2"](torch.from_numpy(np.ascontiguousarray(frames)), torch.from_numpy(odometry)).numpy()
+
+        frames, o = image[None], odom[None]
         if self.approach == "A2":
-            return self.nets["m2"](x, o)[0].numpy()
-        pose = self.nets["m1"](x)
-        return (self.nets["m3"](pose, o) if self.approach == "A3" else pose)[0].numpy()
+            return (mirror_averaged_control(m2, frames, o) if self.mirror else m2(frames, o))[0]
+        pose = (mirror_averaged(m1, frames) if self.mirror else m1(frames))["pose"]
+        if self.approach == "A3":
+            return self.nets["m3"](torch.from_numpy(pose.astype(np.float32)), torch.from_numpy(o))[0].numpy()
+        return pose[0]
 
     def step(self, frame: np.ndarray, odom: np.ndarray):
         out = self.model(preprocess(frame), odom)
@@ -137,6 +147,7 @@ def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndar
     image = preprocess(frame)
     cnn = "m2" if fp32.manifest.approach == "A2" else "m1"
     macs = multiply_adds(eager.nets[cnn], torch.from_numpy(image[None]), *([torch.from_numpy(odom[None])] if cnn == "m2" else []))
+    macs *= 2 if fp32.manifest.mirror_average else 1  # the frame and its mirror, in one batch
     onnx_raw = lambda p: (lambda: p.infer(image[None], odom[None]))  # noqa: E731 - the model(s) alone
     variants = {"onnx fp32": (lambda: fp32.step(preprocess(frame), odom), onnx_raw(fp32)),
                 "pytorch eager": (lambda: eager.step(frame, odom), lambda: eager.model(image, odom))}
@@ -164,7 +175,8 @@ def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndar
             times[name][1].append(1000 * (t2 - t1))
     base = times["pytorch eager"]
     print(f"\n{fp32.name} ({fp32.manifest.approach}) vs {int8.name if int8 else '-'}: {macs / 1e6:.1f} M multiply-adds "
-          f"per frame ({cnn}); PyTorch vs ONNX fp32 max |diff| {diff:.2g}; {iterations} interleaved rounds")
+          f"per step ({cnn}{', mirror-averaged' if fp32.manifest.mirror_average else ''}); "
+          f"PyTorch vs ONNX fp32 max |diff| {diff:.2g}; {iterations} interleaved rounds")
     print(f"  {'variant':14s} {'step p50':>9s} {'step p99':>9s} {'model p50':>10s} {'model p99':>10s} "
           f"{'eager/this p50':>15s} {'p99':>6s} {'% peak':>7s}")
     for name, (step, model) in times.items():
