@@ -39,7 +39,7 @@ def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
         camera = ["--camera-port", config.video.url.split(":")[2].split("/")[0]]
         fixed = [(int(camera[1]), socket.SOCK_STREAM), (int(port), socket.SOCK_DGRAM)]
     # The shipped configs' ports are fixed, and any client socket of an earlier test may hold one as its
-    # ephemeral port for a while (seen once here: "Address already in use" on the Bebop's 44444).
+    # ephemeral port for a while (the Bebop's are replaced by free ones, above).
     for port_number, kind in fixed:
         wait_for(lambda: port_is_free(port_number, kind), 30, f"port {port_number} of configs/{config_path.stem}.toml to be free")
     vehicle = Process(f"vehicle-{protocol}", FOLLOWER + ["sim", "vehicle", "--protocol", protocol, "--listen", listen,
@@ -55,9 +55,12 @@ def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, 
     take-off, guided and engage; the vehicle (its truth, not the daemon's account) follows the user."""
     data = tomllib.loads((ROOT / "configs" / f"{name}.toml").read_text())
     data.setdefault("log", {})["dir"] = str(tmp_path / "flights")  # not the checkout's runs/flights
+    if protocol == "bebop":
+        # The Bebop's own ports (44444, 43210) lie in Linux's ephemeral range, where any process's client
+        # socket may hold one for minutes (this test timed out on 44444 so): free ones instead.
+        data["link"].update(discovery_port=free_port(), d2c_port=free_port(socket.SOCK_DGRAM))
     if name == "bebop":
-        data["link"].update(host="127.0.0.1", discovery_port=free_port())
-        data["link"]["d2c_port"] = free_port()
+        data["link"]["host"] = "127.0.0.1"
         data["video"]["url"] = str(tmp_path / "bebop.sdp")  # written by the simulated Bebop
     path = write_config(tmp_path / f"{name}.toml", data)
     config = load_config(path)
