@@ -49,14 +49,17 @@ def mirror_averaged(estimate: Callable[[np.ndarray], dict[str, np.ndarray]], ima
 
 
 def average_mirrored(outputs: dict[str, np.ndarray], mirrored: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """M1's outputs ("pose" and/or "view") on frames, averaged with its outputs on their mirror images
-    mirrored back: the same outputs, float64."""
+    """A network's outputs on frames (M1's "pose" and/or "view", M2's "control"), averaged with its
+    outputs on their mirror images mirrored back: the same outputs, float64."""
     averaged = {}
     if "pose" in outputs:
         averaged["pose"] = average_poses(np.asarray(outputs["pose"], np.float64),
                                          mirror(np.asarray(mirrored["pose"], np.float64), "pose"))
     if "view" in outputs:
         averaged["view"] = (np.asarray(outputs["view"], np.float64) + mirror_view(np.asarray(mirrored["view"], np.float64))) / 2
+    if "control" in outputs:
+        averaged["control"] = (np.asarray(outputs["control"], np.float64)
+                               + mirror(np.asarray(mirrored["control"], np.float64), "control")) / 2
     return averaged
 
 
@@ -67,6 +70,5 @@ def mirror_averaged_control(run: Callable[[np.ndarray, np.ndarray], np.ndarray],
     (N, 4) float64, in one run of 2N. The average answers a mirrored world mirrored, exactly."""
     n = len(images)
     odom = np.asarray(odom)
-    u = np.asarray(run(np.concatenate([images, mirror_images(images)]),
-                       np.concatenate([odom, mirror(odom, "odom")]).astype(odom.dtype)), np.float64)
-    return (u[:n] + mirror(u[n:], "control")) / 2
+    u = run(np.concatenate([images, mirror_images(images)]), np.concatenate([odom, mirror(odom, "odom")]).astype(odom.dtype))
+    return average_mirrored({"control": u[:n]}, {"control": u[n:]})["control"]
