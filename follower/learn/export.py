@@ -16,6 +16,7 @@ per control variable, M1's pose R², and the mean predictor) for the manifest's 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import logging
 import shutil
@@ -305,10 +306,7 @@ def export_policy(
             echo(f"note: {role} was trained on {record['provenance']['dataset']} "
                  f"(sha256 {record['provenance']['dataset_sha256'][:12]}), checking on {data} ({data_sha[:12]})")
 
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with staging(out) as tmp:
         with Dataset(data) as ds:
             frames = _sample_frames(ds, parity_frames)
             entries = {}
@@ -346,9 +344,6 @@ def export_policy(
             manifest = manifest.model_copy(update={"metrics": result})
             write_manifest(manifest, tmp)
         publish(manifest, tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     if result is not None:
         echo("test R²: " + ", ".join(f"{k} {v:.3f}" for k, v in result.r2.items()))
     return load_manifest(out)
@@ -363,20 +358,31 @@ def remeasure(folder: str | Path, test_data: str | Path, *, echo=print) -> Manif
         manifest = load_manifest(folder)
     except PolicyError as exc:
         raise ExportError(str(exc)) from None
-    tmp = folder.with_name(folder.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(folder, tmp)
-    try:
+    with staging(folder, source=folder) as tmp:
         metrics = _metrics(tmp, Path(test_data), manifest.approach, None, split_name="all")
         data = {**manifest.model_dump(mode="json", exclude_none=True), "metrics": metrics.model_dump(mode="json", exclude_none=True)}
         fresh = parse_manifest(data, str(tmp / "policy.toml"))  # validated afresh, not a copy of the loaded one
         write_manifest(fresh, tmp)
         publish(fresh, tmp, folder)
+    echo(f"{folder}: " + ", ".join(f"{k} {x:.3f}" for k, x in metrics.r2.items()) + f" on {metrics.users} users of {test_data}")
+    return load_manifest(folder)
+
+
+@contextlib.contextmanager
+def staging(out: Path, source: Path | None = None):
+    """A fresh folder `<out>.partial` to build a policy in (a copy of the policy folder `source`, or
+    empty); `publish` then moves it into place. If the build fails, the folder is removed."""
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    if source is None:
+        tmp.mkdir(parents=True)
+    else:
+        shutil.copytree(source, tmp)
+    try:
+        yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    echo(f"{folder}: " + ", ".join(f"{k} {x:.3f}" for k, x in metrics.r2.items()) + f" on {metrics.users} users of {test_data}")
-    return load_manifest(folder)
 
 
 def publish(manifest: Manifest, tmp: Path, out: Path) -> None:

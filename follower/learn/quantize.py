@@ -170,10 +170,9 @@ def quantize_policy(src: str | Path, out: str | Path, *, calibration: str | Path
     check = {k: v[cut:] for k, v in drawn.items()} if total > cut else arrays  # a tiny file: no frames left over
     which = "held-out training" if total > cut else "calibration"
 
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    from follower.learn.export import publish, staging
+
+    with staging(out) as tmp:
         entries = {}
         for role, entry in manifest.models.items():
             path = tmp / entry.file
@@ -206,10 +205,5 @@ def quantize_policy(src: str | Path, out: str | Path, *, calibration: str | Path
             "description": f"{manifest.description} (int8)", "models": {r: e.model_dump(mode="json", exclude_none=True) for r, e in entries.items()},
             "metrics": None, "quantization": quant.model_dump(mode="json")}, str(tmp / "policy.toml"))
         write_manifest(int8, tmp)
-        from follower.learn.export import publish
-
         publish(int8, tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return load_manifest(out)

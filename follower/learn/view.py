@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
-import shutil
 import time
 from pathlib import Path
 
@@ -326,10 +325,9 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
         echo(f"chosen: hidden {hidden}, a clear sighting at in-view probability >= {confidence} and |bearing| >= "
              f"{bearing_deg} degrees, ax_scale {ax_scale:g}: A1 R² " + " / ".join(f"{x:.3f}" for x in result["r2"].values()))
 
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp)
-    try:
+    from follower.learn.export import _metrics, publish, staging
+
+    with staging(out, source=src) as tmp:
         path = tmp / m1.file
         append_head(src / m1.file, path, head, features)
         _check(src / m1.file, path, head, extract)
@@ -352,17 +350,12 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
                     "view": view.model_dump(mode="json", exclude_none=True), "metrics": None}
         result_manifest = parse_manifest(data_out, str(tmp / "policy.toml"))
         write_manifest(result_manifest, tmp)
-        from follower.learn.export import _metrics, publish
-
         if test_data is not None:  # measured as the daemon runs it (follower experiments r2)
             metrics = _metrics(tmp, Path(test_data), manifest.approach, None, split_name="all")
             result_manifest = result_manifest.model_copy(update={"metrics": metrics})
             write_manifest(result_manifest, tmp)
             echo("test R²: " + ", ".join(f"{k} {x:.3f}" for k, x in metrics.r2.items()))
         publish(result_manifest, tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     echo(f"{time.monotonic() - started:.0f} s")
     return load_manifest(out)
 
