@@ -43,6 +43,29 @@ class OdometrySample:
 
 
 @dataclass(frozen=True, slots=True)
+class Battery:
+    """The vehicle's battery as it reports it; None where it does not say."""
+
+    voltage_v: float | None = None
+    remaining_pct: float | None = None  # 0-100
+
+    def as_dict(self) -> dict:
+        return {"voltage_v": self.voltage_v, "remaining_pct": self.remaining_pct}
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleMessage:
+    """Something the vehicle said in its own words (MAVLink STATUSTEXT, a Bebop alert)."""
+
+    time: float  # daemon clock, when received
+    severity: str  # EMERGENCY ALERT CRITICAL ERROR WARNING NOTICE INFO DEBUG (MAVLink's names)
+    text: str
+
+    def as_dict(self) -> dict:
+        return {"time": self.time, "severity": self.severity, "text": self.text}
+
+
+@dataclass(frozen=True, slots=True)
 class LinkHealth:
     """What the supervisor and the console need to know about the vehicle link."""
 
@@ -54,6 +77,8 @@ class LinkHealth:
     armed: bool | None = None
     airborne: bool | None = None
     detail: dict = field(default_factory=dict)  # adapter-specific figures (autopilot, counters, ...)
+    battery: Battery | None = None
+    messages: tuple[VehicleMessage, ...] = ()  # the vehicle's last few messages, oldest first
 
     def as_dict(self) -> dict:
         return {
@@ -64,6 +89,8 @@ class LinkHealth:
             "mode": self.mode,
             "armed": self.armed,
             "airborne": self.airborne,
+            "battery": self.battery.as_dict() if self.battery else None,
+            "messages": [m.as_dict() for m in self.messages],
             **self.detail,
         }
 
