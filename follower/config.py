@@ -130,11 +130,13 @@ class MavlinkLink(_Model):
     telemetry_hz: float = Field(30.0, ge=1.0, le=100.0, description="ATTITUDE and LOCAL_POSITION_NED rate asked for")
     max_tilt_deg: float = Field(20.0, gt=0.0, le=45.0, description="ArduPilot: largest roll or pitch commanded")
     yaw_lead_deg: float = Field(30.0, gt=0.0, le=90.0, description="ArduPilot: furthest the yaw target leads the yaw")
-    wpnav_speed_up: float = Field(2.5, gt=0.0, le=10.0, description="ArduPilot: m/s climb at thrust 1 (its WPNAV_SPEED_UP)")
-    wpnav_speed_dn: float = Field(1.5, gt=0.0, le=10.0, description="ArduPilot: m/s descent at thrust 0 (WPNAV_SPEED_DN)")
-    velocity_tau_s: float = Field(0.5, gt=0.0, le=5.0, description="PX4: velocity setpoint = v + a * tau")
+    velocity_lead_mps: float = Field(0.5, gt=0.0, le=3.0,
+                                     description="PX4: furthest the velocity reference leads the measured velocity")
+    link_loss_landing_ok: bool = Field(False, description="accept a vehicle whose link-loss failsafe lands (PX4 "
+                                       "COM_OBL_RC_ACT = 4, ArduPilot FS_GCS_ENABLE = 5 or 7) instead of holding")
     takeoff_altitude_m: float = Field(1.2, ge=0.3, le=10.0, description="height above the ground to take off to")
-    takeoff_climb_mps: float = Field(0.5, gt=0.0, le=2.5, description="ArduPilot: climb rate of the takeoff")
+    takeoff_climb_mps: float = Field(0.5, gt=0.0, le=2.5,
+                                     description="ArduPilot: climb rate of the takeoff (at most its WPNAV_SPEED_UP)")
 
     @field_validator("address")
     @classmethod
@@ -148,10 +150,6 @@ class MavlinkLink(_Model):
         if self.autopilot == "px4" and self.deadman_ms > 800.0:
             raise ValueError(
                 f"link.deadman_ms = {self.deadman_ms:g}: PX4 leaves OFFBOARD after 1 s without setpoints; use at most 800"
-            )
-        if self.takeoff_climb_mps > self.wpnav_speed_up:
-            raise ValueError(
-                f"link.takeoff_climb_mps = {self.takeoff_climb_mps:g} exceeds link.wpnav_speed_up = {self.wpnav_speed_up:g}"
             )
         return self
 

@@ -30,10 +30,13 @@ def config(**changes) -> MavlinkConfig:
     return MavlinkConfig(kind="mavlink", **changes)
 
 
+ARDUPILOT_PARAMS = {"WPNAV_SPEED_UP": 250.0, "WPNAV_SPEED_DN": 150.0, "GUID_TIMEOUT": 3.0, "FS_GCS_ENABLE": 0.0}
+
+
 def flying(**changes) -> VehicleState:
     state = VehicleState(
         target=(1, 1), mode="GUIDED_NOGPS", armed=True, landed_state=mavlink.MAV_LANDED_STATE_IN_AIR, yaw=0.3,
-        position=np.array([0.0, 0.0, -1.2]), velocity=np.zeros(3),
+        position=np.array([0.0, 0.0, -1.2]), velocity=np.zeros(3), params=dict(ARDUPILOT_PARAMS),
     )  # fmt: skip
     for key, value in changes.items():
         setattr(state, key, value)
@@ -95,20 +98,85 @@ def test_ardupilot_needs_attitude_to_build_a_setpoint():
     assert ap.missing(flying(yaw=None))
 
 
+def test_ardupilot_climb_rates_are_the_vehicles_own_speeds():
+    ap = ArduPilotCopter(config())
+    # Thrust is a climb rate against WPNAV_SPEED_UP / _DN as the vehicle reports them (cm/s), not a config's.
+    assert ap.setpoint([0.0, 0.0, 1.0, 0.0], flying(params={"WPNAV_SPEED_UP": 100.0, "WPNAV_SPEED_DN": 50.0}),
+                       1.0).thrust == pytest.approx(1.0)
+    unread = flying(params={})
+    assert ap.setpoint([0.0, 0.0, 1.0, 0.0], unread, 1.0) is None
+    assert "WPNAV_SPEED_UP" in ap.missing(unread)
+
+
+@pytest.mark.parametrize("params, landing_ok, words", [
+    ({}, False, "not read"),
+    ({"GUID_TIMEOUT": 10.0}, False, "GUID_TIMEOUT = 10 s"),
+    ({"GUID_TIMEOUT": 0.4}, False, "not longer than link.deadman_ms"),
+    ({"FS_GCS_ENABLE": 1.0}, False, "returns to launch"),
+    ({"FS_GCS_ENABLE": 5.0}, False, "lands"),
+    ({"FS_GCS_ENABLE": 5.0}, True, None),
+    ({}, True, None),
+])
+def test_ardupilot_link_loss_hazards(params, landing_ok, words):
+    ap = ArduPilotCopter(config(link_loss_landing_ok=landing_ok))
+    vehicle = flying(params={**ARDUPILOT_PARAMS, **params} if params or landing_ok else {})
+    hazard = ap.link_loss_hazard(vehicle)
+    assert (hazard is None) if words is None else (words in hazard)
+
+
+@pytest.mark.parametrize("action, rc, words", [
+    (0, False, "COM_OBL_RC_ACT = 0 (Position mode): when our setpoints stop with no RC receiver it descends"),
+    (0, True, None),  # a pilot takes over
+    (1, False, "descends and lands"),
+    (3, False, "flies home"),
+    (4, False, "it lands"),
+    (5, False, None),
+    (6, False, "it falls"),
+])
+def test_px4_link_loss_hazards(action, rc, words):
+    px4 = PX4(config(autopilot="px4"))
+    vehicle = flying(mode="OFFBOARD", params={"COM_OBL_RC_ACT": float(action), "COM_OF_LOSS_T": 1.0}, rc_receiver=rc)
+    hazard = px4.link_loss_hazard(vehicle)
+    assert (hazard is None) if words is None else (words in hazard)
+    assert "not read" in px4.link_loss_hazard(flying(params={}))
+    too_short = flying(params={"COM_OBL_RC_ACT": 5.0, "COM_OF_LOSS_T": 0.3})
+    assert "COM_OF_LOSS_T = 0.3 s is not longer" in px4.link_loss_hazard(too_short)
+
+
+def test_px4_integer_parameters_are_read_bytewise():
+    px4 = PX4(config(autopilot="px4"))
+    import struct
+
+    wire = struct.unpack("<f", struct.pack("<i", 5))[0]
+    m = mavlink.MAVLink_param_value_message(b"COM_OBL_RC_ACT", wire, mavlink.MAV_PARAM_TYPE_INT32, 10, 1)
+    assert px4.param_value(m) == 5.0
+    m = mavlink.MAVLink_param_value_message(b"COM_OF_LOSS_T", 1.0, mavlink.MAV_PARAM_TYPE_REAL32, 10, 2)
+    assert px4.param_value(m) == 1.0
+
+
 # -- PX4: velocity targets ------------------------------------------------------------------------
 
 
-def test_px4_velocity_setpoint_is_v_plus_a_tau_in_ned():
-    px4 = PX4(config(autopilot="px4", velocity_tau_s=0.5))
+def test_px4_setpoint_is_the_acceleration_as_feed_forward_beside_a_velocity_reference_in_ned():
+    px4 = PX4(config(autopilot="px4", velocity_lead_mps=0.5))
     # Facing north (NED yaw 0), flying north at 1 m/s; forward 1 m/s^2, climb 0.5 m/s, turn left 0.4 rad/s.
-    m = px4.setpoint([1.0, 0.0, 0.5, 0.4], flying(yaw=0.0, velocity=np.array([1.0, 0.0, 0.0])), 1.0)
+    vehicle = flying(yaw=0.0, velocity=np.array([1.0, 0.0, 0.0]))
+    m = px4.setpoint([1.0, 0.0, 0.5, 0.4], vehicle, 1.0)
     assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-    assert m.type_mask == 0x05C7 and m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
-    assert (m.vx, m.vy, m.vz) == pytest.approx((1.5, 0.0, -0.5))
+    assert m.type_mask == 0x0507 and m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+    assert (m.vx, m.vy, m.vz) == pytest.approx((1.0, 0.0, -0.5))  # the reference starts at the measured velocity
+    assert (m.afx, m.afy) == pytest.approx((1.0, 0.0))
     assert m.yaw_rate == pytest.approx(-0.4)
-    # Facing east, standing still, accelerating left (north).
-    m = px4.setpoint([0.0, 2.0, 0.0, 0.0], flying(yaw=math.pi / 2, velocity=np.zeros(3)), 1.1)
-    assert (m.vx, m.vy, m.vz) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
+    # The reference integrates the command (0.1 s at 1 m/s^2), whatever the vehicle made of it so far, and the
+    # velocity sent leads the measured one by REFERENCE_GAIN times the reference's lead...
+    assert px4.setpoint([1.0, 0.0, 0.5, 0.4], vehicle, 1.1).vx == pytest.approx(1.0 + PX4.REFERENCE_GAIN * 0.1)
+    # ...which never exceeds velocity_lead_mps.
+    for k in range(2, 20):
+        m = px4.setpoint([1.0, 0.0, 0.0, 0.0], vehicle, 1.0 + 0.1 * k)
+    assert m.vx == pytest.approx(1.0 + PX4.REFERENCE_GAIN * 0.5)
+    # Facing east, standing still, accelerating left (north): after a pause the reference starts afresh.
+    m = px4.setpoint([0.0, 2.0, 0.0, 0.0], flying(yaw=math.pi / 2, velocity=np.zeros(3)), 5.0)
+    assert (m.vx, m.vy, m.afx, m.afy) == pytest.approx((0.0, 0.0, 2.0, 0.0), abs=1e-12)
 
 
 def test_px4_hovers_without_odometry():
@@ -166,7 +234,7 @@ def test_px4_guided_streams_setpoints_before_asking_for_offboard():
     sent = []
     for k in range(30):  # 1.5 s at 20 Hz
         commands, setpoints = seq.poll(v, 0.05 * k)
-        assert len(setpoints) == 1 and setpoints[0].type_mask == 0x05C7
+        assert len(setpoints) == 1 and setpoints[0].type_mask == 0x0507
         sent += [(round(0.05 * k, 2), c.command, c.param1, c.param2, c.param3) for c in commands]
     assert sent[0][0] >= 1.0  # only after about a second of setpoints
     assert sent[0][1:] == (mavlink.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0)
@@ -174,11 +242,14 @@ def test_px4_guided_streams_setpoints_before_asking_for_offboard():
     seq.poll(v, 1.6)
     assert seq.state == "done"
     assert isinstance(px4.guided(flying(landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND), 0.0), str)
+    # A landed PX4 reports OFFBOARD while disarmed: guided says to take off first.
+    landed = flying(mode="OFFBOARD", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+    assert "take off first" in px4.guided(landed, 0.0)
 
 
 def test_px4_takeoff_sets_the_altitude_arms_and_takes_off():
     px4 = PX4(config(autopilot="px4", takeoff_altitude_m=1.5))
-    v = flying(mode="POSCTL", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+    v = flying(mode="LOITER", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND, position=np.zeros(3))
     seq = px4.takeoff(v, 0.0)
     (param,), _ = seq.poll(v, 0.0)
     assert param.get_type() == "PARAM_SET" and param.param_id == "MIS_TAKEOFF_ALT" and param.param_value == 1.5
@@ -188,9 +259,43 @@ def test_px4_takeoff_sets_the_altitude_arms_and_takes_off():
     v.armed = True
     (takeoff,), _ = seq.poll(v, 0.2)
     assert takeoff.command == mavlink.MAV_CMD_NAV_TAKEOFF and math.isnan(takeoff.param7)
-    v.mode, v.landed_state = "LOITER", mavlink.MAV_LANDED_STATE_IN_AIR
+    # PX4 boots in LOITER, the mode its take-off ends in, and says "takeoff" in EXTENDED_SYS_STATE before its
+    # HEARTBEAT shows TAKEOFF: neither the mode nor that landed state says it is up.
+    v.landed_state = mavlink.MAV_LANDED_STATE_TAKEOFF
+    seq.poll(v, 1.0)
+    assert seq.running
+    v.landed_state, v.position = mavlink.MAV_LANDED_STATE_IN_AIR, np.array([0.0, 0.0, -0.5])
+    seq.poll(v, 2.0)
+    assert seq.running  # in the air, but not up yet
+    v.position = np.array([0.0, 0.0, -1.4])
     seq.poll(v, 5.0)
     assert seq.state == "done"
+
+
+def test_px4_takeoff_after_a_landing_first_leaves_offboard_for_hold():
+    px4 = PX4(config(autopilot="px4"))
+    v = flying(mode="OFFBOARD", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND, position=np.zeros(3))
+    seq = px4.takeoff(v, 0.0)
+    (mode,), _ = seq.poll(v, 0.0)
+    assert (mode.command, mode.param2, mode.param3) == (mavlink.MAV_CMD_DO_SET_MODE, 4.0, 3.0)  # AUTO.LOITER
+    v.mode = "LOITER"
+    (param,), _ = seq.poll(v, 0.1)
+    assert param.get_type() == "PARAM_SET"
+    assert isinstance(px4.takeoff(flying(position=None), 0.0), str)  # no position: cannot tell it is up
+
+
+def test_a_refusal_carries_the_vehicles_own_words():
+    ap = ArduPilotCopter(config())
+    v = flying(mode="LAND", armed=False, landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+    seq = ap.arm(v, 10.0, True)
+    seq.poll(v, 10.0)
+    from follower.core.io import VehicleMessage
+
+    v.messages.append(VehicleMessage(10.05, "CRITICAL", "Arm: LAND mode not armable"))
+    v.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (mavlink.MAV_RESULT_FAILED, 10.06)
+    seq.poll(v, 10.1)
+    assert seq.state == "failed"
+    assert seq.message.endswith('COMPONENT_ARM_DISARM with FAILED ("Arm: LAND mode not armable")')
 
 
 # -- transports -----------------------------------------------------------------------------------
@@ -539,7 +644,8 @@ async def check_signs(link, vehicle: SimVehicle) -> None:
     assert after["tilt"][0] > 0.01 and after["tilt"][1] > 0.005, after["tilt"]  # leaning forward and left
     await stream(link, [0.0, 0.0, 0.0, 0.8], 0.8)
     turned = vehicle.truth()
-    assert math.remainder(turned["yaw"] - after["yaw"], 2 * math.pi) > 0.3
+    # 0.64 rad commanded; PX4 flies yaw rate at 0.87 with a 0.38 s lag, as PX4 SIH did
+    assert math.remainder(turned["yaw"] - after["yaw"], 2 * math.pi) > 0.2
 
 
 async def check_deadman_with_the_loop_blocked(link, vehicle: SimVehicle, setpoint_type: str) -> dict:
@@ -710,7 +816,7 @@ def test_px4_flight():
     async def fly(vehicle: SimVehicle):
         now = time.monotonic
         h = await until(lambda: (h := link.health(now())).connection.value == "connected" and h, 3.0, "a HEARTBEAT")
-        assert (h.mode, h.armed, h.detail["autopilot"]) == ("POSCTL", False, "PX4")
+        assert (h.mode, h.armed, h.detail["autopilot"]) == ("LOITER", False, "PX4")  # PX4 SIH boots in Hold
         await until(link.latest, 3.0, "odometry")
         await until(lambda: link.health(now()).airborne is False, 2.0, "EXTENDED_SYS_STATE")
         ok, sentence = link.vehicle("guided", now())
@@ -737,7 +843,7 @@ def test_px4_flight():
         truth = await check_deadman_with_the_loop_blocked(link, vehicle, "SET_POSITION_TARGET_LOCAL_NED")
         assert truth["mode"] == "OFFBOARD"  # the hover stream kept PX4 from its offboard-loss failsafe
         setpoint = truth["setpoint"]
-        assert setpoint["type_mask"] == 0x05C7 and (setpoint["vx"], setpoint["vy"], setpoint["vz"]) == (0.0, 0.0, 0.0)
+        assert setpoint["type_mask"] == 0x0507 and (setpoint["vx"], setpoint["vy"], setpoint["vz"]) == (0.0, 0.0, 0.0)
         assert setpoint["yaw_rate"] == 0.0
 
         # The pilot's switch. PX4 reports modes only in its 1 Hz HEARTBEAT (it refuses a faster one).
@@ -752,6 +858,15 @@ def test_px4_flight():
         link.land(now())
         await until(lambda: vehicle.truth()["mode"] == "LAND", 2.0, "LAND")
         assert vehicle.truth()["commands"].get(str(mavlink.MAV_CMD_NAV_LAND)) == 1
+
+        # Landed and disarmed, PX4 is back in the mode its pilot chose (POSCTL); takeoff leaves it for Hold.
+        await until(lambda: link.health(now()).armed is False, 10.0, "disarmed after the landing")
+        ok, sentence = link.vehicle("guided", now())
+        assert not ok and "take off first" in sentence
+        ok, sentence = link.vehicle("takeoff", now())
+        assert ok and sentence.startswith("takeoff started: switch to LOITER, then"), sentence
+        await until(lambda: (link.health(now()).detail["action"] or {}).get("state") == "done", 10.0, "the takeoff")
+        assert vehicle.truth()["position"][2] > 1.0 and link.health(now()).airborne
 
     with SimVehicle(SimPX4, f"udpin:{LOCALHOST}:{port}") as vehicle:
         asyncio.run(main(vehicle))
@@ -819,3 +934,92 @@ def test_a_step_that_times_out_says_what_the_vehicle_last_answered():
         v.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0.05 * k)
     assert seq.state == "failed" and "TEMPORARILY_REJECTED" in seq.message and "3 s" in seq.message
     assert 5 <= tries <= 7  # asked again every 0.5 s: a temporary refusal is worth retrying
+
+
+# -- PX4's delivered acceleration, on a simulated PX4 that responds as PX4 SIH did -------------------
+
+
+class PX4Bench:
+    """The simulated PX4 in this process on a virtual clock, fed by our PX4 setpoint builder from the
+    telemetry it streams at 30 Hz (what the link would know), airborne in OFFBOARD at about 1.5 m."""
+
+    def __init__(self, **options):
+        from follower.sim.vehicles.px4 import SimPX4
+        from follower.sim.vehicles.world import VehicleWorld
+
+        self.world = VehicleWorld(0, params=SimPX4.drone_params)
+        self.vehicle = SimPX4(self.world, "udpin:127.0.0.1:0", **options)
+        self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.state = flying(mode="OFFBOARD", params={})
+        self.px4 = PX4(config(autopilot="px4"))
+        self.t = 0.0
+        for msgid in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+            self.send(command_long_of(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, 1e6 / 30.0))
+        climb = lambda: self.px4._target(self.state, self.t, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0), 0.0)  # noqa: E731
+        self.run(1.0, climb)
+        self.send(command_long_of(mavlink.MAV_CMD_DO_SET_MODE, 1, 6))
+        self.send(command_long_of(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+        self.run(1.5, climb)
+        self.run(2.0, lambda: self.px4.hover(self.state, self.t))
+        assert self.vehicle.mode == "OFFBOARD" and self.world.truth()["position"][2] > 1.0
+
+    def send(self, message) -> None:
+        data = message.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.vehicle.receive(data, self.t)
+
+    def run(self, seconds: float, setpoint, dt: float = 0.005) -> None:
+        """Advance `seconds`, sending setpoint() at 30 Hz; the vehicle's telemetry updates self.state."""
+        parser = mavlink.MAVLink(None)
+        next_send = self.t
+        for _ in range(int(round(seconds / dt))):
+            if self.t >= next_send - 1e-9:
+                self.send(setpoint())
+                next_send += 1.0 / 30.0
+            self.t = round(self.t + dt, 9)
+            self.world.step_to(self.t)
+            self.vehicle.update(self.t)
+            for data in self.vehicle.outgoing(self.t):
+                for m in parser.parse_buffer(data) or []:
+                    if m.get_type() == "ATTITUDE":
+                        self.state.yaw = m.yaw
+                    elif m.get_type() == "LOCAL_POSITION_NED":
+                        self.state.velocity = np.array([m.vx, m.vy, m.vz])
+
+    def achieved(self, u, setpoint=None, seconds: float = 2.0) -> np.ndarray:
+        """The yaw-frame acceleration (ax, ay) achieved on average over `seconds` of holding command u."""
+        build = setpoint or (lambda: self.px4.setpoint(u, self.state, self.t))
+        before = self.world.truth()
+        self.run(seconds, build)
+        after = self.world.truth()
+        yaw = before["yaw"]
+        dv = np.array(after["velocity"][:2]) - np.array(before["velocity"][:2])
+        c, s = math.cos(yaw), math.sin(yaw)
+        accel = np.array([c * dv[0] + s * dv[1], -s * dv[0] + c * dv[1]]) / seconds
+        self.run(3.0, lambda: self.px4.hover(self.state, self.t))  # stop before the next one
+        return accel
+
+
+def command_long_of(command: int, *params: float):
+    p = list(params) + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(1, 1, command, 0, *p)
+
+
+def test_px4_delivers_the_commanded_acceleration_where_a_velocity_setpoint_alone_gives_under_half():
+    bench = PX4Bench()
+    for u in ([1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0]):
+        axis = 0 if u[0] else 1
+        ratio = bench.achieved(u)[axis] / u[axis]
+        assert ratio >= 0.85, (u, ratio)
+
+    def velocity_only(u):  # what the link sent before: v + a * tau as a velocity setpoint, nothing else
+        def build():
+            v_enu = frames.ned_to_enu(bench.state.velocity)
+            target = frames.velocity_target_ned(v_enu, u[:2], frames.yaw_ned_to_enu(bench.state.yaw), 0.5, 0.0)
+            return mavlink.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x05C7, 0, 0, 0, *target, 0, 0, 0, 0, 0)
+        return build
+
+    # As PX4 SIH flew it: 0.34-0.49 of the command.
+    ratio = bench.achieved(None, velocity_only([1.0, 0.0]))[0]
+    assert 0.3 < ratio < 0.55, ratio

@@ -38,6 +38,7 @@ MAVSDK_PYTHON = ROOT / ".peers" / "mavsdk" / "bin" / "python"
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 GUIDED_NOGPS, GUIDED, LOITER, LAND_ACM = 20, 4, 5, 9
 PX4_OFFBOARD, PX4_POSCTL = 6, 3
+PX4_AUTO_LOITER = (4, 3)  # main mode AUTO, sub mode LOITER
 
 
 def q(roll=0.0, pitch=0.0, yaw=0.0) -> list[float]:
@@ -422,7 +423,7 @@ def test_px4_streams_its_defaults_and_takes_intervals(px4):
     b.run(2.0)
     hb = b.received("HEARTBEAT")[0]
     assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.type == mavlink.MAV_TYPE_QUADROTOR
-    assert (hb.custom_mode >> 16) & 0xFF == PX4_POSCTL
+    assert ((hb.custom_mode >> 16) & 0xFF, hb.custom_mode >> 24) == PX4_AUTO_LOITER  # PX4 SIH boots in Hold
     assert len(b.received("ATTITUDE")) == pytest.approx(30, abs=1)  # PX4's 15 Hz default
     assert b.ack(b.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 10_000)) == ACCEPTED  # 100 Hz
     assert b.ack(b.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 33, -1)) == ACCEPTED
@@ -452,7 +453,7 @@ def test_px4_refuses_offboard_without_a_setpoint_stream(px4):
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == mavlink.MAV_STATE_ACTIVE
 
 
-def test_px4_tracks_velocity_and_yaw_rate_then_fails_safe_to_position_hold(px4):
+def test_px4_tracks_velocity_and_yaw_rate_then_without_rc_lands_when_setpoints_stop(px4):
     b = px4
     climb = lambda: b.velocity_ned(0, 0, -1.5, mask=0x05C7)  # noqa: E731
     offboard_ready(b, climb)
@@ -465,13 +466,33 @@ def test_px4_tracks_velocity_and_yaw_rate_then_fails_safe_to_position_hold(px4):
     b.run(0.9)
     assert b.mode() == "OFFBOARD"
     b.run(0.2)  # COM_OF_LOSS_T (1 s) without setpoints
-    assert b.mode() == "POSCTL" and b.vehicle.failsafe
-    assert "offboard lost" in b.vehicle.statustexts[-1]
-    b.run(4.0)
+    # COM_OBL_RC_ACT = 0 (position mode) with no RC receiver: PX4 SIH descended at 0.7-0.84 m/s and landed.
+    assert b.mode() == "LAND" and b.vehicle.failsafe
+    assert "offboard lost, POSCTL without RC: landing" in b.vehicle.statustexts[-1]
+    b.run(1.0)
     assert b.received("HEARTBEAT", stopped + 1.1)[-1].system_status == mavlink.MAV_STATE_CRITICAL
-    p = b.s.position.copy()
+    assert b.s.velocity[2] == pytest.approx(-0.7, abs=0.1)
     b.run(2.0, each=lambda: b.send(b.velocity_ned(1.0, 0.0, 0.0, mask=0x05C7)))  # setpoints again: ignored
-    assert np.linalg.norm(b.s.position - p) < 0.1 and b.mode() == "POSCTL"
+    assert b.mode() == "LAND"
+    b.run(12.0)
+    # Landed and disarmed, it reports OFFBOARD again, and refuses to arm there until its mode changes.
+    assert b.s.position[2] == 0.0 and not b.vehicle.armed and b.mode() == "OFFBOARD"
+    assert b.ack(b.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert b.vehicle.statustexts[-1] == "Arming denied: Resolve system health failures first"
+    assert b.ack(b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, *PX4_AUTO_LOITER)) == ACCEPTED
+    assert b.ack(b.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == ACCEPTED
+
+
+def test_px4_with_an_rc_receiver_holds_in_position_mode_when_setpoints_stop():
+    b = Bench(SimPX4, rc=True)
+    try:
+        hold = lambda: b.velocity_ned(0, 0, -1.0, mask=0x05C7)  # noqa: E731
+        offboard_ready(b, hold)
+        b.run(1.5, each=lambda: b.send(hold()))
+        b.run(3.0)
+        assert b.mode() == "POSCTL" and b.vehicle.failsafe and b.s.position[2] > 1.0
+    finally:
+        b.close()
 
 
 def test_px4_offboard_loss_action_follows_com_obl_rc_act(px4):
@@ -757,7 +778,7 @@ def test_px4_process_sends_to_its_udpout_peer_and_fails_safe_when_setpoints_stop
         assert truth["mode"] == "OFFBOARD"
         stopped = truth["setpoint_time"]
         truth = wait_truth(vehicle, lambda s: s["mode"] != "OFFBOARD", 3.0, "the offboard-loss failsafe")
-        assert truth["mode"] == "POSCTL" and truth["failsafe"] and truth["armed"]
+        assert truth["mode"] == "LAND" and truth["failsafe"] and truth["armed"]  # no RC: it lands
         assert 0.9 < truth["t"] - stopped < 1.5  # COM_OF_LOSS_T = 1 s
     finally:
         assert vehicle.stop() == 0
@@ -799,11 +820,12 @@ def test_mavsdk_connects_reads_telemetry_arms_and_flies_both_vehicles_in_offboar
             telemetry = result["telemetry"]
             assert telemetry["position"][0] == pytest.approx(46.011, abs=1e-4) and telemetry["armed"] is False
             assert telemetry["attitude"][2] == pytest.approx(90.0, abs=1.0)  # world yaw 0 (x) faces east
-            assert telemetry["flight_mode"] == ("STABILIZED" if protocol == "ardupilot" else "POSCTL")
+            assert telemetry["flight_mode"] == ("STABILIZED" if protocol == "ardupilot" else "HOLD")
             assert result["arm"] == 1 and result["armed_after_arm"] and result["takeoff"] == 1, result
             assert result["offboard_start"] == 1 and result["mode_in_offboard"] == "OFFBOARD", result
             north = result["ned_after"][0] - result["ned_before"][0]
-            assert north == pytest.approx(3.0, abs=0.6), result  # 1 m/s north for 3 s
+            # 1 m/s north for 3 s; PX4's velocity loop is as soft as PX4 SIH's: about 1.5 s to reach 1 m/s
+            assert north == (pytest.approx(3.0, abs=0.6) if protocol == "ardupilot" else pytest.approx(2.2, abs=0.5)), result
             assert result["offboard_stop"] == 1 and result["mode_after_stop"] == "HOLD", result
             truth = vehicle.truth.truth()
             assert truth["mode"] == ("BRAKE" if protocol == "ardupilot" else "LOITER")
@@ -817,3 +839,63 @@ def test_mavsdk_connects_reads_telemetry_arms_and_flies_both_vehicles_in_offboar
                 peer.kill()
                 peer.wait(5)
             assert vehicle.stop() == 0
+
+
+# -- clocks, stalls and spool-up, as the real autopilots had them ---------------------------------------
+
+
+@pytest.mark.parametrize("cls", [SimArduCopter, SimPX4])
+def test_the_vehicle_clock_runs_at_its_rate_in_telemetry_and_timesync(cls):
+    b = Bench(cls, clock_rate=0.994)
+    try:
+        b.send(b.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000))
+        b.run(10.0)
+        first, last = b.received("ATTITUDE")[0], b.received("ATTITUDE")[-1]
+        t = [tt for tt, m in b.inbox if m is first or m is last]
+        assert (last.time_boot_ms - first.time_boot_ms) / 1000.0 == pytest.approx(0.994 * (t[1] - t[0]), abs=0.002)
+        b.send(b.mav.timesync_encode(0, 123))
+        b.run(0.01)
+        (answer,) = b.received("TIMESYNC", b.t - 0.02)
+        assert answer.ts1 == 123 and answer.tc1 * 1e-9 == pytest.approx(0.994 * b.t, abs=0.02)
+    finally:
+        b.close()
+
+
+def test_ardupilot_spools_up_before_it_lifts():
+    b = Bench(SimArduCopter, spool_up=3.3)
+    try:
+        assert b.ack(b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, GUIDED_NOGPS)) == ACCEPTED
+        assert b.ack(b.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == ACCEPTED
+        climb = lambda: b.attitude(7, q(yaw=ned_heading(b.s.yaw)), 0.8)  # noqa: E731
+        b.run(3.0, each=lambda: b.send(climb()))
+        assert b.s.position[2] == 0.0  # still spooling up
+        b.run(1.5, each=lambda: b.send(climb()))
+        assert b.s.position[2] > 0.3
+    finally:
+        b.close()
+
+
+@pytest.mark.parametrize("protocol", ["ardupilot", "px4"])
+def test_a_stopped_vehicle_process_continues_its_clock_from_where_it_stood(protocol):
+    # As SITL and SIH in lockstep: SIGSTOP for 2 s, SIGCONT, and time_boot_ms goes on from where it stopped.
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    vehicle = VehicleProcess(protocol, f"udpout:127.0.0.1:{sock.getsockname()[1]}")
+    try:
+        link = Link(sock)
+        link.receive_for(0.5)
+        link.send(link.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 50_000))
+        before = [m for _, m in link.receive_for(1.0) if m.get_type() == "ATTITUDE"][-1].time_boot_ms
+        vehicle.proc.send_signal(signal.SIGSTOP)
+        time.sleep(2.0)
+        link.receive_for(0.05)  # whatever was in flight
+        vehicle.proc.send_signal(signal.SIGCONT)
+        after = [(t, m.time_boot_ms) for t, m in link.receive_for(1.0) if m.get_type() == "ATTITUDE"]
+        assert after, "telemetry resumed"
+        assert (after[0][1] - before) / 1000.0 < 0.5  # it stood still while stopped: no 2 s jump
+        assert (after[-1][1] - after[0][1]) / 1000.0 == pytest.approx(after[-1][0] - after[0][0], abs=0.1)
+        assert vehicle.truth.truth()["stalled"] > 1.8
+    finally:
+        vehicle.proc.send_signal(signal.SIGCONT)
+        assert vehicle.stop() == 0
+        sock.close()

@@ -75,6 +75,16 @@ def register(sub) -> None:
                    help="MAVLink: seconds before the vehicle has a position (SITL: about 40)")
     v.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="MAVLink: an autopilot parameter's value at boot (repeatable)")
+    v.add_argument("--clock-rate", type=Number(float, 0.5, 2.0, ""), metavar="R",
+                   help="MAVLink: the vehicle clock's rate against the wall clock (PX4 SIH under load: 0.990-0.994)")
+    v.add_argument("--spool-up", type=seconds(0, 30, above=False), metavar="S",
+                   help="MAVLink: seconds after arming before the motors lift (ArduCopter SITL: 3.3)")
+    v.add_argument("--rc", action="store_true", help="px4: an RC receiver is connected (its failsafes hand over to a pilot)")
+    v.add_argument("--response", choices=["real", "ideal"],
+                   help="px4: its offboard velocity loop as PX4 SIH flew it (real, the default) or stiff (ideal)")
+    v.add_argument("--wall-clock", action="store_true",
+                   help="the world keeps the wall clock while the process is stopped (default: it stands still, "
+                        "as a simulator in lockstep does)")
     v.set_defaults(handler=_vehicle)
     v.error = _usage_error  # one line on stderr and exit 2, as the handler's own errors
 
@@ -185,6 +195,11 @@ def _vehicle(args) -> int:
     options: dict = {}
     if args.ekf_origin_delay is not None:
         options["ekf_origin_delay"] = args.ekf_origin_delay
+    for name in ("clock_rate", "spool_up", "response"):
+        if getattr(args, name) is not None:
+            options[name] = getattr(args, name)
+    if args.rc:
+        options["rc"] = True
     if args.param:
         params = {}
         for item in args.param:
@@ -237,9 +252,12 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
         except (ImportError, RuntimeError, OSError) as exc:
             return _fail(f"--camera-port: cannot render the camera ({exc}); it needs the sim extra (mujoco)")
     user = StillUser() if args.user == "still" else None
-    world = VehicleWorld(args.seed, params=params, renderer=renderer, user=user)
+    world = VehicleWorld(args.seed, params=params, renderer=renderer, user=user, lockstep=not args.wall_clock)
     try:
-        protocol = cls(world, args.listen, **options)
+        try:
+            protocol = cls(world, args.listen, **options)
+        except TypeError:  # an option of another vehicle (e.g. --rc on ardupilot)
+            return _fail(f"{', '.join('--' + k.replace('_', '-') for k in options)}: not all options of {args.protocol}")
         if renderer is not None:
             camera = camera_module.CameraStream(
                 world, args.camera_port, transport="rtp" if args.protocol == "bebop" else "rtsp",

@@ -79,6 +79,9 @@ class LinkHealth:
     detail: dict = field(default_factory=dict)  # adapter-specific figures (autopilot, counters, ...)
     battery: Battery | None = None
     messages: tuple[VehicleMessage, ...] = ()  # the vehicle's last few messages, oldest first
+    # Why flying is unsafe because of what the vehicle itself does if our link dies (it would land, fall
+    # or fly on instead of holding where it is); None when it holds or the link cannot tell.
+    link_loss_hazard: str | None = None
 
     def as_dict(self) -> dict:
         return {
@@ -91,6 +94,7 @@ class LinkHealth:
             "airborne": self.airborne,
             "battery": self.battery.as_dict() if self.battery else None,
             "messages": [m.as_dict() for m in self.messages],
+            "link_loss_hazard": self.link_loss_hazard,
             **self.detail,
         }
 

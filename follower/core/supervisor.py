@@ -22,7 +22,9 @@ Operator requests (`request`): engage, hold, land, release.
 
 Faults (checked every tick): frame or odometry missing, older than its limit, non-finite or from
 the future; black or corrupt frame; non-finite or late policy output; outside the fence margin; the
-vehicle link lost; the vehicle not accepting our commands (not in our mode, disarmed, on the ground).
+vehicle link lost; the vehicle not accepting our commands (not in our mode, disarmed, on the ground);
+the vehicle's own link-loss failsafe would not hold it where it is (it would land, fall or fly on), so
+engaging is refused and an engaged flight holds (a hover that keeps our link alive).
 Any fault in ENGAGED forces HOLD with the fault as the reason. A fault that has stayed gone for the
 hold-off returns HOLD to ENGAGED on its own. Serious faults (outside the fence margin, a policy that
 gave non-finite output `nan_latch_count` times within `nan_window_s`) latch: the supervisor stays
@@ -79,6 +81,7 @@ class Fault(StrEnum):
     OUTSIDE_MARGIN = "outside_margin"
     LINK_LOST = "link_lost"
     VEHICLE_REFUSES = "vehicle_refuses"
+    LINK_LOSS_HAZARD = "link_loss_hazard"
 
 
 # Faults that need an operator engage after they clear (the fence's margin means something already
@@ -105,6 +108,7 @@ class TickInputs:
     landed: bool = False  # the link reports the vehicle on the ground (ends LANDING)
     link_lost: str | None = None  # why the vehicle link is not connected; None when it is
     vehicle_refuses: str | None = None  # why the vehicle does not accept our commands; None when it does
+    link_loss_hazard: str | None = None  # what the vehicle would do if our link died, where it would not hold
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +205,8 @@ class Supervisor:
             found.append((Fault.LINK_LOST, inputs.link_lost))
         if inputs.vehicle_refuses is not None:
             found.append((Fault.VEHICLE_REFUSES, inputs.vehicle_refuses))
+        if inputs.link_loss_hazard is not None:
+            found.append((Fault.LINK_LOSS_HAZARD, inputs.link_loss_hazard))
         return found
 
     def _repeated_nonfinite(self, now: float, nonfinite: bool) -> bool:

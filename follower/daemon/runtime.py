@@ -464,9 +464,12 @@ class Daemon:
 
 
 def link_faults(health: LinkHealth) -> dict:
-    """The supervisor's view of the link: lost (not connected), or connected but refusing commands."""
+    """The supervisor's view of the link: lost (not connected), connected but refusing commands, or
+    accepting them from a vehicle that would not hold where it is if our link died."""
     if health.connection is not Connection.CONNECTED:
         return {"link_lost": f"vehicle link {health.connection.value}" + (f": {health.reason}" if health.reason else "")}
     if not health.accepts_commands:
         return {"vehicle_refuses": health.reason or "the vehicle does not accept commands"}
+    if health.link_loss_hazard:
+        return {"link_loss_hazard": health.link_loss_hazard}
     return {}

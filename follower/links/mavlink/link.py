@@ -3,7 +3,11 @@
 run() owns the transport and, on the event loop, the periodic work: our HEARTBEAT at 1 Hz, requests
 for the telemetry we need (MAV_CMD_SET_MESSAGE_INTERVAL, repeated until it flows: ArduPilot streams
 nothing unasked, and forgets after a reboot), and the steps of operator actions. Received messages
-update what we know of the vehicle; odometry comes from LOCAL_POSITION_NED and ATTITUDE.
+update what we know of the vehicle; odometry comes from LOCAL_POSITION_NED and ATTITUDE, its time
+mapped onto ours through TIMESYNC round trips (follower.links.mavlink.timesync). At connect the link
+reads the parameters that say what the vehicle does when our link dies (Autopilot.PARAMS) and reports
+a vehicle that would not hold as a hazard, which the supervisor will not engage with. What the vehicle
+says (STATUSTEXT) and its battery reach status; its words also complete a refused action's message.
 
 Movement setpoints are only sent while the vehicle is in our mode, armed and airborne: a pilot who
 switches mode takes the vehicle from us at once, and we never ask for our mode back on our own.
@@ -24,7 +28,7 @@ import threading
 
 import numpy as np
 
-from follower.core.io import VEHICLE_ACTIONS, Connection, LinkHealth, OdometrySample
+from follower.core.io import VEHICLE_ACTIONS, Battery, Connection, LinkHealth, OdometrySample, VehicleMessage
 from follower.links.mavlink import frames
 from follower.links.mavlink.autopilots import (
     FLAVOURS,
@@ -45,7 +49,9 @@ PERIOD = 0.05  # s: the run task's step (action steps, stream requests, flushing
 DEADMAN_PERIOD = 0.05  # s: the dead-man's check, and its hover rate while engaged
 HEARTBEAT_PERIOD = 1.0  # s
 STATE_HZ = 5.0  # EXTENDED_SYS_STATE
-REQUEST_RETRY = 1.0  # s between requests for a stream that does not flow
+STATUS_HZ = 1.0  # SYS_STATUS: battery, RC receiver
+REQUEST_RETRY = 1.0  # s between requests for a stream (or a parameter) that does not come
+TIMESYNC_PERIOD = 0.5  # s between TIMESYNC requests
 HEARTBEAT_MAVLINK_VERSION = 3  # HEARTBEAT.mavlink_version: 3 for MAVLink 1.0 and later, by the standard
 
 
@@ -76,7 +82,10 @@ class MavlinkLink:
             mavlink.MAVLINK_MSG_ID_ATTITUDE: config.telemetry_hz,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: config.telemetry_hz,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: STATE_HZ,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: STATUS_HZ,
         }
+        self._next_timesync = -math.inf
+        self._param_requested: dict[str, float] = {}
         self._seen: dict[int, float] = {}
         self._requested: dict[int, float] = {}
         self._last_ack: dict | None = None
@@ -113,6 +122,7 @@ class MavlinkLink:
         with self._lock:
             v, sequence = self._vehicle, self._sequence
             refusal = self._refusal(now)
+            hazard = self._autopilot.link_loss_hazard(v) if self._autopilot and refusal is None else None
             return LinkHealth(
                 connection=self._connection(now),
                 last_receive=self._last_receive,
@@ -121,6 +131,9 @@ class MavlinkLink:
                 mode=v.mode,
                 armed=v.armed,
                 airborne=v.airborne,
+                battery=v.battery,
+                messages=tuple(v.messages),
+                link_loss_hazard=hazard,
                 detail={
                     "autopilot": self._autopilot.label if self._autopilot else None,
                     "vehicle_system": self._codec.vehicle[0] if self._codec.vehicle else None,
@@ -128,7 +141,9 @@ class MavlinkLink:
                     "action": {"state": sequence.state, "message": sequence.message} if sequence else None,
                     "deadman": self._deadman_on,
                     "streams": {mavlink.mavlink_map[i].msgname: i in self._seen for i in self._streams},
-                    "time_reboots": self._time.reboots,
+                    "vehicle_time": self._time.health(),
+                    "failsafe_params": {name: v.params.get(name) for name in self._autopilot.PARAMS}
+                    if self._autopilot else None,
                     **self._counts,
                     "codec": self._codec.counters(),
                     "transport": self._transport.counters(),
@@ -178,6 +193,8 @@ class MavlinkLink:
             if self._sequence and self._sequence.running:
                 return False, f"{action} refused: {self._sequence.message} is still under way"
             v, ap = self._vehicle, self._autopilot
+            if action == "guided" and v.mode == ap.our_mode and v.armed and v.airborne:
+                return True, f"already in {ap.our_mode}"
             if action in ("arm", "disarm") and v.armed is (action == "arm"):
                 return True, f"already {action}ed"
             if action == "arm":
@@ -191,8 +208,6 @@ class MavlinkLink:
                     return False, "takeoff refused: already airborne"
                 started = ap.takeoff(v, now)
             else:
-                if v.mode == ap.our_mode:
-                    return True, f"already in {ap.our_mode}"
                 started = ap.guided(v, now)
             if isinstance(started, str):
                 return False, f"{action} refused: {started}"
@@ -309,6 +324,27 @@ class MavlinkLink:
             self._vehicle.mode = mode
         self._vehicle.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
+    def _on_timesync(self, m, now: float) -> None:
+        if m.tc1 == 0:  # the vehicle asks for our time (PX4 does): answer, as its own mapping needs
+            self._write(mavlink.MAVLink_timesync_message(int(now * 1e9), m.ts1))
+        else:
+            self._time.round_trips.answer(m.tc1, m.ts1, now)
+
+    def _on_statustext(self, m, now: float) -> None:
+        text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+        text = "".join(c if c.isprintable() else "?" for c in text.rstrip("\x00"))
+        entry = mavlink.enums["MAV_SEVERITY"].get(m.severity)
+        severity = entry.name.removeprefix("MAV_SEVERITY_") if entry else str(m.severity)
+        self._vehicle.messages.append(VehicleMessage(now, severity, text))
+        log.log(logging.WARNING if m.severity <= mavlink.MAV_SEVERITY_WARNING else logging.INFO, "vehicle: %s", text)
+
+    def _on_sys_status(self, m, now: float) -> None:
+        voltage = m.voltage_battery / 1000.0 if m.voltage_battery not in (0, 0xFFFF) else None
+        remaining = float(m.battery_remaining) if 0 <= m.battery_remaining <= 100 else None
+        self._vehicle.battery = Battery(voltage, remaining)
+        rc = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+        self._vehicle.rc_receiver = bool(m.onboard_control_sensors_present & m.onboard_control_sensors_health & rc)
+
     def _on_attitude(self, m, now: float) -> None:
         if math.isfinite(m.yaw):
             self._vehicle.yaw = float(m.yaw)
@@ -341,7 +377,9 @@ class MavlinkLink:
             self._last_ack = {"command": command_name(m.command), "result": result_name(m.result), "time": now}
 
     def _on_param_value(self, m, now: float) -> None:
-        self._vehicle.params[m.param_id] = float(m.param_value)
+        value = self._autopilot.param_value(m) if self._autopilot else float(m.param_value)
+        if math.isfinite(value):
+            self._vehicle.params[m.param_id] = value
 
     _HANDLERS = {
         "HEARTBEAT": _on_heartbeat,
@@ -350,6 +388,9 @@ class MavlinkLink:
         "EXTENDED_SYS_STATE": _on_extended_sys_state,
         "COMMAND_ACK": _on_command_ack,
         "PARAM_VALUE": _on_param_value,
+        "TIMESYNC": _on_timesync,
+        "STATUSTEXT": _on_statustext,
+        "SYS_STATUS": _on_sys_status,
     }
 
     # -- sending -------------------------------------------------------------------------------
@@ -374,6 +415,10 @@ class MavlinkLink:
                 ))  # fmt: skip
             if self._codec.vehicle is not None:
                 self._request_streams(now)
+                self._request_params(now)
+                if now >= self._next_timesync:
+                    self._next_timesync = now + TIMESYNC_PERIOD
+                    self._write(mavlink.MAVLink_timesync_message(0, self._time.round_trips.request(now)))
             if self._sequence and self._sequence.running:
                 self._step_sequence(now)
             self._transport.flush()
@@ -390,6 +435,15 @@ class MavlinkLink:
                 continue
             self._requested[message_id] = now
             self._write(command_long(self._vehicle, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, message_id, 1e6 / hz))
+
+    def _request_params(self, now: float) -> None:
+        """Read the parameters the autopilot class needs, each once it has answered."""
+        if self._autopilot is None:
+            return
+        for name in self._autopilot.unread_params(self._vehicle):
+            if now - self._param_requested.get(name, -math.inf) >= REQUEST_RETRY:
+                self._param_requested[name] = now
+                self._write(mavlink.MAVLink_param_request_read_message(*self._vehicle.target, name.encode(), -1))
 
     def _step_sequence(self, now: float) -> None:
         sequence = self._sequence

@@ -50,7 +50,7 @@ THRUST_CLIMB_GAIN = 10.0  # m/s per unit of thrust above hover (raw thrust)
 TAKEOFF_REACHED = 0.1  # m below the target altitude counts as there
 FACE_TRAVEL_SPEED = 0.5  # m/s: slower than this, auto yaw holds the heading
 
-INT16, INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
+INT8, INT16, INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
 
 
 class SimArduCopter(MavlinkVehicle):
@@ -76,6 +76,7 @@ class SimArduCopter(MavlinkVehicle):
         "ANGLE_MAX": (3000, INT16),  # cdeg, lean limit
         "GUID_TIMEOUT": (3.0, REAL32),  # s without a target before guided control stops
         "GUID_OPTIONS": (0, INT32),
+        "FS_GCS_ENABLE": (0, INT8),  # ground-station failsafe: 0 off (its SITL default)
         "WPNAV_SPEED": (1000.0, REAL32),  # cm/s horizontal
         "WPNAV_SPEED_UP": (250.0, REAL32),  # cm/s
         "WPNAV_SPEED_DN": (150.0, REAL32),  # cm/s

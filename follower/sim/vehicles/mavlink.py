@@ -180,17 +180,29 @@ class VelocityLoop:
     """Horizontal velocity -> acceleration: PI (the integrator removes the airframe's drag error),
     limited in acceleration; the vehicle limits the tilt that results."""
 
-    def __init__(self, kp: float = 2.0, ki: float = 1.0, a_max: float = 3.0, i_max: float = 1.0):
-        self.kp, self.ki, self.a_max, self.i_max = kp, ki, a_max, i_max
+    def __init__(self, kp: float = 2.0, ki: float = 1.0, a_max: float = 3.0, i_max: float = 1.0, kd: float = 0.0,
+                 estimate_lag: float = 0.0):
+        self.kp, self.ki, self.a_max, self.i_max, self.kd = kp, ki, a_max, i_max, kd
+        self.estimate_lag = estimate_lag  # s: first-order lag of the velocity estimate the loop closes on
         self.integral = np.zeros(2)
+        self.estimate: np.ndarray | None = None
 
     def reset(self) -> None:
         self.integral[:] = 0.0
+        self.estimate = None
 
     def __call__(self, v_sp, v, dt: float) -> np.ndarray:
-        error = np.asarray(v_sp, dtype=np.float64) - np.asarray(v, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64)
+        before = v if self.estimate is None else self.estimate
+        if self.estimate is None or self.estimate_lag <= 0.0:
+            self.estimate = v.copy()
+        else:
+            self.estimate = self.estimate + (v - self.estimate) * min(1.0, dt / self.estimate_lag)
+        error = np.asarray(v_sp, dtype=np.float64) - self.estimate
         self.integral = np.clip(self.integral + self.ki * error * dt, -self.i_max, self.i_max)
         a = self.kp * error + self.integral
+        if self.kd and dt > 0.0:
+            a = a - self.kd * (self.estimate - before) / dt
         norm = float(np.linalg.norm(a))
         return a * (self.a_max / norm) if norm > self.a_max else a
 
@@ -219,12 +231,21 @@ class MavlinkVehicle:
     UNKNOWN_MESSAGE_RESULT: int
     SET_MODE_ACK_COMMAND: int
 
-    def __init__(self, world, listen: str, *, ekf_origin_delay: float = 0.0, params: dict | None = None):
+    def __init__(self, world, listen: str, *, ekf_origin_delay: float = 0.0, params: dict | None = None,
+                 clock_rate: float = 1.0, spool_up: float = 0.0):
         self.world = world
         self.address = parse_address(listen)
         if not (math.isfinite(ekf_origin_delay) and ekf_origin_delay >= 0.0):
             raise ValueError(f"ekf_origin_delay must be a non-negative number of seconds, not {ekf_origin_delay!r}")
+        if not (math.isfinite(clock_rate) and 0.5 <= clock_rate <= 2.0):
+            raise ValueError(f"clock_rate must be a number in [0.5, 2], not {clock_rate!r}")
+        if not (math.isfinite(spool_up) and 0.0 <= spool_up <= 30.0):
+            raise ValueError(f"spool_up must be a number of seconds in [0, 30], not {spool_up!r}")
         self.ekf_origin_delay = float(ekf_origin_delay)
+        # The vehicle's clock (time_boot_ms, TIMESYNC) against the world's: a simulator in lockstep on a
+        # loaded host runs slow (PX4 SIH ran at 0.990-0.994 of the wall clock).
+        self.clock_rate = float(clock_rate)
+        self.spool_up = float(spool_up)  # s after arming before the motors lift (ArduCopter SITL: 3.3 s)
         self.params = {name: Param(float(value), kind) for name, (value, kind) in self.PARAMS.items()}
         for name, value in (params or {}).items():
             if name not in self.params:
@@ -242,6 +263,7 @@ class MavlinkVehicle:
 
         self.mode = self.START_MODE
         self.armed = False
+        self.armed_at = -math.inf
         self.home: np.ndarray | None = None  # where it first knew its position, then where it was armed
         self.landed = world.on_ground
         self.flew = False  # airborne since it was armed
@@ -441,7 +463,7 @@ class MavlinkVehicle:
         if reason is not None:
             self.statustext(reason, mavlink.MAV_SEVERITY_CRITICAL)
             return self.ARM_REFUSED
-        self.armed, self.flew, self._idle_since = True, False, None
+        self.armed, self.flew, self._idle_since, self.armed_at = True, False, None, now
         self.home = self.state.position.copy()
         self.world.motors = True
         self.enter_mode(self.mode, now)  # the mode's targets start from where it is armed
@@ -512,6 +534,9 @@ class MavlinkVehicle:
             self.world.command(np.zeros(4))
             return
         self.flew = self.flew or not on_ground
+        if now - self.armed_at < self.spool_up:  # the motors are spooling up: no lift yet
+            self.world.command(np.zeros(4))
+            return
         u = self.control(now, dt)
         self.world.command(u)
         delay = self.auto_disarm_delay()
@@ -571,7 +596,7 @@ class MavlinkVehicle:
     # -- telemetry ---------------------------------------------------------------------------------
 
     def _boot_ms(self, now: float) -> int:
-        return int(now * 1000.0) & 0xFFFFFFFF
+        return int(self.clock_rate * now * 1000.0) & 0xFFFFFFFF
 
     def _heartbeat(self):
         if self.in_failsafe():
@@ -752,7 +777,7 @@ class MavlinkVehicle:
 
     def _on_timesync(self, msg, now: float) -> None:
         if msg.tc1 == 0:  # a request: answer with our clock
-            self._outbox.append(self.mav.timesync_encode(int(now * 1e9), msg.ts1))
+            self._outbox.append(self.mav.timesync_encode(int(self.clock_rate * now * 1e9), msg.ts1))
 
     def _on_setpoint(self, msg, now: float) -> None:
         self.setpoint = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}

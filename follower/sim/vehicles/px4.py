@@ -4,11 +4,21 @@
 - OFFBOARD is entered only while setpoints stream (for about a second, the last less than 0.5 s old);
   SET_POSITION_TARGET_LOCAL_NED positions, velocities, accelerations and yaw / yaw rate are tracked, and
   SET_ATTITUDE_TARGET thrust is raw normalised thrust (MPC_THR_HOVER hovers), not a climb rate.
+- It boots in LOITER (Hold), as PX4 SIH does.
 - When setpoints stop for COM_OF_LOSS_T it leaves OFFBOARD for the failsafe COM_OBL_RC_ACT names
-  (position mode by default) and holds there; after landing in OFFBOARD it refuses to arm until the mode
-  changes.
-- MAV_CMD_NAV_TAKEOFF climbs to MIS_TAKEOFF_ALT in TAKEOFF, then LOITER (Hold); MAV_CMD_NAV_LAND lands
-  and disarms COM_DISARM_LAND after touching down.
+  (position mode by default). Without an RC receiver (the default; `rc=True` gives it one) a mode that
+  needs a pilot's sticks (position, altitude, manual) lands instead, as PX4 SIH did: it descended and
+  touched down about 4 s after the setpoints stopped. Only 5 (Hold) holds where it is.
+- After a landing that began in OFFBOARD (asked for, or a failsafe's) it reports OFFBOARD while
+  disarmed and refuses to arm ("Resolve system health failures first") until the mode changes.
+- MAV_CMD_NAV_TAKEOFF climbs to MIS_TAKEOFF_ALT in TAKEOFF, then LOITER (Hold); EXTENDED_SYS_STATE says
+  TAKEOFF at once, while the mode shows in the next 1 Hz HEARTBEAT. MAV_CMD_NAV_LAND lands and disarms
+  COM_DISARM_LAND after touching down.
+- Its offboard velocity loop responds as PX4 SIH's did (`response="real"`, the default): softer than
+  the nominal gains, on a lagged velocity estimate, so that a velocity setpoint v + a * tau (tau 0.5 s)
+  gives about 0.43 of the acceleration a, while the same acceleration as feed-forward beside a velocity
+  reference is flown at about 1.0; its yaw rate follows at 0.87 of the command with a 0.38 s lag.
+  `response="ideal"` keeps a stiff loop that tracks velocity at once.
 Mode names are pymavlink's (POSCTL, LOITER for AUTO.LOITER, TAKEOFF, LAND, OFFBOARD, ...).
 """
 
@@ -24,6 +34,7 @@ from follower.sim.vehicles.mavlink import (
     ORIGIN,
     POSITION_P,
     MavlinkVehicle,
+    VelocityLoop,
     euler_from_quaternion,
     finite,
     limit_lean,
@@ -41,6 +52,12 @@ ALIASES = {"AUTO.LOITER": "LOITER", "HOLD": "LOITER", "AUTO.TAKEOFF": "TAKEOFF",
 # COM_OBL_RC_ACT: what to do when offboard setpoints stop. Return is not simulated; PX4 falls back to
 # landing where it cannot return, and so does this vehicle.
 OFFBOARD_LOSS_ACTIONS = {0: "POSCTL", 1: "ALTCTL", 2: "STABILIZED", 3: "LAND", 4: "LAND", 5: "LOITER"}
+NEEDS_STICKS = ("POSCTL", "ALTCTL", "STABILIZED", "MANUAL")  # without RC, a failsafe into these lands
+# The offboard response measured on PX4 SIH (see the module's docstring): velocity loop gains, the lag of
+# the velocity estimate it closes on, and the yaw rate's gain and lag.
+REAL_VELOCITY_LOOP = {"kp": 0.9, "ki": 0.2, "kd": 0.2, "estimate_lag": 0.05}
+REAL_YAW_RATE = (0.87, 0.38)
+RESPONSES = ("real", "ideal")
 OFFBOARD_WARMUP = 0.8  # s of uninterrupted setpoints before OFFBOARD is available ("about 1 s")
 OFFBOARD_FRESH = 0.5  # s: the last setpoint must be younger than this to switch to OFFBOARD
 STREAM_GAP = 0.5  # s between setpoints that ends a stream
@@ -64,7 +81,7 @@ DEFAULT_STREAMS = {
 class SimPX4(MavlinkVehicle):
     AUTOPILOT = mavlink.MAV_AUTOPILOT_PX4
     NAME = "px4"
-    START_MODE = "POSCTL"
+    START_MODE = "LOITER"
     FIRMWARE = (1, 16, 0)
     CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
@@ -99,7 +116,13 @@ class SimPX4(MavlinkVehicle):
 
     drone_params = AIRFRAME
 
-    def __init__(self, world, listen: str, **options):
+    def __init__(self, world, listen: str, *, rc: bool = False, response: str = "real", **options):
+        if response not in RESPONSES:
+            raise ValueError(f"response must be one of {', '.join(RESPONSES)}, not {response!r}")
+        self.rc = bool(rc)  # an RC receiver with a pilot behind it
+        self.response = response
+        self.yaw_rate = 0.0  # the yaw rate offboard flies (lagged in the real response)
+        self.land_from: str | None = None  # the mode a landing under way began in
         self.stream_start: float | None = None  # first setpoint of the current uninterrupted stream
         self.last_setpoint: float | None = None
         self.offboard: dict = {}  # the setpoint OFFBOARD flies, in the world frame
@@ -107,6 +130,8 @@ class SimPX4(MavlinkVehicle):
         self.landed_in_offboard = False
         self.takeoff_z = 0.0
         super().__init__(world, listen, **options)
+        if response == "real":
+            self.velocity_loop = VelocityLoop(**REAL_VELOCITY_LOOP)
         self.handlers["PING"] = self._on_ping
 
     # -- modes -------------------------------------------------------------------------------------
@@ -149,12 +174,17 @@ class SimPX4(MavlinkVehicle):
             return f"Arming denied: not possible in {self.mode}"
         if self.mode in NEEDS_POSITION and not self.has_position(now):
             return "Arming denied: no position estimate"
-        if self.mode == "OFFBOARD" and (self.landed_in_offboard or not self.offboard_available(now)):
+        if self.mode == "OFFBOARD" and self.landed_in_offboard:
+            return "Arming denied: Resolve system health failures first"
+        if self.mode == "OFFBOARD" and not self.offboard_available(now):
             return "Arming denied: offboard not ready, switch modes first"
         return None
 
     def enter_mode(self, name: str, now: float) -> None:
+        if name != "LAND":
+            self.land_from = None
         self.reset_loops()
+        self.yaw_rate = 0.0
         self.landed_in_offboard = False
         self.failsafe = None
         if name == "TAKEOFF":
@@ -168,10 +198,29 @@ class SimPX4(MavlinkVehicle):
         return self.param("COM_DISARM_LAND") if self.flew else self.param("COM_DISARM_PRFLT")
 
     def disarm(self, now: float, force: bool = False, reason: str = "") -> int:
+        land_from = self.land_from
         result = super().disarm(now, force, reason)
-        if not self.armed and self.mode == "OFFBOARD" and self.flew:
-            self.landed_in_offboard = True
+        if not self.armed and self.flew and "OFFBOARD" in (self.mode, land_from):
+            # Landed, PX4 falls back to the mode its operator last chose: OFFBOARD, now unusable.
+            self.mode, self.land_from, self.landed_in_offboard = "OFFBOARD", None, True
         return result
+
+    def _landed_state(self) -> int:
+        if self.armed and self.mode == "TAKEOFF" and not self.flew_high_enough():
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        return super()._landed_state()
+
+    def flew_high_enough(self) -> bool:
+        return float(self.state.position[2]) >= self.takeoff_z - TAKEOFF_REACHED
+
+    def _sys_status(self, now: float):
+        msg = super()._sys_status(now)
+        if self.rc:
+            rc = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+            msg.onboard_control_sensors_present |= rc
+            msg.onboard_control_sensors_enabled |= rc
+            msg.onboard_control_sensors_health |= rc
+        return msg
 
     # -- parameters: PX4 sends integers bytewise -----------------------------------------------------
 
@@ -193,7 +242,10 @@ class SimPX4(MavlinkVehicle):
         return mavlink.MAV_RESULT_ACCEPTED
 
     def land(self, now: float) -> int:
+        before = self.mode
         ok, _ = self.set_mode("LAND", now)
+        if ok and before != "LAND":
+            self.land_from = before
         return mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_FAILED
 
     def _on_ping(self, msg, now: float) -> None:
@@ -261,9 +313,16 @@ class SimPX4(MavlinkVehicle):
         target = OFFBOARD_LOSS_ACTIONS.get(action, "POSCTL")
         if target in NEEDS_POSITION and not self.has_position(now):
             target = "ALTCTL"
-        self.statustext(f"Failsafe activated: offboard lost, switching to {target}", mavlink.MAV_SEVERITY_CRITICAL)
+        if target in NEEDS_STICKS and not self.rc:
+            self.statustext(f"Failsafe activated: offboard lost, {target} without RC: landing",
+                            mavlink.MAV_SEVERITY_CRITICAL)
+            target = "LAND"
+        else:
+            self.statustext(f"Failsafe activated: offboard lost, switching to {target}", mavlink.MAV_SEVERITY_CRITICAL)
         self.mode = target
         self.enter_mode(target, now)
+        if target == "LAND":
+            self.land_from = "OFFBOARD"
         self.failsafe = "offboard lost"
 
     def control(self, now: float, dt: float) -> np.ndarray:
@@ -330,6 +389,10 @@ class SimPX4(MavlinkVehicle):
             vz = self.climb_to(self.hold_z, up, down)
         if not math.isnan(sp["yaw_rate"]):
             wz = sp["yaw_rate"]
+            if self.response == "real":
+                gain, lag = REAL_YAW_RATE
+                self.yaw_rate += (gain * wz - self.yaw_rate) * min(1.0, dt / lag)
+                wz = self.yaw_rate
         elif not math.isnan(sp["yaw"]):
             wz = self.yaw_rate_to(sp["yaw"], yaw_limit)
         else:
@@ -339,4 +402,4 @@ class SimPX4(MavlinkVehicle):
     def truth_extra(self) -> dict:
         return {**super().truth_extra(), "failsafe": self.failsafe,
                 "offboard_available": self.offboard_available(self.clock()),
-                "landed_in_offboard": self.landed_in_offboard}
+                "landed_in_offboard": self.landed_in_offboard, "rc": self.rc, "response": self.response}

@@ -33,6 +33,10 @@ from follower.sim.state import PersonState
 log = logging.getLogger(__name__)
 
 PHYSICS_HZ = 120.0
+# A process that did not run for this long was stopped (SIGSTOP, a debugger, a starved host): a
+# simulator in lockstep, as ArduPilot SITL and PX4 SIH are, stands still meanwhile and continues from
+# where it stood, its clock included. None of the world's loops sleeps anywhere near this long.
+STALL_S = 0.3
 COMMAND_LOG = 4096  # movement commands whose receive times the side channel keeps (2 min at 30 Hz)
 GROUND_Z = 0.02  # m: at or below this the drone rests on the floor
 FALL_RATE = -3.0  # m/s: motors off in the air (emergency): it drops
@@ -66,6 +70,7 @@ class VehicleWorld:
         params: DroneParams = DroneParams(),
         user=None,
         renderer=None,
+        lockstep: bool = True,
     ):
         rng = np.random.default_rng(seed)
         look = sample_look(rng, headwear="none")
@@ -80,14 +85,22 @@ class VehicleWorld:
         # benches and the HIL tests read every command from here instead of sampling the last one
         self.received_commands: collections.deque[tuple[float, str, dict]] = collections.deque(maxlen=COMMAND_LOG)
         self._t0 = time.monotonic()
+        self.lockstep = lockstep
+        self.stalled = 0.0  # s the world stood still while its process was stopped (lockstep)
+        self._last_wall = self._t0
         self._closed = asyncio.Event()
         self.flight.advance_to(0.0)  # anchors the flight's time 0 at the world's time 0
 
     # -- time ----------------------------------------------------------------------------------
 
     def now(self) -> float:
-        """Seconds since the world started (the vehicle's boot time)."""
-        return time.monotonic() - self._t0
+        """Seconds the world has run since it started (the vehicle's boot time): in lockstep, a stop of the
+        process is not counted."""
+        wall = time.monotonic()
+        if self.lockstep and wall - self._last_wall > STALL_S:
+            self.stalled += wall - self._last_wall
+        self._last_wall = wall
+        return wall - self._t0 - self.stalled
 
     # -- inputs from the protocol -------------------------------------------------------------
 
@@ -153,6 +166,7 @@ class VehicleWorld:
         distance, azimuth, facing = f.errors()
         return {
             "t": float(s.t),
+            "stalled": self.stalled,
             "position": [float(v) for v in s.position],
             "velocity": [float(v) for v in s.velocity],
             "yaw": float(s.yaw),
