@@ -521,10 +521,11 @@ class SimVehicle:
     """A simulated vehicle (world, protocol, side channel) on its own thread and event loop, so that a
     test can block the link's loop while the vehicle flies on and records what reaches it."""
 
-    def __init__(self, protocol_cls, listen: str, *, start=(0.0, 0.0, 0.0, 0.7), seed: int = 0):
+    def __init__(self, protocol_cls, listen: str, *, start=(0.0, 0.0, 0.0, 0.7), seed: int = 0, **options):
         from follower.sim.vehicles.world import TruthClient
 
         self.protocol_cls, self.listen, self.start, self.seed = protocol_cls, listen, start, seed
+        self.options = options
         self.endpoint = f"tcp://{LOCALHOST}:{free_port(socket.SOCK_STREAM)}"
         self.client = TruthClient(self.endpoint, timeout=2.0)
         self._ready = threading.Event()
@@ -559,7 +560,7 @@ class SimVehicle:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         params = getattr(self.protocol_cls, "drone_params", DroneParams())  # the airframe the autopilot flies
         world = VehicleWorld(self.seed, start=self.start, params=params)
-        protocol = self.protocol_cls(world, self.listen)
+        protocol = self.protocol_cls(world, self.listen, **self.options)
         serving = (world.run(), protocol.run(), serve_truth(self.endpoint, world, protocol))
         tasks = [asyncio.ensure_future(c) for c in serving]
         self._ready.set()  # the protocol bound its socket when constructed
@@ -1023,3 +1024,37 @@ def test_px4_delivers_the_commanded_acceleration_where_a_velocity_setpoint_alone
     # As PX4 SIH flew it: 0.34-0.49 of the command.
     ratio = bench.achieved(None, velocity_only([1.0, 0.0]))[0]
     assert 0.3 < ratio < 0.55, ratio
+
+
+@pytest.mark.slow
+def test_ten_px4_takeoffs_from_boot_report_done_only_when_airborne():
+    # PX4 boots in LOITER, where its take-off ends, and says "takeoff" in EXTENDED_SYS_STATE before its 1 Hz
+    # HEARTBEAT shows TAKEOFF: "airborne and LOITER" matched on the ground in 2 of 5 real take-offs.
+    from follower.links.mavlink.link import MavlinkLink
+    from follower.sim.vehicles.px4 import SimPX4
+
+    heights = []
+    for boot in range(10):
+        port = free_port(socket.SOCK_DGRAM)
+        link = MavlinkLink(config(address=f"udpout:{LOCALHOST}:{port}", autopilot="px4", takeoff_altitude_m=0.5),
+                           _Clock())
+
+        async def main(vehicle: SimVehicle):
+            task = asyncio.ensure_future(link.run())
+            now = time.monotonic
+            try:
+                await until(lambda: link.latest() and link.health(now()).airborne is False, 3.0, "telemetry")
+                ok, sentence = link.vehicle("takeoff", now())
+                assert ok, sentence
+                await until(lambda: (link.health(now()).detail["action"] or {}).get("state") == "done", 10.0,
+                            "the takeoff")
+                truth = vehicle.truth()
+                heights.append(truth["position"][2])
+                assert not truth["on_ground"] and truth["position"][2] >= 0.4, (boot, truth["position"], truth["mode"])
+            finally:
+                link.close()
+                await asyncio.wait_for(task, 2.0)
+
+        with SimVehicle(SimPX4, f"udpin:{LOCALHOST}:{port}", seed=boot) as vehicle:
+            asyncio.run(main(vehicle))
+    assert len(heights) == 10

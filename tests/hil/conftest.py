@@ -26,6 +26,9 @@ from tests.sockets import free_port
 ROOT = Path(__file__).resolve().parents[2]
 FOLLOWER = [sys.executable, "-m", "follower.cli"]
 PROTOCOLS = ("ardupilot", "px4", "bebop")
+# What docs/vehicles.md tells a user to set on the vehicle: PX4 without RC must hold (5) when our setpoints
+# stop; the simulated PX4, as the real one, boots with 0 (position mode: without RC it lands).
+VEHICLE_SETUP = {"px4": ("--param", "COM_OBL_RC_ACT=5")}
 HERE = Path(__file__).resolve().parent
 
 
@@ -116,9 +119,10 @@ class Vehicle:
 
 
 def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False,
-                  user: str = "scripted") -> Vehicle:
+                  user: str = "scripted", setup=None) -> Vehicle:
     """A simulated vehicle process. MAVLink: the vehicle listens (udpin) and the daemon sends to it, or
-    with `daemon_listens` the other way round, as SITL's --out does."""
+    with `daemon_listens` the other way round, as SITL's --out does. `setup`: its own options (default
+    VEHICLE_SETUP, as a user sets the vehicle up)."""
     truth_endpoint = f"tcp://127.0.0.1:{free_port()}"
     if protocol == "bebop":
         discovery, d2c = free_port(), free_port(socket.SOCK_DGRAM)
@@ -139,7 +143,8 @@ def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: b
         link = {"kind": "mavlink", "address": f"{ours}:127.0.0.1:{port}", "autopilot": protocol}
     process = Process(f"vehicle-{protocol}", FOLLOWER + [
         "sim", "vehicle", "--protocol", protocol, "--listen", listen, "--seed", str(seed),
-        "--truth", truth_endpoint, *camera, "--timecode", "--user", user], log_dir)
+        "--truth", truth_endpoint, *camera, "--timecode", "--user", user,
+        *(VEHICLE_SETUP.get(protocol, ()) if setup is None else setup)], log_dir)
     process.wait_line("ready", timeout=60)
     return Vehicle(protocol, process, TruthClient(truth_endpoint), link, video)
 
@@ -211,8 +216,9 @@ def hil(tmp_path, request):
     daemons: list[Daemon] = []
 
     class Hil:
-        def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False, user: str = "scripted") -> Vehicle:
-            v = start_vehicle(protocol, tmp_path, seed, daemon_listens, user)
+        def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False, user: str = "scripted",
+                    setup=None) -> Vehicle:
+            v = start_vehicle(protocol, tmp_path, seed, daemon_listens, user, setup)
             started.append(v.process)
             return v
 

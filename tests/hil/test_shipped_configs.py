@@ -18,7 +18,8 @@ import pytest
 from follower.config import load_config
 from follower.daemon.console import ConsoleClient, ConsoleTimeout
 from follower.sim.vehicles.world import TruthClient
-from tests.hil.conftest import FOLLOWER, ROOT, Daemon, Process, Vehicle, free_port, wait_for, write_config
+from tests.hil.conftest import (FOLLOWER, ROOT, VEHICLE_SETUP, Daemon, Process, Vehicle, free_port, wait_for,
+                                write_config)
 from tests.hil.test_vehicles import fly_engaged, take_off_and_engage
 from tests.sockets import port_is_free
 
@@ -43,7 +44,8 @@ def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
     for port_number, kind in fixed:
         wait_for(lambda: port_is_free(port_number, kind), 30, f"port {port_number} of configs/{config_path.stem}.toml to be free")
     vehicle = Process(f"vehicle-{protocol}", FOLLOWER + ["sim", "vehicle", "--protocol", protocol, "--listen", listen,
-                                                         "--truth", truth, *camera], tmp_path)
+                                                         "--truth", truth, *camera, *VEHICLE_SETUP.get(protocol, ())],
+                      tmp_path)
     vehicle.wait_line("ready", timeout=60)
     return vehicle
 
