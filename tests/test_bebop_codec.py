@@ -21,6 +21,7 @@ from follower.links.bebop.codec import (
     FrameType,
     PongReceived,
     SendFailed,
+    UnknownCommandReceived,
     decode_args,
     decode_command,
     encode_args,
@@ -180,7 +181,7 @@ def test_unknown_command_ids_are_not_errors():
 )
 def test_malformed_input_is_dropped_and_counted(datagram, counter):
     net = ArNetwork("controller")
-    assert net.feed(datagram, 0.0) == []
+    assert [e for e in net.feed(datagram, 0.0) if isinstance(e, CommandReceived)] == []  # an unknown one is reported
     assert net.counters[counter] == 1
     # The machine still works afterwards.
     events = net.feed(command_frame("ardrone3.PilotingState.AltitudeChanged", 1, 127, FrameType.DATA, altitude=2.5), 0.0)
@@ -357,3 +358,28 @@ def test_command_received_carries_the_buffer():
     (event,) = drone.feed(command_frame("ardrone3.Piloting.TakeOff", 1, 11), 0.0)
     assert isinstance(event, CommandReceived) and event.buffer == 11 and event.command.args == {}
     assert BY_NAME["ardrone3.Piloting.TakeOff"] is event.command.spec
+
+
+def test_unknown_commands_are_acknowledged_and_reported_by_their_ids():
+    net = ArNetwork("controller")
+    events = net.feed(Frame(FrameType.DATA_WITH_ACK, 126, 4, struct.pack("<BBHh", 0, 5, 7, -60)).encode(), 0.0)
+    assert events == [UnknownCommandReceived((0, 5, 7), 126)]
+    assert frames_of(net.datagrams_to_send()) == [Frame(FrameType.ACK, 254, 0, b"\x04")]
+    assert net.counters["unknown_commands"] == 1
+
+
+def test_alert_state_names_its_alerts():
+    c = decode_command(encode_command("ardrone3.PilotingState.AlertStateChanged", state=3))
+    assert c.label("state") == "critical_battery" and BY_NAME[c.name].buffer == "ACK"
+
+
+def test_both_drone_to_controller_buffers_carry_any_kind_of_frame():
+    """126 (events) and 127 (navdata) as the drone numbers them; an independent fake Bebop sent acknowledged
+    events on 127 and plain data on 126, and both must still be read (and acked where asked)."""
+    net = ArNetwork("controller")
+    acked_navdata = command_frame("ardrone3.PilotingState.FlyingStateChanged", 9, 127, state=2)
+    plain_event = command_frame("ardrone3.PilotingState.AltitudeChanged", 3, 126, FrameType.DATA, altitude=1.5)
+    events = net.feed(acked_navdata + plain_event, 0.0)
+    assert [(e.command.name.rsplit(".", 1)[1], e.buffer) for e in events] == [("FlyingStateChanged", 127),
+                                                                               ("AltitudeChanged", 126)]
+    assert frames_of(net.datagrams_to_send()) == [Frame(FrameType.ACK, 255, 0, b"\x09")]

@@ -11,7 +11,8 @@ ARCommand payload: project u8, class u8, command u16 LE, then the arguments in X
 u16, i16, u32, i32, u64, i64, float, double little-endian, string UTF-8 NUL-terminated, enum i32.
 
 `ArNetwork` is one end's state machine (controller or device), in the style of h11/aioquic:
-`feed(datagram, now)` returns typed events and queues acknowledgements and pongs;
+`feed(datagram, now)` returns typed events (a well-formed command not in our table is reported by its
+ids) and queues acknowledgements and pongs;
 `send(name, now, **args)` queues a command on the buffer the XML assigns; `handle_timer(now)`
 resends unacknowledged commands; `datagrams_to_send()` drains what to write. Malformed input never
 raises out of `feed`: it is dropped and counted in `counters`.
@@ -195,6 +196,14 @@ class CommandReceived:
 
 
 @dataclass(frozen=True, slots=True)
+class UnknownCommandReceived:
+    """A well-formed command that is not in our table (a sensor state, the Wi-Fi signal, ...)."""
+
+    ids: tuple[int, int, int]  # project, class, command
+    buffer: int
+
+
+@dataclass(frozen=True, slots=True)
 class Acknowledged:
     name: str
     tries: int
@@ -211,7 +220,7 @@ class PongReceived:
     rtt: float  # s, from our ping's timestamp
 
 
-Event = CommandReceived | Acknowledged | SendFailed | PongReceived
+Event = CommandReceived | UnknownCommandReceived | Acknowledged | SendFailed | PongReceived
 
 
 @dataclass
@@ -275,7 +284,7 @@ class ArNetwork:
         decoded = decode_command(frame.payload)
         if isinstance(decoded, tuple):
             self.counters["unknown_commands"] += 1
-            return []
+            return [UnknownCommandReceived(decoded, frame.buffer)]
         self.counters["commands_received"] += 1
         return [CommandReceived(decoded, frame.buffer)]
 

@@ -31,6 +31,9 @@ class CommandSpec:
 FLYING_STATES = ("landed", "takingoff", "hovering", "flying", "landing", "emergency", "usertakeoff",
                  "motor_ramping", "emergency_landing")
 
+# ardrone3.PilotingState.AlertStateChanged, by value.
+ALERT_STATES = ("none", "user", "cut_out", "critical_battery", "low_battery", "too_much_angle")
+
 _F3 = (("current", "float"), ("min", "float"), ("max", "float"))
 
 COMMANDS: tuple[CommandSpec, ...] = (
@@ -49,6 +52,8 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("ardrone3.Piloting.Emergency", 1, 0, 4, buffer="HIGH_PRIO", retry_forever=True),
     CommandSpec("ardrone3.PilotingState.FlyingStateChanged", 1, 4, 1, (("state", "enum"),),
                 enums={"state": FLYING_STATES}),
+    CommandSpec("ardrone3.PilotingState.AlertStateChanged", 1, 4, 2, (("state", "enum"),),
+                enums={"state": ALERT_STATES}),
     CommandSpec("ardrone3.PilotingState.SpeedChanged", 1, 4, 5,
                 (("speedX", "float"), ("speedY", "float"), ("speedZ", "float")), buffer="NON_ACK"),
     CommandSpec("ardrone3.PilotingState.AttitudeChanged", 1, 4, 6,
