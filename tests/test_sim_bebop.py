@@ -297,6 +297,30 @@ def test_malformed_datagrams_are_dropped_and_counted(sim, controller):
     assert sim.bebop()["malformed_dropped"] - before >= 450  # UDP may lose a few on a busy machine
 
 
+def test_alerts_and_battery_from_the_side_channel_and_no_take_off_on_a_critical_battery(sim, controller):
+    assert sim.client.fault("vehicle", "alert", state="too_much_angle")["ok"]
+    controller.pump_until(lambda: controller.named("AlertStateChanged"), 2.0, "the alert")
+    assert controller.named("AlertStateChanged")[-1].label("state") == "too_much_angle"
+    assert not sim.client.fault("vehicle", "alert", state="bored")["ok"]
+    assert not sim.client.fault("vehicle", "battery", percent=101)["ok"]
+    try:
+        assert sim.client.fault("vehicle", "battery", percent=15)["ok"]  # low: said, still flies
+        controller.pump_until(lambda: controller.named("AlertStateChanged")[-1].label("state") == "low_battery", 2.0,
+                              "the low-battery alert")
+        assert controller.named("BatteryStateChanged")[-1].args["battery_percent"] == 15
+        assert sim.client.fault("vehicle", "battery", percent=5)["ok"]  # critical: it stays on the ground
+        controller.pump_until(lambda: controller.named("AlertStateChanged")[-1].label("state") == "critical_battery",
+                              2.0, "the critical-battery alert")
+        controller.send("ardrone3.Piloting.TakeOff")
+        controller.pump(1.0)
+        assert controller.states() == [] and sim.bebop()["flying_state"] == "landed"
+        assert sim.bebop()["battery_percent"] == 5 and sim.bebop()["alert"] == "critical_battery"
+    finally:
+        sim.client.fault("vehicle", "battery", percent=100)
+    controller.pump_until(lambda: controller.named("AlertStateChanged")[-1].label("state") == "none", 2.0,
+                          "the alert cleared by a charged battery")
+
+
 # -- the independent client ---------------------------------------------------------------------------------
 
 

@@ -11,13 +11,17 @@ handshake announces it) and sends to the controller's d2c port. As the real dron
   its states on AllStates;
 - sends SpeedChanged (NED, from the optical-flow reading), AttitudeChanged and AltitudeChanged at
   about 5 Hz, BatteryStateChanged when the level drops, and pings its controller;
+- raises AlertStateChanged low_battery below 20 % and critical_battery below 10 % (none again when
+  charged), and at a critical battery acknowledges TakeOff but stays landed;
 - flies PCMD: with flag 1, roll and pitch are tilts in percent of max tilt, yaw a rotation speed in
   percent of max rotation speed (positive clockwise), gaz a climb rate in percent of max vertical
   speed; with flag 0 roll and pitch are ignored and it holds its position, and after 0.25 s
   without any PCMD it hovers (it keeps the last command briefly, then stops);
 - cuts its motors on Emergency.
 
-A pilot's side channel (`pilot`) presses the remote's buttons: land, takeoff, emergency.
+A pilot's side channel (`pilot`) presses the remote's buttons: land, takeoff, emergency. Faults for
+the tests (`inject`): "alert" {"state": NAME} raises any AlertStateChanged, "battery" {"percent": P}
+sets the battery level (and with it the battery alerts).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import numpy as np
 
 from follower.core.types import wrap_angle, yaw_to_world
 from follower.links.bebop.codec import ArNetwork, CommandReceived
+from follower.links.bebop.commands import ALERT_STATES
 from follower.links.bebop.discovery import MAX_MESSAGE, HandshakeResponse, parse_request
 from follower.sim.drone import G
 
@@ -51,6 +56,7 @@ EMERGENCY_SETTLE = 1.0  # s on the floor after a cut before it reports landed
 PING_PERIOD = 1.0  # s
 BATTERY_DRAIN = 4.0 / 60.0  # % per second with the motors on (about 25 minutes of flight)
 HANDSHAKE_TIMEOUT = 2.0  # s for the controller's JSON
+LOW_BATTERY, CRITICAL_BATTERY = 20, 10  # %: the battery alerts below these
 
 # Bebop 2 settings: (default, min, max), as the drone reports them in its *Changed events.
 MAX_TILT = (15.0, 5.0, 30.0)  # degrees
@@ -111,6 +117,7 @@ class SimBebop:
         self.video_enabled = False
         self.battery = 100.0
         self._battery_sent = 100
+        self.alert = "none"
         self._codec_counters: Counter[str] = Counter()
         self._net: ArNetwork | None = None
         self._controller: tuple[str, int] | None = None
@@ -163,7 +170,24 @@ class SimBebop:
             "stream_port_mismatches": self._stream_port_mismatches,
             "video_enabled": self.video_enabled,
             "battery_percent": int(self.battery),
+            "alert": self.alert,
         }}
+
+    def inject(self, fault: str, request: dict) -> tuple[bool, str]:
+        """The side channel's faults: "alert" {"state": NAME}, "battery" {"percent": 0..100}."""
+        if fault == "alert":
+            state = request.get("state")
+            if state not in ALERT_STATES:
+                return False, f"state must be one of {', '.join(ALERT_STATES)}, got {state!r}"
+            self._set_alert(state)
+            return True, f"alert {state}"
+        if fault == "battery":
+            percent = request.get("percent")
+            if isinstance(percent, bool) or not isinstance(percent, (int, float)) or not 0 <= percent <= 100:
+                return False, f"percent must be a number in [0, 100], got {percent!r}"
+            self.battery = float(percent)
+            return True, f"battery at {percent:g} %"
+        return False, f"unknown vehicle fault {fault!r}; one of alert, battery"
 
     def pilot(self, mode: str) -> tuple[bool, str]:
         """The remote's buttons: "land", "takeoff", "emergency"."""
@@ -175,6 +199,8 @@ class SimBebop:
         if mode == "takeoff":
             if self._take_off():
                 return True, "take-off button: the Bebop takes off"
+            if self.flying_state == "landed":
+                return False, f"critical battery ({self.battery:.0f} %): the Bebop does not take off"
             return False, f"the Bebop takes off only when landed; it is {self.flying_state}"
         if mode == "emergency":
             self._cut_motors()
@@ -280,6 +306,7 @@ class SimBebop:
         elif name == "common.Common.AllStates":
             self._send("ardrone3.PilotingState.FlyingStateChanged", state=FLYING_STATE_VALUES[self.flying_state])
             self._send("common.CommonState.BatteryStateChanged", battery_percent=int(self.battery))
+            self._send("ardrone3.PilotingState.AlertStateChanged", state=ALERT_STATES.index(self.alert))
             self._send_video_state()
             self._send("common.CommonState.AllStatesChanged")
         elif name == "ardrone3.MediaStreaming.VideoEnable":
@@ -308,8 +335,14 @@ class SimBebop:
             self._send("ardrone3.PilotingState.FlyingStateChanged", state=FLYING_STATE_VALUES[state])
             self._flush()
 
+    def _set_alert(self, alert: str) -> None:
+        if alert != self.alert:
+            self.alert = alert
+            self._send("ardrone3.PilotingState.AlertStateChanged", state=ALERT_STATES.index(alert))
+            self._flush()
+
     def _take_off(self) -> bool:
-        if self.flying_state != "landed":
+        if self.flying_state != "landed" or self.battery < CRITICAL_BATTERY:
             return False
         self.world.motors = True
         self._set_state("takingoff")
@@ -408,6 +441,12 @@ class SimBebop:
         if int(self.battery) != self._battery_sent:
             self._battery_sent = int(self.battery)
             self._send("common.CommonState.BatteryStateChanged", battery_percent=self._battery_sent)
+            if self.battery < CRITICAL_BATTERY:
+                self._set_alert("critical_battery")
+            elif self.battery < LOW_BATTERY:
+                self._set_alert("low_battery")
+            elif self.alert in ("low_battery", "critical_battery"):
+                self._set_alert("none")
         if now - self._last_ping >= PING_PERIOD:
             self._last_ping = now
             self._net.ping(now)
