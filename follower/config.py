@@ -172,14 +172,24 @@ class BebopLink(_Model):
     sdp_path: LaxPath | None = Field(None, description="write the SDP file of the video stream here on connect")
     pose_feed: str | None = Field(None, pattern=_HOST_PORT,
                                   description="HOST:PORT to receive an external pose (UDP JSON) instead of dead reckoning")
+    pose_source: str | None = Field(None, pattern=r"^[^:\s]+(:\d{1,5})?$",
+                                    description="HOST or HOST:PORT: the only sender the pose feed hears (default: its own host)")
     pose_max_age_ms: float = Field(300.0, gt=0.0, le=5000.0, description="an older external pose falls back to dead reckoning")
+    action_timeout_ms: float = Field(3000.0, ge=200.0, le=30000.0,
+                                     description="a take-off or landing the Bebop has not reported under way by then: failed")
 
-    @field_validator("pose_feed")
+    @field_validator("pose_feed", "pose_source")
     @classmethod
-    def _pose_feed_port(cls, feed: str | None) -> str | None:
-        if feed is not None:
-            _check_port(feed)
-        return feed
+    def _pose_port(cls, address: str | None) -> str | None:
+        if address is not None and ":" in address:
+            _check_port(address)
+        return address
+
+    @model_validator(mode="after")
+    def _pose_source_named(self) -> "BebopLink":
+        if self.pose_feed is not None and self.pose_source is None and self.pose_feed.rsplit(":", 1)[0] in ("0.0.0.0", "*"):
+            raise ValueError(f"link.pose_feed = {self.pose_feed!r} hears every address: set link.pose_source, the one sender to hear")
+        return self
 
 
 class PoliciesSection(_Model):

@@ -7,6 +7,7 @@ import asyncio
 import json
 import math
 import socket
+import struct
 import time
 
 import numpy as np
@@ -14,10 +15,11 @@ import pytest
 
 from follower.config import BebopLink as BebopConfig
 from follower.config import ConfigError, parse_config
-from follower.core.io import Connection, Link
-from follower.links.bebop.codec import ArNetwork, CommandReceived
+from follower.core.io import Battery, Connection, Link
+from follower.links.bebop.codec import ArNetwork, CommandReceived, Frame, FrameType
 from follower.links.bebop.discovery import HandshakeError, HandshakeRequest, HandshakeResponse, handshake, parse_request
-from follower.links.bebop.link import BebopLink, pcmd_percent, sdp_text
+from follower.links.bebop.actions import FlightAction
+from follower.links.bebop.link import BebopLink, parse_pose, pcmd_percent, sdp_text
 from tests.test_sim_bebop import SimProcess, free_port, heading_frame
 
 G = 9.81
@@ -230,7 +232,7 @@ def test_deadman_keeps_working_while_the_event_loop_is_blocked(landed_sim):
     run_with_link(config(sim.discovery_port), scenario)
 
 
-def test_a_flood_of_garbage_is_dropped_counted_and_survived(landed_sim):
+def test_a_flood_of_garbage_from_another_port_is_dropped_counted_and_survived(landed_sim):
     sim = landed_sim
     cfg = config(sim.discovery_port)
 
@@ -248,11 +250,9 @@ def test_a_flood_of_garbage_is_dropped_counted_and_survived(landed_sim):
         health = link.health(Clock.now())
         assert health.connection == Connection.CONNECTED
         assert link.latest().received > flood_end  # odometry still flows
-        codec = health.detail["codec"]
-        dropped = sum(codec.get(k, 0) for k in ("malformed_frames", "malformed_commands", "unknown_commands",
-                                                 "unexpected_buffer", "unexpected_acks", "duplicates"))
-        assert dropped >= 5000
-        assert health.detail["codec_last_problem"]
+        # Not from the drone's port: counted and never decoded (the codec's own fuzzing is in test_bebop_codec).
+        assert health.detail["foreign_datagrams"] >= 5000
+        assert sum(health.detail["codec"].get(k, 0) for k in ("malformed_frames", "malformed_commands")) == 0
 
     run_with_link(cfg, scenario)
 
@@ -441,3 +441,266 @@ def test_handshake_failures_are_clear_and_retried_with_backoff():
                 server.close()
 
     asyncio.run(main())
+
+
+def with_partial_drone(scenario, timeout: float = 10.0, **extra):
+    """Run `scenario(link, drone)` with the link connected to a PartialDrone."""
+    drone = PartialDrone()
+
+    async def main():
+        server = await asyncio.start_server(drone.serve_handshake, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+
+        async def connected(link):
+            await wait_for(lambda: drone.controller is not None, 3.0, "handshake")
+            await drone.pump(0.1)
+            return await scenario(link, drone)
+
+        try:
+            await with_link(config(port, **extra), connected, timeout)
+        finally:
+            server.close()
+            drone.udp.close()
+
+    asyncio.run(main())
+
+
+def report_limits(drone, state: int) -> None:
+    drone.send("ardrone3.PilotingState.FlyingStateChanged", state=state)
+    drone.send("ardrone3.PilotingSettingsState.MaxTiltChanged", current=15.0, min=5.0, max=30.0)
+    drone.send("ardrone3.SpeedSettingsState.MaxVerticalSpeedChanged", current=1.0, min=0.5, max=2.5)
+    drone.send("ardrone3.SpeedSettingsState.MaxRotationSpeedChanged", current=100.0, min=10.0, max=200.0)
+
+
+def test_no_pcmd_at_all_while_landing_landed_or_passive():
+    """The issue: after Landing the dead-man streamed flag-0 PCMDs (about 16 per second) through
+    LANDING and PASSIVE. Now: nothing once landing is asked for, nothing while the drone lands or
+    stands, and nothing after a last hover (the daemon's release to PASSIVE)."""
+
+    async def scenario(link, drone):
+        pcmds = lambda: [c.args for c in drone.received if c.name == "ardrone3.Piloting.PCMD"]
+        report_limits(drone, 2)  # hovering
+        await drone.pump(0.2)
+        assert link.health(Clock.now()).accepts_commands
+        link.send(np.array([1.0, 0, 0, 0]), Clock.now())
+        await drone.pump(0.4)  # commands stop: the dead-man hovers the drone
+        assert pcmds()[0]["flag"] == 1 and len(pcmds()) >= 3 and pcmds()[-1]["flag"] == 0
+        link.send(np.array([1.0, 0, 0, 0]), Clock.now())
+        link.land(Clock.now())  # the daemon's LANDING: land once, then nothing
+        await drone.pump(0.1)
+        assert [c.name for c in drone.received].count("ardrone3.Piloting.Landing") == 1
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=4)  # landing
+        drone.received.clear()
+        await drone.pump(0.5)
+        assert pcmds() == []
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=0)  # landed: the daemon goes PASSIVE
+        await drone.pump(0.5)
+        link.hover(Clock.now())  # a stray hover or command on the ground is not sent either
+        link.send(np.array([0, 0, 0.5, 0]), Clock.now())
+        await drone.pump(0.3)
+        assert pcmds() == []
+        assert link.health(Clock.now()).detail["pcmd_suppressed"] == 2
+        # Flying again, the daemon holds (hover) and releases: after its last hover nothing is sent.
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=2)
+        await drone.pump(0.1)
+        link.send(np.array([1.0, 0, 0, 0]), Clock.now())
+        link.hover(Clock.now())
+        await drone.pump(0.5)
+        assert [p["flag"] for p in pcmds()] == [1, 0]
+
+    with_partial_drone(scenario)
+
+
+def test_takeoff_and_landing_are_confirmed_or_reported_as_not_happening():
+    async def scenario(link, drone):
+        report_limits(drone, 0)  # landed
+        await drone.pump(0.2)
+        assert link.health(Clock.now()).detail["action"] is None
+        ok, message = link.vehicle("takeoff", Clock.now())
+        assert ok and "takeoff started" in message and "within 0.5 s" in message
+        assert link.health(Clock.now()).detail["action"]["state"] == "running"
+        ok, message = link.vehicle("takeoff", Clock.now())
+        assert not ok and "still under way" in message
+        await drone.pump(0.8)  # the drone acks TakeOff and stays landed
+        assert [c.name for c in drone.received].count("ardrone3.Piloting.TakeOff") == 1
+        action = link.health(Clock.now()).detail["action"]
+        assert action["state"] == "failed" and "still reports landed 0.5 s after TakeOff" in action["message"]
+        # Again, and this time the drone takes off: confirmed from FlyingStateChanged.
+        assert link.vehicle("takeoff", Clock.now())[0]
+        await drone.pump(0.1)
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=1)  # takingoff
+        await drone.pump(0.1)
+        assert link.health(Clock.now()).detail["action"] == {"state": "running", "message": "takeoff: taking off"}
+        await drone.pump(0.6)  # under way: the confirmation timeout no longer applies
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=2)  # hovering
+        await drone.pump(0.1)
+        assert link.health(Clock.now()).detail["action"] == {"state": "done", "message": "takeoff: done, hovering"}
+        # A landing the drone ignores, then one it flies.
+        link.land(Clock.now())
+        await drone.pump(0.8)
+        action = link.health(Clock.now()).detail["action"]
+        assert action["state"] == "failed" and "still reports hovering 0.5 s after Landing" in action["message"]
+        link.land(Clock.now())
+        await drone.pump(0.1)
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=4)
+        await drone.pump(0.1)
+        assert link.health(Clock.now()).detail["action"]["message"] == "land: landing"
+        drone.send("ardrone3.PilotingState.FlyingStateChanged", state=0)
+        await drone.pump(0.1)
+        assert link.health(Clock.now()).detail["action"] == {"state": "done", "message": "land: done, landed"}
+
+    with_partial_drone(scenario, action_timeout_ms=500)
+
+
+def raw_command(net: ArNetwork, ids: tuple[int, int, int], args: bytes = b"") -> bytes:
+    """A well-formed ARCommand frame with ids our table does not know, on the event buffer, numbered
+    in the drone's own sequence there."""
+    return Frame(FrameType.DATA_WITH_ACK, 126, net._next_seq(126), struct.pack("<BBH", *ids) + args).encode()
+
+
+def test_alerts_battery_and_unknown_commands_are_counted_and_shown():
+    async def scenario(link, drone):
+        report_limits(drone, 2)
+        drone.send("common.CommonState.BatteryStateChanged", battery_percent=42)
+        drone.send("ardrone3.PilotingState.AlertStateChanged", state=4)  # low_battery
+        # A sensor fault (common.CommonState.SensorsStatesListChanged) and the Wi-Fi signal (RSSI): not ours to fly on.
+        drone.udp.sendto(raw_command(drone.net, (0, 5, 8), struct.pack("<iB", 0, 0)), drone.controller)
+        drone.udp.sendto(raw_command(drone.net, (0, 5, 7), struct.pack("<h", -60)), drone.controller)
+        await drone.pump(0.3)
+        health = link.health(Clock.now())
+        assert health.battery == Battery(remaining_pct=42.0)
+        ((message),) = health.messages
+        assert message.severity == "WARNING" and "low battery" in message.text
+        assert health.detail["alerts"] == 1
+        assert health.detail["unknown_commands"] == {"0.5.8": 1, "0.5.7": 1}
+        assert health.as_dict()["battery"] == {"voltage_v": None, "remaining_pct": 42.0}
+        for state in (3, 0, 5, 1, 2) * 3:  # critical battery, none, too much angle, user, cut out
+            drone.send("ardrone3.PilotingState.AlertStateChanged", state=state)
+        await drone.pump(0.5)
+        health = link.health(Clock.now())
+        assert len(health.messages) == 10 and health.detail["alerts"] == 16  # the last 10 kept
+        assert [m.severity for m in health.messages[-4:]] == ["NOTICE", "CRITICAL", "CRITICAL", "CRITICAL"]
+        assert health.messages[-1].text == "Bebop alert: motor cut out"
+        assert health.messages[-4].text == "Bebop alert cleared"
+
+    with_partial_drone(scenario)
+
+
+def test_arsdk_frames_only_from_the_drones_address_and_handshake_port():
+    async def scenario(link, drone):
+        report_limits(drone, 0)
+        await drone.pump(0.2)
+        assert link.flying_state == "landed"
+        # Another local process, on the drone's address but not its port, claims the drone is hovering.
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as hostile:
+            hostile.bind(("127.0.0.1", 0))
+            fake = ArNetwork("device")
+            fake.send("ardrone3.PilotingState.FlyingStateChanged", 0.0, state=2)
+            for datagram in fake.datagrams_to_send():
+                hostile.sendto(datagram, drone.controller)
+        await drone.pump(0.2)
+        health = link.health(Clock.now())
+        assert link.flying_state == "landed" and health.detail["foreign_datagrams"] == 1
+        assert not health.accepts_commands
+
+    with_partial_drone(scenario)
+
+
+def test_the_pose_feed_survives_any_datagram_and_hears_only_its_source():
+    """The issue: one datagram (`[` x 3000, or a yaw of 401 digits) ended the pose feed task; later valid
+    poses were ignored. Now every bad datagram is counted, and only the configured source is heard."""
+    pose_port = free_port(socket.SOCK_DGRAM)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as source, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        source.bind(("127.0.0.1", 0))
+        other.bind(("127.0.0.1", 0))
+        cfg = config(free_port(), pose_feed=f"127.0.0.1:{pose_port}",
+                     pose_source=f"127.0.0.1:{source.getsockname()[1]}", pose_max_age_ms=5000)
+        pose = lambda x: json.dumps({"position": [x, 0.0, 1.0], "yaw": 0.5}).encode()
+
+        async def scenario(link):
+            await asyncio.sleep(0.2)  # the feed is bound (the drone is not there: no matter)
+            for bad in (b"[" * 3000, b'{"position": [0, 0, 0], "yaw": 1' + b"0" * 400 + b"}",
+                        b'{"position": [1e400, 0, 0], "yaw": 0}', b'{"position": {"x": 1}, "yaw": 0}', b"\xff" * 10,
+                        json.dumps({"position": [0, 0, 0], "yaw": [1]}).encode(), b"7"):
+                source.sendto(bad, ("127.0.0.1", pose_port))
+            await asyncio.sleep(0.2)
+            source.sendto(pose(1.0), ("127.0.0.1", pose_port))
+            await wait_for(lambda: link._pose is not None, 1.0, "the valid pose after the bad ones")
+            assert link._pose[0] == (1.0, 0.0, 1.0)
+            other.sendto(pose(9.0), ("127.0.0.1", pose_port))  # right format, wrong sender
+            await asyncio.sleep(0.2)
+            detail = link.health(Clock.now()).detail
+            assert link._pose[0] == (1.0, 0.0, 1.0)
+            assert detail["pose_feed_malformed"] == 7 and detail["pose_feed_foreign"] == 1
+            assert detail["position_source"] == "external"
+
+        run_with_link(cfg, scenario, 10.0)
+
+
+def test_pose_source_config():
+    cfg = parse_config({"link": {"kind": "bebop", "pose_feed": "127.0.0.1:5700", "pose_source": "127.0.0.1:6000"}}).link
+    assert cfg.pose_source == "127.0.0.1:6000"
+    assert parse_config({"link": {"kind": "bebop", "pose_feed": "127.0.0.1:5700"}}).link.pose_source is None
+    with pytest.raises(ConfigError, match="link.pose_source"):
+        parse_config({"link": {"kind": "bebop", "pose_feed": "127.0.0.1:5700", "pose_source": "127.0.0.1:70000"}})
+    with pytest.raises(ConfigError, match="pose_source"):  # a feed open to every host needs its sender named
+        parse_config({"link": {"kind": "bebop", "pose_feed": "0.0.0.0:5700"}})
+
+
+def test_the_simulated_bebops_battery_and_alerts_reach_the_status_and_a_refused_take_off_is_reported(landed_sim):
+    sim = landed_sim
+
+    async def scenario(link):
+        await connected_and_landed(link, sim)
+        assert link.health(Clock.now()).battery.remaining_pct == sim.bebop()["battery_percent"]
+        assert sim.client.fault("vehicle", "battery", percent=5)["ok"]
+        try:
+            await wait_for(lambda: link.health(Clock.now()).messages, 2.0, "the alert")
+            health = link.health(Clock.now())
+            assert health.battery == Battery(remaining_pct=5.0)
+            assert [(m.severity, m.text) for m in health.messages] == [("CRITICAL", "Bebop alert: critical battery")]
+            ok, message = link.vehicle("takeoff", Clock.now())
+            assert ok and "takeoff started" in message  # sent, acknowledged, and not flown
+            await wait_for(lambda: link.health(Clock.now()).detail["action"]["state"] == "failed", 2.0, "the failure")
+            assert "still reports landed 0.5 s after TakeOff" in link.health(Clock.now()).detail["action"]["message"]
+            assert sim.bebop()["commands"]["ardrone3.Piloting.TakeOff"] >= 1 and sim.bebop()["flying_state"] == "landed"
+        finally:
+            sim.client.fault("vehicle", "battery", percent=100)
+        await wait_for(lambda: link.health(Clock.now()).messages[-1].text == "Bebop alert cleared", 2.0, "cleared")
+        await take_off(link)
+        assert link.health(Clock.now()).detail["action"] == {"state": "done", "message": "takeoff: done, hovering"}
+
+    run_with_link(config(sim.discovery_port, action_timeout_ms=500), scenario)
+
+
+def test_flight_actions_follow_the_flying_state():
+    takeoff = FlightAction("takeoff", "landed", 0.0, 1.0)
+    takeoff.on_flying_state("landed")  # an AllStates repeat is no sign either way
+    takeoff.poll(0.9)
+    assert takeoff.running and "waiting for the Bebop to report taking off" in takeoff.message
+    takeoff.on_flying_state("motor_ramping")
+    takeoff.poll(5.0)  # under way: no timeout
+    takeoff.on_flying_state("landed")  # it gave up
+    assert takeoff.as_dict() == {"state": "failed", "message": "takeoff failed: the Bebop reports landed instead of taking off"}
+    landing = FlightAction("land", "flying", 0.0, 1.0)
+    landing.on_flying_state("emergency")
+    assert landing.state == "failed" and "reports emergency" in landing.message
+    unacked = FlightAction("land", "hovering", 0.0, 1.0)
+    unacked.on_send_failed(4)
+    assert unacked.message == "land failed: Landing not acknowledged after 4 tries"
+    replaced = FlightAction("takeoff", "landed", 0.0, 1.0)
+    replaced.cancel("land requested")
+    replaced.poll(9.0)
+    assert replaced.as_dict() == {"state": "cancelled", "message": "takeoff cancelled: land requested"}
+
+
+@pytest.mark.parametrize("data, problem", [
+    (b"[" * 3000, "not JSON"), (b'{"position": [0, 0, 0], "yaw": 1' + b"0" * 400 + b"}", "too large"),
+    (b'{"position": [1e400, 0, 0], "yaw": 0}', "finite"), (b'{"position": [0, 0], "yaw": 0}', "3 numbers"),
+    (b'{"position": [0, 0, true], "yaw": 0}', "3 numbers"), (b"\xff\xfe", "not JSON"), (b"[1, 2]", "JSON object"),
+])
+def test_parse_pose_names_what_is_wrong_with_any_datagram(data, problem):
+    with pytest.raises(ValueError, match=problem):
+        parse_pose(data)
+    assert parse_pose(b'{"position": [1, 2.5, 0], "yaw": -3}') == ((1.0, 2.5, 0.0), -3.0)

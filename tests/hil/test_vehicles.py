@@ -198,9 +198,11 @@ def test_a_flood_of_malformed_packets_at_the_daemon_leaves_the_tick_and_the_flig
     assert rate > 27.0, f"the tick ran at {rate:.1f} Hz during the flood"
     assert after["deadline_misses"] - before["deadline_misses"] <= 3
     assert after["state"] == "engaged" and after["link"]["connection"] == "connected"
-    codec = after["link"]["codec"]
-    dropped = codec["malformed_frames"] if protocol == "bebop" else codec["dropped"]
-    assert dropped >= 500, f"the link's codec counted too little dropped: {codec}"
+    if protocol == "bebop":  # from another port than the drone's: refused before decoding
+        dropped, counted = after["link"]["foreign_datagrams"], after["link"]
+    else:
+        dropped, counted = after["link"]["codec"]["dropped"], after["link"]["codec"]
+    assert dropped >= 500, f"the link counted too little dropped: {counted}"
 
 
 def console_garbage(count: int, seed: int = 1) -> list[bytes]:

@@ -12,11 +12,23 @@ left and wz counter-clockwise, hence
     pitch = 100 atan(ax / g) / max_tilt      roll = -100 atan(ay / g) / max_tilt
     yaw   = -100 wz / max_rotation_speed     gaz  = 100 vz / max_vertical_speed
 
-hover() is PCMD flag 0 with zeros. The dead-man is a thread, not a task, so that a blocked event loop
-cannot stop it: once send()/hover() have been silent for deadman_ms (wall time), it sends hover
-PCMDs every 50 ms (libARController's PCMD period) until they resume. A lock serialises every use of
-the codec and the socket between the loop and that thread; the thread also resends unacknowledged
-commands and pings the drone.
+hover() is PCMD flag 0 with zeros. PCMDs go out only while the drone reports hovering or flying:
+taking off, landing or landed, send() and hover() send nothing (counted as pcmd_suppressed), and
+land() sends Landing once and no PCMD after it. The dead-man is a thread, not a task, so that a
+blocked event loop cannot stop it: once a movement PCMD (flag 1) has been followed by silence for
+deadman_ms (wall time), it sends hover PCMDs every 50 ms (libARController's PCMD period) until
+commands resume, while the drone hovers or flies. After a hover the daemon meant to stop (HOLD
+released to PASSIVE) and the drone holds its position on its own, so it stays silent. A lock
+serialises every use of the codec and the socket between the loop and that thread; the thread also
+resends unacknowledged commands, pings the drone and times out take-offs and landings.
+
+TakeOff and Landing are acknowledged whether or not the drone flies them, so each is followed
+(follower.links.bebop.actions) until FlyingStateChanged confirms it, or reported failed when the drone
+shows no sign of it within action_timeout_ms: health detail "action" {"state", "message"}.
+
+Only frames from the drone's address and the c2d port it named in the handshake are read; others are
+counted (foreign_datagrams). Commands we do not read are counted by their ids (unknown_commands);
+AlertStateChanged becomes a LinkHealth message (the last 10), BatteryStateChanged LinkHealth.battery.
 
 Odometry: SpeedChanged (north, east, down) becomes world ENU (x east, y north, z up) and, with the
 yaw of AttitudeChanged (NED heading, clockwise from north: world yaw = pi/2 - heading), the yaw-frame
@@ -28,12 +40,15 @@ the take-off point, so express the fence box in that frame.
 An external pose (motion capture) replaces dead reckoning when `pose_feed = "HOST:PORT"` is set: send
 UDP datagrams of JSON {"position": [x, y, z], "yaw": rad} in the arena's world frame to that address
 (one per pose, any rate). While the newest is younger than pose_max_age_ms, position and yaw are
-those; when the feed stops, dead reckoning continues from the last pose, in the same frame.
+those; when the feed stops, dead reckoning continues from the last pose, in the same frame. Only
+datagrams from `pose_source` (HOST or HOST:PORT; by default the feed's own host) are heard, and any
+datagram that is not such a pose is counted (pose_feed_malformed, pose_feed_foreign) and dropped.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import math
@@ -45,9 +60,17 @@ from pathlib import Path
 
 import numpy as np
 
-from follower.core.io import VEHICLE_ACTIONS, Connection, LinkHealth, OdometrySample
+from follower.core.io import VEHICLE_ACTIONS, Battery, Connection, LinkHealth, OdometrySample, VehicleMessage
 from follower.core.types import Odometry, wrap_angle, world_to_yaw, yaw_to_world
-from follower.links.bebop.codec import Acknowledged, ArNetwork, CommandReceived, PongReceived, SendFailed
+from follower.links.bebop.actions import FlightAction
+from follower.links.bebop.codec import (
+    Acknowledged,
+    ArNetwork,
+    CommandReceived,
+    PongReceived,
+    SendFailed,
+    UnknownCommandReceived,
+)
 from follower.links.bebop.discovery import HandshakeError, HandshakeRequest, handshake
 
 log = logging.getLogger(__name__)
@@ -62,6 +85,12 @@ RECONNECT_AFTER_TIMEOUTS = 3  # silent for this many link timeouts: handshake ag
 ACCEPTING_STATES = ("hovering", "flying")
 AIRBORNE_STATES = ("takingoff", "hovering", "flying", "landing", "emergency_landing")
 MOTORS_STATES = ("motor_ramping", "usertakeoff", *AIRBORNE_STATES)
+# AlertStateChanged, as the operator reads it: (severity in MAVLink's names, text). "none" clears.
+ALERTS = {"user": ("CRITICAL", "user emergency"), "cut_out": ("CRITICAL", "motor cut out"),
+          "critical_battery": ("CRITICAL", "critical battery"), "low_battery": ("WARNING", "low battery"),
+          "too_much_angle": ("CRITICAL", "too much angle")}
+MESSAGES_KEPT = 10
+UNKNOWN_IDS_KEPT = 32  # distinct unknown commands counted by their ids; more are counted as "other"
 
 
 def pcmd_percent(command, max_tilt: float, max_rotation: float, max_vertical: float) -> tuple[int, int, int, int]:
@@ -76,6 +105,28 @@ def sdp_text(host: str, stream_port: int) -> str:
     """The SDP of the Bebop's H.264 RTP stream to our stream_port (what OpenCV/FFmpeg opens)."""
     return (f"v=0\no=- 0 0 IN IP4 {host}\ns=Bebop 2 front camera\nc=IN IP4 {host}\nt=0 0\n"
             f"m=video {stream_port} RTP/AVP 96\na=rtpmap:96 H264/90000\n")
+
+
+def parse_pose(data: bytes) -> tuple[tuple[float, float, float], float]:
+    """((x, y, z), yaw) of one pose datagram, {"position": [x, y, z], "yaw": rad}; raises ValueError
+    naming what is wrong, whatever the bytes (deep nesting and huge numbers included)."""
+    try:
+        message = json.loads(data)
+    except (ValueError, RecursionError) as exc:  # not UTF-8 or not JSON; nested too deep
+        raise ValueError(f"not JSON ({type(exc).__name__})") from None
+    if not isinstance(message, dict):
+        raise ValueError("not a JSON object")
+    position, yaw = message.get("position"), message.get("yaw")
+    numbers = [*position, yaw] if isinstance(position, list) and len(position) == 3 else None
+    if numbers is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers):
+        raise ValueError("position must be a list of 3 numbers and yaw a number")
+    try:
+        x, y, z, yaw = (float(v) for v in numbers)
+    except OverflowError:
+        raise ValueError("a number too large for a float") from None
+    if not all(map(math.isfinite, (x, y, z, yaw))):
+        raise ValueError("position and yaw must be finite")
+    return (x, y, z), yaw
 
 
 class BebopLink:
@@ -98,8 +149,12 @@ class BebopLink:
         self._last_deadman = 0.0
         self._last_ping = 0.0
         self._pcmd_seq = 0
-        self._counts = {"handshakes": 0, "pcmd": 0, "deadman_pcmd": 0, "unscaled_commands": 0, "bad_values": 0,
-                        "foreign_datagrams": 0, "pose_feed_malformed": 0}
+        self._moving = False  # the daemon's last PCMD moved the drone (flag 1): the dead-man may hover it
+        self._counts = {"handshakes": 0, "pcmd": 0, "deadman_pcmd": 0, "pcmd_suppressed": 0, "unscaled_commands": 0,
+                        "bad_values": 0, "foreign_datagrams": 0, "pose_feed_malformed": 0, "pose_feed_foreign": 0,
+                        "alerts": 0}
+        self._unknown: dict[str, int] = {}  # unknown commands by "project.class.command"
+        self._action: FlightAction | None = None  # the last take-off or landing, as the drone confirms it
         self._failures: list[str] = []
         self._rtt: float | None = None
         # What the drone told us.
@@ -107,7 +162,9 @@ class BebopLink:
         self.max_tilt: float | None = None  # rad
         self.max_rotation_speed: float | None = None  # rad/s
         self.max_vertical_speed: float | None = None  # m/s
-        self._battery: int | None = None
+        self._battery: Battery | None = None
+        self._alert = "none"
+        self._messages: collections.deque[VehicleMessage] = collections.deque(maxlen=MESSAGES_KEPT)
         self._video: str | None = None
         self._bebop_yaw: float | None = None  # world yaw (ENU) from the Bebop's heading
         self._altitude: float | None = None
@@ -168,16 +225,20 @@ class BebopLink:
         state = self.flying_state
         armed = None if state is None else state in MOTORS_STATES
         airborne = None if state is None else state in AIRBORNE_STATES
+        said = {"battery": self._battery, "messages": tuple(self._messages)}
         if self._last_receive is None:
-            return LinkHealth(Connection.CONNECTING, None, False, self._reason, state, armed, airborne, detail)
+            return LinkHealth(Connection.CONNECTING, None, False, self._reason, state, armed, airborne, detail, **said)
         age = now - self._last_receive
         if age > self.config.link_timeout_ms / 1000.0:
             reason = f"no data from the Bebop for {age:.1f} s"
-            return LinkHealth(Connection.LOST, self._last_receive, False, reason, state, armed, airborne, detail)
+            return LinkHealth(Connection.LOST, self._last_receive, False, reason, state, armed, airborne, detail, **said)
         reason = self._refusal()
-        return LinkHealth(Connection.CONNECTED, self._last_receive, not reason, reason, state, armed, airborne, detail)
+        return LinkHealth(Connection.CONNECTED, self._last_receive, not reason, reason, state, armed, airborne, detail,
+                          **said)
 
     def send(self, command, now: float) -> None:
+        if not self._pcmd_acts():
+            return
         u = np.asarray(command, dtype=np.float64).reshape(4)
         limits = (self.max_tilt, self.max_rotation_speed, self.max_vertical_speed)
         if None in limits or not np.all(np.isfinite(u)):
@@ -187,10 +248,17 @@ class BebopLink:
         self._pcmd(1, *pcmd_percent(u, *limits))
 
     def hover(self, now: float) -> None:
-        self._pcmd(0, 0, 0, 0, 0)
+        if self._pcmd_acts():
+            self._pcmd(0, 0, 0, 0, 0)
 
     def land(self, now: float) -> None:
-        self._command("ardrone3.Piloting.Landing")
+        """Landing, once: nothing else is sent until the daemon commands again (a PCMD with positive
+        gaz would cancel the landing, and on the ground there is nothing to hover)."""
+        self._moving = False
+        with self._lock:
+            if self._action is not None and self._action.action == "land" and self._action.running:
+                return
+        self._start("land", "ardrone3.Piloting.Landing")
 
     def vehicle(self, action: str, now: float) -> tuple[bool, str]:
         if action not in VEHICLE_ACTIONS:
@@ -204,22 +272,37 @@ class BebopLink:
         if action == "emergency":
             self._command("ardrone3.Piloting.Emergency")
             return True, "emergency sent: the Bebop cuts its motors and falls"
+        with self._lock:
+            if self._action is not None and self._action.running:
+                return False, f"{action} refused: the {self._action.action} is still under way ({self._action.message})"
         if self.flying_state != "landed":
             state = self.flying_state or "no flying state yet"
             return False, f"the Bebop takes off only when landed; it reports {state}"
-        self._command("ardrone3.Piloting.TakeOff")
-        return True, "take-off sent: the Bebop climbs to about 1 m and reports hovering"
+        self._start("takeoff", "ardrone3.Piloting.TakeOff")
+        timeout = self.config.action_timeout_ms / 1000.0
+        return True, (f"takeoff started: TakeOff sent; the Bebop must report taking off within {timeout:g} s "
+                      "(status: link.action)")
 
     def close(self) -> None:
         self._stop.set()
 
     # -- sending (loop or dead-man thread) ---------------------------------------------------------
 
+    def _pcmd_acts(self) -> bool:
+        """Whether a PCMD from the daemon is sent: only while the drone hovers or flies. Landing, landed or
+        taking off, none (nothing to hover, and positive gaz would cancel a landing)."""
+        if self.flying_state in ACCEPTING_STATES:
+            return True
+        self._counts["pcmd_suppressed"] += 1
+        self._moving = False
+        return False
+
     def _pcmd(self, flag: int, roll: int, pitch: int, yaw: int, gaz: int, *, deadman: bool = False) -> None:
         wall = self._wall()
         with self._lock:
             if not deadman:
                 self._last_command_wall = wall
+                self._moving = flag == 1
             if self._net is None:
                 return
             stamp = (self._pcmd_seq << 24) | (int(wall * 1000.0) & 0xFFFFFF)
@@ -235,6 +318,15 @@ class BebopLink:
                 self._net.send(name, self._wall(), **args)
                 self._flush()
 
+    def _start(self, action: str, command: str) -> None:
+        """Send a take-off or landing and follow it until the drone reports it done (or does not)."""
+        with self._lock:
+            if self._action is not None:
+                self._action.cancel(f"{action} requested")
+            self._action = FlightAction(action, self.flying_state, self._wall(), self.config.action_timeout_ms / 1000.0)
+            log.info("%s", self._action.message)
+        self._command(command)
+
     def _flush(self) -> None:
         """Write what the codec has queued; the caller holds the lock."""
         for datagram in self._net.datagrams_to_send():
@@ -245,22 +337,33 @@ class BebopLink:
                 self._net.last_problem = f"send: {exc}"
 
     def _pump(self) -> None:
-        """The dead-man thread: hover PCMDs when commands stop, retries, pings."""
+        """The dead-man thread: hover PCMDs when movement commands stop, retries, pings, action timeouts.
+        It hovers the drone only after a movement (flag 1), and only while it hovers or flies: after a
+        hover, a landing or on the ground the daemon meant to stop (HOLD released to PASSIVE, LANDING)."""
         deadman = self.config.deadman_ms / 1000.0
         while not self._stop.wait(PUMP_PERIOD):
             try:
                 wall = self._wall()
                 last = self._last_command_wall
-                if last is not None and wall - last > deadman and wall - self._last_deadman >= PCMD_PERIOD:
+                if (self._moving and self.flying_state in ACCEPTING_STATES and last is not None
+                        and wall - last > deadman and wall - self._last_deadman >= PCMD_PERIOD):
                     self._last_deadman = wall
                     self._pcmd(0, 0, 0, 0, 0, deadman=True)
                 with self._lock:
+                    action = self._action
+                    if action is not None:
+                        before = action.message
+                        action.poll(wall)
+                        if action.message != before:
+                            log.warning("%s", action.message)
                     if self._net is None:
                         continue
                     for event in self._net.handle_timer(wall):
                         if isinstance(event, SendFailed):
                             failure = f"{event.name} not acknowledged after {event.tries} tries"
                             self._failures = [*self._failures[-4:], failure]
+                            if action is not None and event.name.endswith(("TakeOff", "Landing")):
+                                action.on_send_failed(event.tries)
                     if wall - self._last_ping >= PING_PERIOD:
                         self._last_ping = wall
                         self._net.ping(wall)
@@ -311,7 +414,7 @@ class BebopLink:
             except OSError as exc:
                 self._reason = f"receive failed ({exc}): handshaking again"
                 return
-            if source[0] != self._drone[0]:
+            if source != self._drone:  # the drone's address and the port it named in the handshake only
                 self._counts["foreign_datagrams"] += 1
                 continue
             heard = self._wall()
@@ -323,6 +426,9 @@ class BebopLink:
                 if isinstance(event, CommandReceived):
                     self._last_receive = t
                     self._on_command(event.command, t)
+                elif isinstance(event, UnknownCommandReceived):
+                    self._last_receive = t
+                    self._on_unknown(event.ids)
                 elif isinstance(event, PongReceived):
                     self._last_receive = t
                     self._rtt = event.rtt
@@ -345,6 +451,12 @@ class BebopLink:
             if self.flying_state == "landed" and state in ("takingoff", "motor_ramping") and self._pose is None:
                 self._dr_xy[:] = 0.0  # dead reckoning starts at the take-off point
             self.flying_state = state
+            with self._lock:
+                action = self._action
+                if action is not None and action.running:
+                    action.on_flying_state(state)
+                    if not action.running:
+                        (log.info if action.state == "done" else log.warning)("%s", action.message)
         elif name == "MaxTiltChanged":
             self.max_tilt = self._limit(a["current"], math.radians(1.0), math.radians(89.0), math.radians)
         elif name == "MaxRotationSpeedChanged":
@@ -352,9 +464,31 @@ class BebopLink:
         elif name == "MaxVerticalSpeedChanged":
             self.max_vertical_speed = self._limit(a["current"], 0.05, 10.0, float)
         elif name == "BatteryStateChanged":
-            self._battery = a["battery_percent"]
+            if a["battery_percent"] <= 100:
+                self._battery = Battery(remaining_pct=float(a["battery_percent"]))
+            else:
+                self._counts["bad_values"] += 1
+        elif name == "AlertStateChanged":
+            self._on_alert(command.label("state"), t)
         elif name == "VideoEnableChanged":
             self._video = command.label("enabled")
+
+    def _on_alert(self, alert: str, t: float) -> None:
+        self._counts["alerts"] += 1
+        before, self._alert = self._alert, alert
+        if alert == "none":
+            if before != "none":
+                self._messages.append(VehicleMessage(t, "NOTICE", "Bebop alert cleared"))
+            return
+        severity, text = ALERTS.get(alert, ("WARNING", alert))
+        self._messages.append(VehicleMessage(t, severity, f"Bebop alert: {text}"))
+        log.warning("Bebop alert: %s", text)
+
+    def _on_unknown(self, ids: tuple[int, int, int]) -> None:
+        key = ".".join(map(str, ids))
+        if key not in self._unknown and len(self._unknown) >= UNKNOWN_IDS_KEPT:
+            key = "other"
+        self._unknown[key] = self._unknown.get(key, 0) + 1
 
     def _finite(self, value: float) -> bool:
         if math.isfinite(value):
@@ -388,33 +522,42 @@ class BebopLink:
         self._latest = OdometrySample(odometry, t - lag, received=t, landed=self.flying_state == "landed")
 
     async def _serve_pose_feed(self) -> None:
+        """Receive poses until close(). Any datagram is survived: a malformed one is counted and dropped, as
+        is one from another sender than pose_source (by default the feed's own host)."""
         host, port = self.config.pose_feed.rsplit(":", 1)
+        source_host, _, source_port = (self.config.pose_source or host).partition(":")
         loop = asyncio.get_running_loop()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setblocking(False)
         try:
             sock.bind((host, int(port)))
+            source_ip = (await loop.getaddrinfo(source_host, None, family=socket.AF_INET))[0][4][0]
+        except OSError as exc:
+            sock.close()
+            self._reason = f"external pose feed {self.config.pose_feed}: {exc}"
+            log.error("%s", self._reason)
+            return
+        try:
             while not self._stop.is_set():
                 try:
                     async with asyncio.timeout(RECEIVE_POLL):
-                        data, _ = await loop.sock_recvfrom(sock, 4096)
+                        data, sender = await loop.sock_recvfrom(sock, 4096)
                 except TimeoutError:
                     continue
+                except OSError as exc:  # an ICMP error surfacing on the socket: the next datagram is fine
+                    log.debug("external pose feed: %s", exc)
+                    continue
+                if sender[0] != source_ip or (source_port and sender[1] != int(source_port)):
+                    self._counts["pose_feed_foreign"] += 1
+                    continue
                 self._on_pose(data, self.clock.now())
-        except OSError as exc:
-            self._reason = f"external pose feed {self.config.pose_feed}: {exc}"
-            log.error("%s", self._reason)
         finally:
             sock.close()
 
     def _on_pose(self, data: bytes, t: float) -> None:
         try:
-            message = json.loads(data)
-            position = tuple(float(v) for v in message["position"])
-            yaw = float(message["yaw"])
-            if len(position) != 3 or not all(map(math.isfinite, (*position, yaw))):
-                raise ValueError("position must be 3 finite numbers and yaw finite")
-        except (ValueError, TypeError, KeyError, UnicodeDecodeError) as exc:
+            position, yaw = parse_pose(data)
+        except ValueError as exc:
             self._counts["pose_feed_malformed"] += 1
             log.debug("external pose dropped: %s", exc)
             return
@@ -437,8 +580,9 @@ class BebopLink:
     def _detail(self, now: float) -> dict:
         net = self._net
         pose_fresh = self._pose is not None and now - self._pose[2] <= self.config.pose_max_age_ms / 1000.0
+        with self._lock:
+            action = self._action.as_dict() if self._action is not None else None
         return {
-            "battery_percent": self._battery,
             "max_tilt_deg": None if self.max_tilt is None else math.degrees(self.max_tilt),
             "max_rotation_speed_dps": None if self.max_rotation_speed is None else math.degrees(self.max_rotation_speed),
             "max_vertical_speed": self.max_vertical_speed,
@@ -446,7 +590,9 @@ class BebopLink:
             "position_source": "external" if pose_fresh else "dead reckoning",
             "rtt_ms": None if self._rtt is None else 1000.0 * self._rtt,
             "send_failures": list(self._failures),
+            "action": action,
             **self._counts,
+            "unknown_commands": dict(self._unknown),
             "codec": dict(net.counters) if net is not None else {},
             "codec_last_problem": net.last_problem if net is not None else "",
         }
