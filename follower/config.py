@@ -163,7 +163,7 @@ class BebopLink(_Model):
     host: str = Field("192.168.42.1", min_length=1)
     discovery_port: int = Field(44444, ge=1, le=65535)
     d2c_port: int = Field(43210, ge=1, le=65535, description="UDP port we receive the drone's data on")
-    deadman_ms: float = Field(150.0, gt=0.0, le=1000.0, description="no send()/hover() this long: send hover")
+    deadman_ms: float = Field(150.0, gt=0.0, le=1000.0, description="a movement PCMD, then nothing this long: send hover")
     handshake_timeout_ms: float = Field(3000.0, ge=100.0, le=60000.0)
     link_timeout_ms: float = Field(1000.0, ge=200.0, le=10000.0, description="no data this long: link lost (navdata is 5 Hz)")
     odometry_lag_ms: float = Field(50.0, ge=0.0, le=1000.0, description="the drone's velocity is this old when it arrives")
