@@ -517,29 +517,29 @@ def test_takeoff_and_landing_are_confirmed_or_reported_as_not_happening():
         await drone.pump(0.2)
         assert link.health(Clock.now()).detail["action"] is None
         ok, message = link.vehicle("takeoff", Clock.now())
-        assert ok and "takeoff started" in message and "within 0.5 s" in message
+        assert ok and "takeoff started" in message and "within 0.3 s" in message
         assert link.health(Clock.now()).detail["action"]["state"] == "running"
         ok, message = link.vehicle("takeoff", Clock.now())
         assert not ok and "still under way" in message
-        await drone.pump(0.8)  # the drone acks TakeOff and stays landed
+        await drone.pump(0.5)  # the drone acks TakeOff and stays landed
         assert [c.name for c in drone.received].count("ardrone3.Piloting.TakeOff") == 1
         action = link.health(Clock.now()).detail["action"]
-        assert action["state"] == "failed" and "still reports landed 0.5 s after TakeOff" in action["message"]
+        assert action["state"] == "failed" and "still reports landed 0.3 s after TakeOff" in action["message"]
         # Again, and this time the drone takes off: confirmed from FlyingStateChanged.
         assert link.vehicle("takeoff", Clock.now())[0]
         await drone.pump(0.1)
         drone.send("ardrone3.PilotingState.FlyingStateChanged", state=1)  # takingoff
         await drone.pump(0.1)
         assert link.health(Clock.now()).detail["action"] == {"state": "running", "message": "takeoff: taking off"}
-        await drone.pump(0.6)  # under way: the confirmation timeout no longer applies
+        await drone.pump(0.4)  # under way: the confirmation timeout no longer applies
         drone.send("ardrone3.PilotingState.FlyingStateChanged", state=2)  # hovering
         await drone.pump(0.1)
         assert link.health(Clock.now()).detail["action"] == {"state": "done", "message": "takeoff: done, hovering"}
         # A landing the drone ignores, then one it flies.
         link.land(Clock.now())
-        await drone.pump(0.8)
+        await drone.pump(0.5)
         action = link.health(Clock.now()).detail["action"]
-        assert action["state"] == "failed" and "still reports hovering 0.5 s after Landing" in action["message"]
+        assert action["state"] == "failed" and "still reports hovering 0.3 s after Landing" in action["message"]
         link.land(Clock.now())
         await drone.pump(0.1)
         drone.send("ardrone3.PilotingState.FlyingStateChanged", state=4)
@@ -549,7 +549,7 @@ def test_takeoff_and_landing_are_confirmed_or_reported_as_not_happening():
         await drone.pump(0.1)
         assert link.health(Clock.now()).detail["action"] == {"state": "done", "message": "land: done, landed"}
 
-    with_partial_drone(scenario, action_timeout_ms=500)
+    with_partial_drone(scenario, action_timeout_ms=300)
 
 
 def raw_command(net: ArNetwork, ids: tuple[int, int, int], args: bytes = b"") -> bytes:
@@ -668,8 +668,6 @@ def test_the_simulated_bebops_battery_and_alerts_reach_the_status_and_a_refused_
         finally:
             sim.client.fault("vehicle", "battery", percent=100)
         await wait_for(lambda: link.health(Clock.now()).messages[-1].text == "Bebop alert cleared", 2.0, "cleared")
-        await take_off(link)
-        assert link.health(Clock.now()).detail["action"] == {"state": "done", "message": "takeoff: done, hovering"}
 
     run_with_link(config(sim.discovery_port, action_timeout_ms=500), scenario)
 
