@@ -161,7 +161,7 @@ class BebopLink(_Model):
     host: str = Field("192.168.42.1", min_length=1)
     discovery_port: int = Field(44444, ge=1, le=65535)
     d2c_port: int = Field(43210, ge=1, le=65535, description="UDP port we receive the drone's data on")
-    deadman_ms: float = Field(150.0, gt=0.0, le=1000.0, description="no send()/hover() this long: send hover")
+    deadman_ms: float = Field(150.0, gt=0.0, le=1000.0, description="a movement PCMD, then nothing this long: send hover")
     handshake_timeout_ms: float = Field(3000.0, ge=100.0, le=60000.0)
     link_timeout_ms: float = Field(1000.0, ge=200.0, le=10000.0, description="no data this long: link lost (navdata is 5 Hz)")
     odometry_lag_ms: float = Field(50.0, ge=0.0, le=1000.0, description="the drone's velocity is this old when it arrives")
@@ -170,14 +170,24 @@ class BebopLink(_Model):
     sdp_path: LaxPath | None = Field(None, description="write the SDP file of the video stream here on connect")
     pose_feed: str | None = Field(None, pattern=_HOST_PORT,
                                   description="HOST:PORT to receive an external pose (UDP JSON) instead of dead reckoning")
+    pose_source: str | None = Field(None, pattern=r"^[^:\s]+(:\d{1,5})?$",
+                                    description="HOST or HOST:PORT: the only sender the pose feed hears (default: its own host)")
     pose_max_age_ms: float = Field(300.0, gt=0.0, le=5000.0, description="an older external pose falls back to dead reckoning")
+    action_timeout_ms: float = Field(3000.0, ge=200.0, le=30000.0,
+                                     description="a take-off or landing the Bebop has not reported under way by then: failed")
 
-    @field_validator("pose_feed")
+    @field_validator("pose_feed", "pose_source")
     @classmethod
-    def _pose_feed_port(cls, feed: str | None) -> str | None:
-        if feed is not None:
-            _check_port(feed)
-        return feed
+    def _pose_port(cls, address: str | None) -> str | None:
+        if address is not None and ":" in address:
+            _check_port(address)
+        return address
+
+    @model_validator(mode="after")
+    def _pose_source_named(self) -> "BebopLink":
+        if self.pose_feed is not None and self.pose_source is None and self.pose_feed.rsplit(":", 1)[0] in ("0.0.0.0", "*"):
+            raise ValueError(f"link.pose_feed = {self.pose_feed!r} hears every address: set link.pose_source, the one sender to hear")
+        return self
 
 
 class PoliciesSection(_Model):
