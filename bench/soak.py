@@ -1,6 +1,6 @@
 """Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
 
-    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N] [--busy]
+    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N] [--busy] [--clock-rate R]
 
 The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
 render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
@@ -22,7 +22,9 @@ prints (and writes to OUT/soak.json, OUT/soak.md, OUT/soak.png, with the flight 
   threads of the daemon and the vehicle (and their children) ran most in the 0.2 s before it, and which
   of the daemon's threads waited for a CPU (a 20 Hz sampler of /proc/.../schedstat).
 
-`--busy` adds the competing load: one process spinning on the last CPU at nice 0.
+`--busy` adds the competing load: one process spinning on the last CPU at nice 0. `--clock-rate R` runs the
+MAVLink vehicle's clock at R of the wall clock (PX4 SIH under load: 0.990-0.994); the report counts the
+holds for stale odometry (`stale_odometry_holds`).
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from follower.core.jsonable import to_json  # noqa: E402
 from bench.loop import spin_on_last_cpu  # noqa: E402
 from follower.daemon.flightlog import read_flight  # noqa: E402
-from tests.hil.conftest import start_daemon, start_vehicle  # noqa: E402
+from tests.hil.conftest import VEHICLE_SETUP, start_daemon, start_vehicle  # noqa: E402
 from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
 
 def cpu_seconds(pid: int) -> float | None:
@@ -195,8 +197,11 @@ def growth_per_hour(samples: list[tuple[float, float]]) -> float | None:
 
 
 def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehicle_nice: int | None = None,
-         busy: bool = False) -> dict:
-    vehicle = start_vehicle(protocol, tmp)
+         busy: bool = False, clock_rate: float | None = None) -> dict:
+    setup = VEHICLE_SETUP.get(protocol, ())
+    if clock_rate is not None:
+        setup = (*setup, "--clock-rate", str(clock_rate))
+    vehicle = start_vehicle(protocol, tmp, setup=setup)
     folder = Path(policy)
     if (folder / "policy.toml").is_file():  # a policy folder anywhere (runs/perf/a1-int8), not a shipped name
         daemon = start_daemon(vehicle, tmp, folder.name, folder.resolve().parent)
@@ -282,6 +287,9 @@ def soak(protocol: str, minutes: float, policy: str, out: Path, tmp: Path, vehic
         # Transition times from the flight log's first tick (the daemon's clock is the host's monotonic one).
         "transitions": [{"time": t.get("time") - ticks[0]["time"], "from": t.get("source"), "to": t.get("target"),
                          "reason": t.get("reason")} for t in transitions],
+        "stale_odometry_holds": sum(t.get("target") == "hold" and "odometry" in (t.get("reason") or "")
+                                    and " old" in (t.get("reason") or "") for t in transitions),
+        "clock_rate": clock_rate,
     }
     (out / "soak.json").write_text(to_json(report, indent=2) + "\n")
     (out / "soak.md").write_text(markdown(report))
@@ -317,7 +325,7 @@ def markdown(r: dict) -> str:
                   f"| vehicle RSS start / end / max | {v['start']:.0f} / {v['end']:.0f} / {v['max']:.0f} MB |"]
     lines += [f"| distance error p50 / p99 / max | {_p(r['distance_error_m'], 'm')} |",
               f"| azimuth error p50 / p99 / max | {_p(r['azimuth_error_deg'], 'deg')} |", "",
-              f"Supervisor transitions ({len(r['transitions'])}):", ""]
+              f"Supervisor transitions ({len(r['transitions'])}; holds for stale odometry: {r['stale_odometry_holds']}):", ""]
     lines += [f"- {t['time']:.2f} s: {t['from']} -> {t['to']} ({t['reason']})" for t in r["transitions"]]
     lines += ["", "Garbage collections in the daemon (ms, from the flight log):", ""]
     lines += [f"- {g}: {d['n']} collections" + (f", p50 {d['p50']:.2f}, max {d['max']:.2f}" if d["n"] else "")
@@ -365,13 +373,15 @@ def main() -> None:
     parser.add_argument("--vehicle-nice", type=int, help="niceness of the simulated vehicle (renderer, encoder) once "
                         "flying; by default it inherits this process's, as the daemon does")
     parser.add_argument("--busy", action="store_true", help="a competing load: one process spinning on the last CPU")
+    parser.add_argument("--clock-rate", type=float, help="MAVLink: the vehicle clock's rate against the wall clock")
     args = parser.parse_args()
     if not (math.isfinite(args.minutes) and args.minutes > 0):
         parser.error("--minutes must be a positive number")
     with tempfile.TemporaryDirectory() as tmp:
-        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp), args.vehicle_nice, args.busy)
+        report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp), args.vehicle_nice, args.busy,
+                      args.clock_rate)
     print(markdown(report))
-    print(json.dumps({k: report[k] for k in ("ticks", "deadline_misses", "late_inferences")}))
+    print(json.dumps({k: report[k] for k in ("ticks", "deadline_misses", "late_inferences", "stale_odometry_holds")}))
 
 
 if __name__ == "__main__":

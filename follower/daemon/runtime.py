@@ -66,6 +66,8 @@ class TickRecord:
     sent_time: float  # when the command (or nothing) went out, on the daemon's clock
     gc_ms: float = 0.0  # time the garbage collector ran since the previous tick (it holds every thread)
     gc_generation: int | None = None  # the highest generation it collected then, None: it did not run
+    battery_pct: float | None = None  # the vehicle's battery, as it reports it
+    vehicle_says: list[str] = field(default_factory=list)  # its messages new since the previous tick
 
     def as_dict(self) -> dict:
         return self.__dict__.copy()
@@ -133,6 +135,7 @@ class Daemon:
         self._wall_offset = time.time() - clock.now()
         self._next_watchdog = -math.inf
         self.link_health: LinkHealth | None = None  # as of the last tick
+        self._heard_until = -math.inf  # the time of the newest vehicle message logged
         if config.controller is not None:
             self._apply_controller(config.controller)
 
@@ -352,9 +355,17 @@ class Daemon:
             sent_time=self.clock.now(),
             gc_ms=gc_ms,
             gc_generation=gc_generation,
+            battery_pct=health.battery.remaining_pct if health.battery else None,
+            vehicle_says=self._new_vehicle_messages(health),
         )
         self._account(record, decision, frame)
         return record
+
+    def _new_vehicle_messages(self, health: LinkHealth) -> list[str]:
+        new = [m for m in health.messages if m.time > self._heard_until]
+        if new:
+            self._heard_until = new[-1].time
+        return [f"{m.severity}: {m.text}" for m in new]
 
     async def _infer(self, policy: Policy, image, odom) -> tuple[Outputs | None, float | None, float | None, bool]:
         """(outputs, wall ms, the inference thread's CPU ms, late)."""

@@ -57,6 +57,9 @@ TICK_SCHEMA = {
         "sent_time": {"type": "number", "description": "when the command (or nothing) went out"},
         "gc_ms": {"type": "number", "description": "time the garbage collector ran since the previous tick, ms"},
         "gc_generation": {"type": ["integer", "null"], "description": "the highest generation it collected"},
+        "battery_pct": {"type": ["number", "null"], "description": "the vehicle's battery, as it reports it, %"},
+        "vehicle_says": {"type": "array", "items": {"type": "string"},
+                         "description": "what the vehicle said since the previous tick (SEVERITY: text)"},
     },
     "additionalProperties": True,
 }

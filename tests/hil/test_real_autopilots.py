@@ -18,6 +18,7 @@ import time
 
 import pytest
 
+from follower.daemon.flightlog import read_flight
 from tests.hil.conftest import VEHICLE_SETUP, wait_for
 from tests.hil.test_vehicles import take_off_and_engage
 
@@ -117,3 +118,13 @@ def test_px4_lands_from_the_console_and_takes_off_again(hil):
     wait_for(lambda: daemon.status()["link"]["accepts_commands"], 15, "OFFBOARD again")
     wait_for(lambda: daemon.request("engage")["ok"], 15, "engage")
     wait_for(lambda: daemon.status()["state"] == "engaged", 5, "the daemon to engage")
+
+    # What the vehicle said, and its battery, are in status and in the flight log.
+    link = daemon.status()["link"]
+    assert link["battery"]["remaining_pct"] == 95.0 and link["battery"]["voltage_v"] == 16.2
+    assert any(m["text"] == "Disarming: landed" for m in link["messages"]), link["messages"]
+    daemon.process.stop()
+    ticks = [m for log in (daemon.config.parent / "flights").glob("*.mcap")
+             for topic, _, m in read_flight(log, decode_frames=False) if topic == "/tick"]
+    said = [text for t in ticks for text in t["vehicle_says"]]
+    assert "INFO: Disarming: landed" in said and ticks[-1]["battery_pct"] == 95.0, said
