@@ -77,19 +77,71 @@ def test_encode_decode_round_trip_with_our_ids_and_sequence_numbers():
     assert ours.counters()["sent"] == 2 and ours.counters()["frames"] == 301
 
 
-def test_binds_to_the_first_autopilot_heartbeat_and_drops_other_systems():
-    ours = Codec(255)
-    far, other, gcs = vehicle_codec(1), vehicle_codec(2), vehicle_codec(200, 190)
-    assert ours.feed(far.encode(attitude(1))) == []  # before any heartbeat: nothing is ours
-    assert ours.feed(gcs.encode(heartbeat(autopilot=mavlink.MAV_AUTOPILOT_INVALID, kind=mavlink.MAV_TYPE_GCS))) == []
-    assert ours.vehicle is None
-    assert len(ours.feed(far.encode(heartbeat()))) == 1
+def test_the_vehicle_is_configured_never_bound_by_whoever_speaks_first():
+    ours = Codec(255, vehicle=(1, 1))
+    far, spoof, gcs = vehicle_codec(1), vehicle_codec(42), vehicle_codec(200, 190)
+    # A first-bind spoof: system 42 claims to be an autopilot before the vehicle speaks. It binds nothing.
+    for _ in range(3):
+        assert ours.feed(spoof.encode(heartbeat(autopilot=mavlink.MAV_AUTOPILOT_PX4)), datagram=True) == []
     assert ours.vehicle == (1, 1)
-    assert ours.feed(other.encode(heartbeat(autopilot=mavlink.MAV_AUTOPILOT_PX4))) == []
-    assert ours.feed(other.encode(attitude(2))) == []
+    assert len(ours.feed(far.encode(attitude(1)), datagram=True)) == 1  # the vehicle, heartbeat or not
+    assert ours.feed(gcs.encode(heartbeat(autopilot=mavlink.MAV_AUTOPILOT_INVALID, kind=mavlink.MAV_TYPE_GCS))) == []
     gimbal = vehicle_codec(1, mavlink.MAV_COMP_ID_GIMBAL)
     assert len(ours.feed(gimbal.encode(attitude(3)))) == 1  # same system: the link sorts components
-    assert (ours.dropped["unbound"], ours.dropped["other_system"]) == (2, 2)
+    assert ours.dropped["other_system"] == 4
+    assert len(Codec(255, vehicle=(42, 1)).feed(spoof.encode(attitude(4)))) == 1  # another vehicle, configured
+
+
+# -- signing --------------------------------------------------------------------------------------
+
+KEY = bytes(range(32))
+
+
+def signed_pair(key: bytes = KEY, stamp: int = 10_000_000) -> tuple[Codec, Codec]:
+    """(ours, the vehicle's): each hears the other."""
+    far = Codec(1, 1, vehicle=(255, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER), key=key, timestamp=stamp)
+    return Codec(255, key=key, timestamp=stamp), far
+
+
+def test_signed_frames_round_trip_and_unsigned_or_forged_ones_are_dropped():
+    ours, far = signed_pair()
+    assert ours.signing and not Codec(255).signing
+    data = ours.encode(heartbeat())
+    assert data[2] & mavlink.MAVLINK_IFLAG_SIGNED and len(data) == len(Codec(255).encode(heartbeat())) + 13
+    assert len(far.feed(data, datagram=True)) == 1  # the far end checks our signature
+    assert len(ours.feed(far.encode(attitude(1)), datagram=True)) == 1
+    unsigned = vehicle_codec().encode(attitude(2))
+    _, other_key = signed_pair(bytes(32))
+    forged = other_key.encode(attitude(3))
+    flipped = bytearray(far.encode(attitude(4)))
+    flipped[-1] ^= 1  # a valid checksum (it does not cover the signature), a broken signature
+    assert ours.feed(unsigned + forged + bytes(flipped), datagram=True) == []
+    assert (ours.dropped["unsigned"], ours.dropped["bad_signature"]) == (1, 2)
+    assert times(ours.feed(far.encode(attitude(5)), datagram=True)) == [5]  # neighbours unharmed
+
+
+def test_a_replayed_signed_frame_is_dropped():
+    ours, far = signed_pair()
+    frame = far.encode(attitude(1))
+    assert len(ours.feed(frame, datagram=True)) == 1
+    assert ours.feed(frame, datagram=True) == []
+    assert ours.dropped["replayed"] == 1
+
+
+def test_a_forged_frame_with_a_far_future_timestamp_does_not_lock_the_vehicle_out():
+    """pymavlink's own check records a stream's timestamp before checking the signature; ours does not."""
+    ours, far = signed_pair()
+    _, forger = signed_pair(bytes(32), stamp=2**47)
+    assert ours.feed(forger.encode(attitude(1)), datagram=True) == []  # same stream (link 0, system 1, comp 1)
+    assert times(ours.feed(far.encode(attitude(2)), datagram=True)) == [2]
+
+
+def test_a_new_stream_more_than_a_minute_behind_our_clock_is_a_replay():
+    ours, _ = signed_pair(stamp=100_000_000)
+    _, old = signed_pair(stamp=100_000_000 - 6_000_001)
+    assert ours.feed(old.encode(attitude(1)), datagram=True) == [] and ours.dropped["replayed"] == 1
+    with pytest.raises(ValueError, match="32 bytes"):
+        Codec(255, key=b"short")
 
 
 # -- malformed input: dropped, counted, neighbours intact -----------------------------------------

@@ -9,7 +9,15 @@ Datagram transports (UDP) feed with `datagram=True`: MAVLink never splits a fram
 whatever is left incomplete at the end of one is a truncated frame, not the start of the next datagram.
 Stream transports (TCP, serial) keep an incomplete tail until more bytes arrive (so a start byte in line
 noise can hold back the frames behind it until its announced length, at most 280 bytes, has arrived).
-Signed frames are accepted without checking the signature: no signing key is configured.
+Signing (MAVLink 2 message signing, with a 32-byte secret key): when a key is given, every frame we
+send is signed, and a received frame counts only if it is signed with that key and its timestamp moves
+forward on its stream (link id, system, component); unsigned, wrongly signed and replayed frames are
+dropped and counted. The signature is checked here rather than by pymavlink's decoder, which records a
+stream's timestamp before it has checked the signature (so one forged frame with a far-future timestamp
+would make every genuine frame after it look replayed).
+
+The vehicle's system and component ids are configured, never learnt from whoever speaks first: frames
+from any other system are dropped (the link sorts the vehicle's components).
 
 This is the one place that configures pymavlink (MAVLink 2, ardupilotmega dialect, before any import of
 it); the rest of the package imports `mavlink` and `mavutil` from here.
@@ -17,6 +25,8 @@ it); the rest of the package imports `mavlink` and `mavutil` from here.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
 
 os.environ["MAVLINK20"] = "1"
@@ -25,7 +35,7 @@ os.environ["MAVLINK_DIALECT"] = "ardupilotmega"
 from pymavlink import mavutil  # noqa: E402  (needs the environment above)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-__all__ = ["Codec", "DROP_REASONS", "mavlink", "mavutil"]
+__all__ = ["Codec", "DROP_REASONS", "KEY_BYTES", "mavlink", "mavutil", "signing_timestamp"]
 
 COMPANION_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
@@ -36,6 +46,9 @@ _HEADER1 = mavlink.HEADER_LEN_V1
 _CHECKSUM = 2
 _SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+KEY_BYTES = 32  # a MAVLink signing key
+_SIGNING_EPOCH = 1420070400  # 2015-01-01 UTC: signing timestamps count 10 us from here
+_NEW_STREAM_SLACK = 6_000_000  # a new stream's first timestamp may lag ours by at most a minute (the standard)
 
 # Why frames are dropped; each is a counter.
 DROP_REASONS = (
@@ -46,26 +59,49 @@ DROP_REASONS = (
     "unknown_id",  # a message id our dialect does not define (its checksum cannot be checked)
     "mavlink1",  # a valid MAVLink 1 frame: this link speaks MAVLink 2 only
     "malformed",  # checksum fine but pymavlink could not unpack the payload
-    "unbound",  # before the vehicle's first HEARTBEAT told us which system it is
-    "other_system",  # from a system other than the vehicle we bound to
+    "other_system",  # from a system other than the configured vehicle's
+    "unsigned",  # signing is on and the frame carries no signature
+    "bad_signature",  # signed, but not with our key (a forgery, or a vehicle with another key)
+    "replayed",  # a valid signature with a timestamp its stream has already passed (a replay)
 )
 
 
-class Codec:
-    """One vehicle's MAVLink stream. `vehicle` is (system, component) of the autopilot, bound by the first
-    HEARTBEAT from an autopilot (autopilot field not MAV_AUTOPILOT_INVALID); None until then."""
+def signing_timestamp(unix_time: float) -> int:
+    """A signing timestamp (10 us units since 2015) for a wall-clock time, as the standard asks."""
+    return max(0, int((unix_time - _SIGNING_EPOCH) * 100_000))
 
-    def __init__(self, system_id: int, component_id: int = COMPANION_COMPONENT):
+
+class Codec:
+    """One vehicle's MAVLink stream, from our (system_id, component_id). `vehicle` is the configured
+    (system, component) of the autopilot. `key` (32 bytes) turns signing on; `timestamp` is then where
+    our signatures' timestamps start (signing_timestamp(time.time()): later than any we sent before)."""
+
+    def __init__(self, system_id: int, component_id: int = COMPANION_COMPONENT, *,
+                 vehicle: tuple[int, int] = (1, 1), key: bytes | None = None, timestamp: int = 0):
         self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._parser = mavlink.MAVLink(None)  # without the key: pymavlink's own signature check stays out
+        if key is not None:
+            if len(key) != KEY_BYTES:
+                raise ValueError(f"a MAVLink signing key has {KEY_BYTES} bytes, not {len(key)}")
+            self._mav.signing.secret_key = bytes(key)
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.timestamp = int(timestamp)
+        self._key = None if key is None else bytes(key)
+        self._streams: dict[tuple[int, int, int], int] = {}  # (link id, system, component) -> last timestamp
         self._buffer = bytearray()
-        self.vehicle: tuple[int, int] | None = None
+        self.vehicle = (int(vehicle[0]), int(vehicle[1]))
         self.frames = 0  # valid messages returned
         self.sent = 0
         self.garbage_bytes = 0  # bytes skipped while looking for a start byte
         self.dropped = dict.fromkeys(DROP_REASONS, 0)
 
+    @property
+    def signing(self) -> bool:
+        return self._key is not None
+
     def counters(self) -> dict:
         return {
+            "signing": self.signing,
             "frames": self.frames,
             "sent": self.sent,
             "garbage_bytes": self.garbage_bytes,
@@ -96,6 +132,10 @@ class Codec:
                 i += 1
                 continue
             reason, message = self._decode(buf[i : i + total])
+            if reason in _SIGNATURE_REASONS:  # a genuine frame, only not ours to trust: skip it whole
+                self.dropped[reason] += 1
+                i += total
+                continue
             if reason is None:
                 i += total
                 if self._admit(message):
@@ -112,7 +152,7 @@ class Codec:
         if frame[0] == _STX2 and frame[2] & ~_SIGNED:
             return "flags", None
         try:
-            message = self._mav.decode(frame)
+            message = self._parser.decode(frame)
         except mavlink.MAVError as exc:
             return ("crc" if "CRC" in exc.message else "malformed"), None
         except Exception:  # pymavlink's unpacking on hostile bytes: never let it out of the loop
@@ -123,17 +163,28 @@ class Codec:
             return "mavlink1", None
         if frame[1] > type(message).unpacker.size:
             return "length", None
+        if self._key is not None:
+            return self._check_signature(frame), message
         return None, message
 
+    def _check_signature(self, frame: bytearray) -> str | None:
+        """None when `frame` (checksum valid) is signed with our key and new on its stream."""
+        if not frame[2] & _SIGNED:
+            return "unsigned"
+        expected = hashlib.sha256(self._key + frame[:-6]).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(frame[-6:])):
+            return "bad_signature"
+        stream = (frame[-13], frame[5], frame[6])
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        last = self._streams.get(stream)
+        if timestamp <= (last if last is not None else self._mav.signing.timestamp - _NEW_STREAM_SLACK - 1):
+            return "replayed"
+        self._streams[stream] = timestamp  # only now: a frame without the key moves no stream
+        self._mav.signing.timestamp = max(self._mav.signing.timestamp, timestamp)
+        return None
+
     def _admit(self, message) -> bool:
-        source = message.get_srcSystem()
-        if self.vehicle is None:
-            if message.get_type() == "HEARTBEAT" and message.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
-                self.vehicle = (source, message.get_srcComponent())
-                return True
-            self.dropped["unbound"] += 1
-            return False
-        if source == self.vehicle[0]:
+        if message.get_srcSystem() == self.vehicle[0]:
             return True
         self.dropped["other_system"] += 1
         return False
@@ -141,11 +192,15 @@ class Codec:
     # -- send -------------------------------------------------------------------------------------
 
     def encode(self, message) -> bytes:
-        """Bytes of `message` from our system and component, with the next sequence number."""
+        """Bytes of `message` from our system and component, with the next sequence number (signed when
+        signing is on)."""
         data = message.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
         self.sent += 1
         return bytes(data)
+
+
+_SIGNATURE_REASONS = frozenset({"unsigned", "bad_signature", "replayed"})
 
 
 class _Starts:
