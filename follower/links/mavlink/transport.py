@@ -1,6 +1,7 @@
 """Thin asyncio shells that move MAVLink bytes, addressed by pymavlink's connection strings:
 
-    udpin:HOST:PORT     bind and listen; reply to the vehicle's address (udp:HOST:PORT is the same)
+    udpin:HOST:PORT     bind and listen; reply to the vehicle's address (udp:HOST:PORT is the same);
+                        a port that cannot be bound (taken) is retried with backoff
     udpout:HOST:PORT    send there and receive its replies
     tcp:HOST:PORT       a client; reconnects with backoff
     /dev/ttyX[,BAUD]    serial, also serial:/dev/ttyX[:BAUD] (default 115200 baud, 8N1, raw)
@@ -8,6 +9,9 @@
 Receiving runs on the event loop (loop.add_reader); `write` may be called from any thread and never
 blocks (a non-blocking write under a lock, with a small bounded backlog for streams), so that the
 link's dead-man thread can keep the vehicle safe while the loop is stuck.
+
+`fault` says, in one sentence, why a transport has no connection now (a port taken, a device missing,
+a peer refusing); None while it has one or is still trying its first time.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import asyncio
 import errno
 import ipaddress
 import logging
+import math
 import os
 import socket
 import termios
@@ -85,11 +90,14 @@ def _valid_host(host: str) -> bool:
         return all(label and len(label) < 64 and label.replace("-", "").isalnum() for label in labels)
 
 
-def open_transport(address: Address, on_bytes: Callable[[bytes, bool], bool], on_connect: Callable[[], None]):
+def open_transport(address: Address, on_bytes: Callable[[bytes, bool], bool], on_connect: Callable[[], None],
+                   *, peer_timeout: float = 1.5):
     """The transport for `address`. on_bytes(data, datagram) and on_connect() are called on the loop;
-    on_bytes says whether the data held a valid message from the vehicle."""
-    cls = {"udpin": UdpTransport, "udpout": UdpTransport, "tcp": TcpTransport, "serial": SerialTransport}[address.kind]
-    return cls(address, on_bytes, on_connect)
+    on_bytes says whether the data held a valid message from the vehicle. `peer_timeout` (udpin): how
+    long the vehicle's address stays fixed after its last valid datagram."""
+    if address.kind in ("udpin", "udpout"):
+        return UdpTransport(address, on_bytes, on_connect, peer_timeout)
+    return {"tcp": TcpTransport, "serial": SerialTransport}[address.kind](address, on_bytes, on_connect)
 
 
 class _Transport:
@@ -100,15 +108,28 @@ class _Transport:
         self.connected = False
         self.reconnects = 0
         self.write_drops = 0  # messages not sent: no peer yet, not connected, or the backlog was full
+        self.fault: str | None = None
         self._lock = threading.Lock()
         self._closed = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
     def counters(self) -> dict:
-        return {"transport": str(self.address), "reconnects": self.reconnects, "write_drops": self.write_drops}
+        return {"transport": str(self.address), "reconnects": self.reconnects, "write_drops": self.write_drops,
+                "fault": self.fault}
 
     def close(self) -> None:
         self._closed.set()
+
+    async def _sleep(self, seconds: float) -> None:
+        end = self._loop.time() + seconds
+        while not self._closed.is_set() and self._loop.time() < end:
+            await asyncio.sleep(min(0.1, end - self._loop.time()))
+
+    def _failed(self, fault: str, delay: float) -> None:
+        """Record why we have no connection; the journal gets one line per new reason, not one per try."""
+        if fault != self.fault:
+            log.warning("%s; retrying with backoff (%.2g s, then up to %.2g s)", fault, delay, _BACKOFF[1])
+        self.fault = fault
 
 
 async def _resolve(host: str, port: int, kind: int) -> tuple[str, int]:
@@ -117,29 +138,43 @@ async def _resolve(host: str, port: int, kind: int) -> tuple[str, int]:
 
 
 class UdpTransport(_Transport):
-    """udpin binds HOST:PORT and answers the last sender of a valid message from the vehicle (so that
-    junk from elsewhere cannot redirect our replies); udpout connects to HOST:PORT (the system picks our
-    local address and port, and only that peer's datagrams reach us)."""
+    """udpin binds HOST:PORT and answers the vehicle: the sender of the first datagram that held a valid
+    message from it (on_bytes said so). While that peer is heard from (within `peer_timeout` seconds),
+    datagrams from any other address are spoofed: counted and dropped unread, so that they can neither
+    redirect our replies nor reach the codec. A peer silent for longer is forgotten at the next valid
+    datagram from elsewhere, so that a process that spoke first cannot keep the vehicle out for good.
+    udpout connects to HOST:PORT (the system picks our local address and port, and only that peer's
+    datagrams reach us)."""
 
-    def __init__(self, address, on_bytes, on_connect):
+    def __init__(self, address, on_bytes, on_connect, peer_timeout: float = 1.5):
         super().__init__(address, on_bytes, on_connect)
+        self.peer_timeout = peer_timeout
+        self.spoofed = 0  # udpin: datagrams from an address other than the vehicle's, dropped unread
+        self.peer_moves = 0  # udpin: times a silent peer was replaced
         self._sock: socket.socket | None = None
         self._peer: tuple[str, int] | None = None
+        self._peer_heard = -math.inf  # loop time of the peer's last valid datagram
+
+    def counters(self) -> dict:
+        peer = f"{self._peer[0]}:{self._peer[1]}" if self._peer and self.address.kind == "udpin" else None
+        return {**super().counters(), "peer": peer, "spoofed": self.spoofed, "peer_moves": self.peer_moves}
 
     async def run(self) -> None:
         self._loop = asyncio.get_running_loop()
-        target = await _resolve(self.address.host, self.address.port, socket.SOCK_DGRAM)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setblocking(False)
-        try:
-            if self.address.kind == "udpin":
-                sock.bind(target)
-            else:
-                sock.connect(target)
-                self._peer = target
-        except OSError as exc:
-            sock.close()
-            raise OSError(exc.errno, f"MAVLink {self.address}: {exc.strerror}") from None
+        delay = _BACKOFF[0]
+        while not self._closed.is_set():
+            try:
+                sock = await self._open()
+                break
+            except OSError as exc:
+                self._failed(f"MAVLink {self.address}: cannot {self._verb()}: {exc.strerror or exc}", delay)
+                await self._sleep(delay)
+                delay = min(2.0 * delay, _BACKOFF[1])
+        else:
+            return
+        if self.fault is not None:
+            log.info("MAVLink %s: %s now", self.address, "bound" if self.address.kind == "udpin" else "open")
+        self.fault = None
         self._sock = sock
         self._loop.add_reader(sock.fileno(), self._readable)
         self.connected = True
@@ -150,14 +185,54 @@ class UdpTransport(_Transport):
         finally:
             self._shut()
 
+    def _verb(self) -> str:
+        return "bind" if self.address.kind == "udpin" else "connect"
+
+    async def _open(self) -> socket.socket:
+        try:
+            target = await _resolve(self.address.host, self.address.port, socket.SOCK_DGRAM)
+        except socket.gaierror as exc:
+            raise OSError(errno.EHOSTUNREACH, f"cannot resolve {self.address.host!r} ({exc.strerror})") from None
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setblocking(False)
+        try:
+            if self.address.kind == "udpin":
+                sock.bind(target)
+            else:
+                sock.connect(target)
+                self._peer = target
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
     def _readable(self) -> None:
         for _ in range(_READS_PER_WAKEUP):
             try:
                 data, sender = self._sock.recvfrom(_MAX_READ)
             except OSError:  # nothing left, or an ICMP port unreachable reported on a connected socket
                 return
-            if self.on_bytes(data, True) and self.address.kind == "udpin":
-                self._peer = sender
+            if self.address.kind != "udpin":
+                self.on_bytes(data, True)
+                continue
+            now = self._loop.time()
+            peer = self._peer
+            if peer is not None and sender != peer and now - self._peer_heard <= self.peer_timeout:
+                self.spoofed += 1
+                if self.spoofed == 1:
+                    log.warning("MAVLink %s: ignoring datagrams from %s:%d: the vehicle is at %s:%d",
+                                self.address, *sender, *peer)
+                continue
+            if not self.on_bytes(data, True):
+                continue
+            if sender != peer:
+                if peer is not None:
+                    self.peer_moves += 1
+                    log.warning("MAVLink %s: the vehicle at %s:%d was silent for %.1f s; it is now at %s:%d",
+                                self.address, *peer, now - self._peer_heard, *sender)
+                with self._lock:
+                    self._peer = sender
+            self._peer_heard = now
 
     def write(self, data: bytes) -> bool:
         with self._lock:
@@ -223,11 +298,12 @@ class _StreamTransport(_Transport, ABC):
                 try:
                     fd = await self._open()
                 except (OSError, asyncio.TimeoutError) as exc:
-                    log.info("%s: cannot open (%s); retrying in %.2g s", self.address, exc, delay)
+                    self._failed(f"MAVLink {self.address}: cannot open: {exc or type(exc).__name__}", delay)
                     await self._sleep(delay)
                     delay = min(2.0 * delay, _BACKOFF[1])
                     continue
                 delay = _BACKOFF[0]
+                self.fault = None
                 if not first:
                     self.reconnects += 1
                 first = False
@@ -243,11 +319,6 @@ class _StreamTransport(_Transport, ABC):
                     await self._sleep(delay)
         finally:
             self._drop()
-
-    async def _sleep(self, seconds: float) -> None:
-        end = self._loop.time() + seconds
-        while not self._closed.is_set() and self._loop.time() < end:
-            await asyncio.sleep(min(0.1, end - self._loop.time()))
 
     def _readable(self) -> None:
         fd = self._fd
