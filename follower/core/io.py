@@ -40,6 +40,7 @@ class OdometrySample:
     time: float  # when the vehicle measured it, mapped onto the daemon's clock
     received: float | None = None  # when it reached us; None = same as `time`
     landed: bool = False
+    implausible: str | None = None  # why the link judged it physically impossible (core.plausibility); None: fine
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,10 +147,11 @@ class Link(Protocol):
     def health(self, now: float) -> LinkHealth: ...
 
     def send(self, command: np.ndarray, now: float) -> None:
-        """Send a fenced (ax, ay, vz, wz) SI command in the yaw frame; the adapter converts to vehicle units."""
+        """Send a fenced (ax, ay, vz, wz) SI command in the yaw frame; the adapter converts to vehicle units.
+        An adapter may return what it sent, in the vehicle's units, as a dict (the flight log records it)."""
 
     def hover(self, now: float) -> None:
-        """Send the vehicle's own hover (level, hold altitude, no yaw rate)."""
+        """Send the vehicle's own hover (level, hold altitude, no yaw rate); may return it as send() does."""
 
     def land(self, now: float) -> None: ...
 

@@ -21,7 +21,7 @@ Operator requests (`request`): engage, hold, land, release.
            last thing sent is a hover.
 
 Faults (checked every tick): frame or odometry missing, older than its limit, non-finite or from
-the future; black or corrupt frame; non-finite or late policy output; outside the fence margin; the
+the future; odometry physically implausible (the link's verdict, follower.core.plausibility); black or corrupt frame; non-finite or late policy output; outside the fence margin; the
 vehicle link lost; the vehicle not accepting our commands (not in our mode, disarmed, on the ground).
 Any fault in ENGAGED forces HOLD with the fault as the reason. A fault that has stayed gone for the
 hold-off returns HOLD to ENGAGED on its own. Serious faults (outside the fence margin, a policy that
@@ -74,6 +74,7 @@ class Fault(StrEnum):
     FRAME_CORRUPT = "frame_corrupt"
     ODOMETRY_MISSING = "odometry_missing"
     ODOMETRY_STALE = "odometry_stale"
+    ODOMETRY_IMPLAUSIBLE = "odometry_implausible"
     OUTPUT_NONFINITE = "output_nonfinite"
     OUTPUT_LATE = "output_late"
     OUTSIDE_MARGIN = "outside_margin"
@@ -97,6 +98,7 @@ class TickInputs:
 
     frame_time: float | None
     odometry_time: float | None
+    odometry_implausible: str | None = None  # why the odometry cannot be true; None when it can
     frame_black: bool = False
     frame_corrupt: bool = False
     output_finite: bool = True  # True when the policy was not run
@@ -187,6 +189,8 @@ class Supervisor:
                          Fault.FRAME_MISSING, Fault.FRAME_STALE, found)
         self._check_time(now, inputs.odometry_time, self.odometry_max_age, "odometry",
                          Fault.ODOMETRY_MISSING, Fault.ODOMETRY_STALE, found)
+        if inputs.odometry_implausible is not None:
+            found.append((Fault.ODOMETRY_IMPLAUSIBLE, inputs.odometry_implausible))
         if inputs.frame_black:
             found.append((Fault.FRAME_BLACK, "frame is black"))
         if inputs.frame_corrupt:
