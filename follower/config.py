@@ -125,6 +125,16 @@ class MavlinkLink(_Model):
     address: str = Field("udpin:127.0.0.1:14550", min_length=1, description="udpin:/udpout:/tcp:HOST:PORT or a serial device")
     autopilot: Literal["ardupilot", "px4"] = "ardupilot"
     system_id: int = Field(255, ge=1, le=255, description="our MAVLink system id")
+    # The vehicle is configured, never learnt from whoever speaks first (a router in between is too).
+    vehicle_system_id: int = Field(1, ge=1, le=255, description="the vehicle's MAVLink system id (SYSID_THISMAV, MAV_SYS_ID)")
+    vehicle_component_id: int = Field(1, ge=1, le=255, description="its autopilot's component id")
+    signing_key: LaxPath | None = Field(None, description="MAVLink 2 signing key file (64 hex digits, mode 0600): "
+                                        "sign what we send, drop what is not signed with it")
+    max_velocity_mps: float = Field(3.0, gt=0.0, le=10.0, description="PX4: largest horizontal speed of a velocity setpoint sent")
+    odometry_max_speed_mps: float = Field(10.0, gt=0.0, le=40.0, description="odometry faster than this is implausible: a fault")
+    odometry_max_accel_mps2: float = Field(20.0, gt=0.0, le=100.0, json_schema_extra={"unit": "m/s^2"},
+                                          description="odometry whose velocity changes faster is implausible")
+    odometry_max_jump_m: float = Field(1.0, gt=0.0, le=20.0, description="odometry whose position jumps further is implausible")
     deadman_ms: float = Field(500.0, gt=0.0, le=3000.0, description="the vehicle's own timeout is longer")
     heartbeat_timeout_s: float = Field(1.5, ge=0.5, le=10.0, description="no HEARTBEAT this long: link lost")
     telemetry_hz: float = Field(30.0, ge=1.0, le=100.0, description="ATTITUDE and LOCAL_POSITION_NED rate asked for")
@@ -142,6 +152,15 @@ class MavlinkLink(_Model):
         if address.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
             _check_port(address)
         return address
+
+    @field_validator("signing_key")
+    @classmethod
+    def _readable_key(cls, path: Path | None) -> Path | None:
+        if path is not None:
+            from follower.links.mavlink.signing import read_key_file
+
+            read_key_file(path)  # ValueError naming what is wrong with the file (its mode above all)
+        return path
 
     @model_validator(mode="after")
     def _within_vehicle_limits(self) -> "MavlinkLink":

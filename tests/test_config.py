@@ -82,3 +82,23 @@ def test_cli_check_exits_2_with_one_line(tmp_path):
 def test_cli_check_accepts_a_good_file(capsys):
     assert main(["config", "check", str(ROOT / "configs" / "bebop.toml")]) == 0
     assert "ok" in capsys.readouterr().out
+
+
+def test_mavlink_vehicle_ids_and_signing_key(tmp_path):
+    link = parse_config({"link": {"kind": "mavlink"}}).link
+    assert (link.vehicle_system_id, link.vehicle_component_id, link.signing_key) == (1, 1, None)
+    key = tmp_path / "mavlink.key"
+    key.write_text("ab" * 32 + "\n")
+    key.chmod(0o644)
+    with pytest.raises(ConfigError) as exc:
+        parse_config({"link": {"kind": "mavlink", "signing_key": str(key)}}, "c.toml")
+    message = str(exc.value)
+    assert message == (f"c.toml: link.signing_key = '{key}': mode 0644 lets others read it; "
+                       f"it must be 0600 (chmod 600 {key})") and "\n" not in message
+    key.chmod(0o600)
+    assert parse_config({"link": {"kind": "mavlink", "signing_key": str(key)}}).link.signing_key == key
+    key.write_text("not a key\n")
+    with pytest.raises(ConfigError, match="64 hexadecimal digits"):
+        parse_config({"link": {"kind": "mavlink", "signing_key": str(key)}})
+    with pytest.raises(ConfigError, match="no such file .*follower mavlink keygen"):
+        parse_config({"link": {"kind": "mavlink", "signing_key": str(tmp_path / "missing")}})

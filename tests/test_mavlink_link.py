@@ -272,16 +272,19 @@ async def _until(predicate, timeout: float = 2.0) -> None:
         await asyncio.sleep(0.01)
 
 
-def test_udpin_answers_the_last_sender():
+def test_udpin_answers_the_vehicle_only_and_ignores_other_senders():
     async def main():
         got = Received()
         port = free_port(socket.SOCK_DGRAM)
-        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect,
+                                   peer_timeout=0.3)
         task = asyncio.ensure_future(transport.run())
         peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         peer.bind((LOCALHOST, 0))
         peer.settimeout(2.0)
         intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        intruder.bind((LOCALHOST, 0))
+        intruder.setblocking(False)
         try:
             await _until(lambda: transport.connected)
             assert not transport.write(b"nobody yet")  # no peer until the vehicle speaks
@@ -293,11 +296,28 @@ def test_udpin_answers_the_last_sender():
             assert got.chunks == [(b"junk", True), (b"valid hello", True)] and got.connects == 1
             assert transport.write(b"reply")
             assert peer.recvfrom(100)[0] == b"reply"
-            intruder.sendto(b"junk from elsewhere", (LOCALHOST, port))
-            await got.wait(3)
+            # A hijack flood: valid-looking frames from another port are dropped unread, replies stay.
+            for _ in range(50):
+                intruder.sendto(b"valid hijack", (LOCALHOST, port))
+                peer.sendto(b"valid vehicle", (LOCALHOST, port))
+            await got.wait(52)
+            await asyncio.sleep(0.05)
+            assert all(data == b"valid vehicle" for data, _ in got.chunks[2:]) and len(got.chunks) == 52
             assert transport.write(b"still to the vehicle")
             assert peer.recvfrom(100)[0] == b"still to the vehicle"
-            assert transport.counters()["write_drops"] == 2
+            with pytest.raises(BlockingIOError):
+                intruder.recv(100)
+            counters = transport.counters()
+            assert counters["spoofed"] == 50 and counters["write_drops"] == 2
+            assert counters["peer"] == f"{LOCALHOST}:{peer.getsockname()[1]}"
+            # The vehicle falls silent past peer_timeout: the next valid sender is the vehicle now.
+            await asyncio.sleep(0.4)
+            intruder.sendto(b"valid moved", (LOCALHOST, port))
+            await got.wait(53)
+            await _until(lambda: transport.counters()["peer_moves"] == 1)
+            assert transport.write(b"to the new address")
+            await asyncio.sleep(0.05)
+            assert intruder.recv(100) == b"to the new address"
         finally:
             transport.close()
             peer.close()
@@ -305,6 +325,33 @@ def test_udpin_answers_the_last_sender():
             await asyncio.wait_for(task, 2.0)
 
     asyncio.run(main())
+
+
+def test_udpin_on_a_taken_port_says_so_and_binds_once_it_is_free(caplog):
+    async def main():
+        got = Received()
+        taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        taken.bind((LOCALHOST, 0))
+        port = taken.getsockname()[1]
+        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        try:
+            await _until(lambda: transport.fault is not None)
+            assert transport.fault == f"MAVLink udpin:{LOCALHOST}:{port}: cannot bind: Address already in use"
+            await asyncio.sleep(0.6)  # a few tries (0.25 s, then 0.5 s): still one line in the journal
+            assert not task.done() and not transport.connected
+            taken.close()
+            await _until(lambda: transport.connected, timeout=3.0)
+            assert transport.fault is None and got.connects == 1
+        finally:
+            taken.close()
+            transport.close()
+            await asyncio.wait_for(task, 2.0)
+
+    with caplog.at_level("INFO", logger="follower.links.mavlink.transport"):
+        asyncio.run(main())
+    lines = [r for r in caplog.records if "cannot bind" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].exc_info is None and "retrying" in lines[0].getMessage()
 
 
 def test_udpout_sends_and_hears_replies():
@@ -611,7 +658,8 @@ def test_ardupilot_flight():
         assert abs(roll) < 1e-6 and abs(pitch) < 1e-6
         assert np.abs(truth["tilt"]).max() < 0.03  # level
 
-        # A flood of junk at the link's socket: odometry keeps flowing, replies still reach the vehicle.
+        # A flood of junk at the link's socket from another port: dropped unread, odometry keeps flowing,
+        # replies still reach the vehicle.
         real = Codec(1, 1).encode(mavlink.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))
         packets = flood_packets(10_000, real)
         flooder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -635,7 +683,7 @@ def test_ardupilot_flight():
         gaps = np.diff([began, *received_at, began + lasted])
         assert gaps.max() < SupervisorSection().odometry_max_age_ms / 1000.0, gaps
         assert len(received_at) > 0.5 * min(len(times_seen), 30 * lasted)
-        assert h.detail["codec"]["dropped"] >= 8_000, h.detail["codec"]
+        assert h.detail["transport"]["spoofed"] >= 8_000, h.detail["transport"]  # not the vehicle's address
         hovers = received(vehicle.truth(), "SET_ATTITUDE_TARGET")  # the dead-man's, while we were quiet
         await until(lambda: received(vehicle.truth(), "SET_ATTITUDE_TARGET") > hovers, 1.0, "our replies at the vehicle")
 
@@ -819,3 +867,105 @@ def test_a_step_that_times_out_says_what_the_vehicle_last_answered():
         v.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0.05 * k)
     assert seq.state == "failed" and "TEMPORARILY_REJECTED" in seq.message and "3 s" in seq.message
     assert 5 <= tries <= 7  # asked again every 0.5 s: a temporary refusal is worth retrying
+
+
+# -- forged odometry, bounded setpoints, the port taken (the link fed bytes directly) ----------------
+
+
+class _FixedClock:
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+
+def px4_in_offboard(**changes):
+    """A PX4 link (not run) that has heard a flying PX4 in OFFBOARD, and the vehicle's encoder."""
+    from follower.links.mavlink.link import MavlinkLink
+
+    clock = _FixedClock()
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{free_port(socket.SOCK_DGRAM)}", autopilot="px4",
+                              **changes), clock)
+    far = Codec(1, 1)
+    _, main, sub = mavlink_px4_offboard()
+    armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    custom = (main << 16) | (sub << 24)
+    link._on_bytes(far.encode(mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, armed, custom, mavlink.MAV_STATE_ACTIVE, 3)), True)
+    link._on_bytes(far.encode(mavlink.MAVLink_extended_sys_state_message(0, mavlink.MAV_LANDED_STATE_IN_AIR)), True)
+    link._on_bytes(far.encode(mavlink.MAVLink_attitude_message(1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)), True)
+    return link, far, clock
+
+
+def mavlink_px4_offboard():
+    from follower.links.mavlink.codec import mavutil
+
+    return mavutil.px4_map["OFFBOARD"]
+
+
+def local_position(far: Codec, ms: int, velocity, position=(0.0, 0.0, -1.2)) -> bytes:
+    return far.encode(mavlink.MAVLink_local_position_ned_message(ms, *position, *velocity))
+
+
+@pytest.mark.parametrize("forged", [1e30, 40.0])
+def test_forged_odometry_is_flagged_and_never_reaches_a_setpoint(forged):
+    link, far, clock = px4_in_offboard()
+    try:
+        for k in range(10):  # hovering, then flying north at 0.5 m/s
+            clock.t += 1 / 30
+            link._on_bytes(local_position(far, 1000 + 33 * k, (0.5 if k >= 5 else 0.0, 0.0, 0.0)), True)
+        assert link.health(clock.t).accepts_commands and link.latest().implausible is None
+        clock.t += 1 / 30
+        link._on_bytes(local_position(far, 1400, (forged, 0.0, 0.0)), True)
+        sample = link.latest()
+        assert sample.implausible and "beyond 10 m/s" in sample.implausible  # the supervisor's fault
+        sent = link.send([1.0, 0.0, 0.0, 0.0], clock.t)  # from the last plausible velocity: 0.5 + 1 * 0.5
+        assert sent["type"] == "SET_POSITION_TARGET_LOCAL_NED"
+        assert (sent["vx"], sent["vy"], sent["vz"]) == pytest.approx((1.0, 0.0, 0.0))
+        h = link.health(clock.t)
+        assert h.detail["implausible"] == 1 and "beyond" in h.detail["last_implausible"]
+    finally:
+        link.close()
+
+
+def test_every_px4_velocity_setpoint_is_bounded():
+    link, far, clock = px4_in_offboard(max_velocity_mps=3.0)
+    try:
+        for k in range(20):
+            clock.t += 1 / 30
+            link._on_bytes(local_position(far, 1000 + 33 * k, (2.9, 0.0, 0.0), (2.9 * k / 30, 0.0, -1.2)), True)
+        sent = link.send([1.0, 1.0, 4.0, 0.0], clock.t)  # (2.9 + 0.5, 0.5) north-west, climbing 4 m/s
+        assert math.hypot(sent["vx"], sent["vy"]) == pytest.approx(3.0) and sent["vz"] == -3.0
+        assert sent["vy"] < 0.0 < sent["vx"]  # the direction kept
+        assert link.hover(clock.t)["vx"] == 0.0
+        assert link.health(clock.t).detail["bounded"] == 1
+    finally:
+        link.close()
+
+
+def test_a_taken_link_port_is_a_clear_reason_and_the_link_keeps_trying():
+    from follower.links.mavlink.link import MavlinkLink
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind((LOCALHOST, 0))
+    port = taken.getsockname()[1]
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{port}"), _Clock())
+
+    async def main():
+        task = asyncio.ensure_future(link.run())
+        try:
+            await _until(lambda: "cannot bind" in link.health(time.monotonic()).reason)
+            h = link.health(time.monotonic())
+            assert h.connection.value == "connecting" and not task.done()
+            assert h.reason == f"MAVLink udpin:{LOCALHOST}:{port}: cannot bind: Address already in use"
+            taken.close()
+            await _until(lambda: link.health(time.monotonic()).reason == "no HEARTBEAT from the vehicle yet", 3.0)
+        finally:
+            link.close()
+            await asyncio.wait_for(task, 2.0)
+
+    try:
+        asyncio.run(main())
+    finally:
+        taken.close()

@@ -66,6 +66,9 @@ class TickRecord:
     sent_time: float  # when the command (or nothing) went out, on the daemon's clock
     gc_ms: float = 0.0  # time the garbage collector ran since the previous tick (it holds every thread)
     gc_generation: int | None = None  # the highest generation it collected then, None: it did not run
+    # The setpoint as the link encoded it for the vehicle (MAVLink: its message type and fields), None
+    # when nothing went out or the link does not say: what the vehicle was actually asked to do.
+    sent: dict | None = None
 
     def as_dict(self) -> dict:
         return self.__dict__.copy()
@@ -293,15 +296,16 @@ class Daemon:
         sample = self.link.latest()
         health = self.link_health = self.link.health(now)
         odo = sample.odometry if sample else None
+        implausible = sample.implausible if sample else None
         policy = self.policies[self.active]
 
         verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level) if frame else None
-        position = odo.position if odo else None
+        position = odo.position if odo and implausible is None else None
         outside = bool(position is not None and np.all(np.isfinite(position)) and fence_mod.outside_margin(position, self.fence))
 
         outputs, inference_ms, inference_cpu_ms, late_output = None, None, None, False
         inputs_usable = frame is not None and verdict is not None and not (verdict.black or verdict.corrupt)
-        inputs_usable = inputs_usable and odo is not None and odo.is_finite
+        inputs_usable = inputs_usable and odo is not None and odo.is_finite and implausible is None
         flying = self.supervisor.state in FLYING
         if flying and not self._was_flying:  # engaged afresh: what the policy remembers is from an earlier flight
             policy.reset()
@@ -315,6 +319,7 @@ class Daemon:
             TickInputs(
                 frame_time=frame.time if frame else None,
                 odometry_time=sample.time if sample else None,
+                odometry_implausible=implausible,
                 frame_black=bool(verdict and verdict.black),
                 frame_corrupt=bool(verdict and verdict.corrupt),
                 output_finite=finite,
@@ -324,7 +329,7 @@ class Daemon:
                 **link_faults(health),
             ),
         )
-        command = self._act(decision, outputs, odo, now)
+        command, sent = self._act(decision, outputs, odo, now)
         gc_ms, gc_generation = self._collector.take()
 
         record = TickRecord(
@@ -352,6 +357,7 @@ class Daemon:
             sent_time=self.clock.now(),
             gc_ms=gc_ms,
             gc_generation=gc_generation,
+            sent=sent if isinstance(sent, dict) else None,
         )
         self._account(record, decision, frame)
         return record
@@ -399,22 +405,21 @@ class Daemon:
 
         return report
 
-    def _act(self, decision: Decision, outputs: Outputs | None, odo, now: float) -> list[float] | None:
+    def _act(self, decision: Decision, outputs: Outputs | None, odo, now: float) -> tuple[list[float] | None, object]:
+        """(the fenced command, what the link says it sent: a dict where it says)."""
         if decision.output is Output.NOTHING:
-            return None
+            return None, None
         if decision.output is Output.LAND:
             # Asked once, on entering LANDING; then the vehicle lands itself (repeating the request
             # would fight a pilot who takes over during the landing).
             if any(tr.target is State.LANDING for tr in decision.transitions):
                 self.link.land(now)
-            return None
+            return None, None
         if decision.output is Output.POLICY and outputs is not None:
             velocity = odo.velocity_world[:2] if odo.velocity_world is not None else None
             u = fence_mod.clamp(outputs.control, odo.position, velocity, odo.yaw, self.fence)
-            self.link.send(u, now)
-            return u.tolist()
-        self.link.hover(now)
-        return [0.0, 0.0, 0.0, 0.0]
+            return u.tolist(), self.link.send(u, now)
+        return [0.0, 0.0, 0.0, 0.0], self.link.hover(now)
 
     def _account(self, record: TickRecord, decision: Decision, frame) -> None:
         self.stats.ticks += 1

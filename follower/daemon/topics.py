@@ -44,6 +44,8 @@ TICK_SCHEMA = {
         "raw": {**_NUMBERS, "description": "policy output (ax, ay, vz, wz)"},
         "pose": {**_NUMBERS, "description": "estimated head pose (x, y, z, theta), A1/A3"},
         "command": {**_NUMBERS, "description": "fenced command sent (ax, ay, vz, wz)"},
+        "sent": {"type": ["object", "null"],
+                 "description": "the setpoint as the link sent it to the vehicle (MAVLink: type and fields)"},
         "state": {"type": "string"},
         "output": {"type": "string"},
         "faults": {"type": "array", "items": {"type": "string"}},

@@ -5,6 +5,13 @@ for the telemetry we need (MAV_CMD_SET_MESSAGE_INTERVAL, repeated until it flows
 nothing unasked, and forgets after a reboot), and the steps of operator actions. Received messages
 update what we know of the vehicle; odometry comes from LOCAL_POSITION_NED and ATTITUDE.
 
+The vehicle is the configured system and component (vehicle_system_id, vehicle_component_id); with
+a signing key, every frame is signed and only frames signed with it count (codec). Odometry that no
+small quadrotor can fly (follower.core.plausibility) is published marked implausible, for the
+supervisor's fault, and never enters the vehicle state our setpoints are built from. Every setpoint
+is bounded once more on its way out (PX4: speed within max_velocity_mps; ArduPilot's tilt and thrust
+are bounded where they are built), and send() and hover() return what went out, for the flight log.
+
 Movement setpoints are only sent while the vehicle is in our mode, armed and airborne: a pilot who
 switches mode takes the vehicle from us at once, and we never ask for our mode back on our own.
 
@@ -21,10 +28,12 @@ import asyncio
 import logging
 import math
 import threading
+import time
 
 import numpy as np
 
 from follower.core.io import VEHICLE_ACTIONS, Connection, LinkHealth, OdometrySample
+from follower.core.plausibility import OdometryCheck, OdometryLimits
 from follower.links.mavlink import frames
 from follower.links.mavlink.autopilots import (
     FLAVOURS,
@@ -35,7 +44,8 @@ from follower.links.mavlink.autopilots import (
     command_name,
     result_name,
 )
-from follower.links.mavlink.codec import Codec, mavlink, mavutil
+from follower.links.mavlink.codec import Codec, mavlink, mavutil, signing_timestamp
+from follower.links.mavlink.signing import read_key_file
 from follower.links.mavlink.timesync import VehicleTime
 from follower.links.mavlink.transport import open_transport, parse_address
 
@@ -52,12 +62,18 @@ HEARTBEAT_MAVLINK_VERSION = 3  # HEARTBEAT.mavlink_version: 3 for MAVLink 1.0 an
 class MavlinkLink:
     def __init__(self, config, clock):
         """`config` as follower.config.MavlinkLink (duck-typed); `clock.now()` in seconds.
-        A malformed address raises ValueError here."""
+        A malformed address or signing key file raises ValueError here."""
         self.config = config
         self.clock = clock
         self.address = parse_address(config.address)
-        self._transport = open_transport(self.address, self._on_bytes, self._on_connect)
-        self._codec = Codec(config.system_id)
+        key = read_key_file(config.signing_key) if config.signing_key is not None else None
+        self._codec = Codec(config.system_id, vehicle=(config.vehicle_system_id, config.vehicle_component_id),
+                            key=key, timestamp=signing_timestamp(time.time()))
+        self._transport = open_transport(self.address, self._on_bytes, self._on_connect,
+                                         peer_timeout=config.heartbeat_timeout_s)
+        self._odometry_check = OdometryCheck(OdometryLimits(
+            config.odometry_max_speed_mps, config.odometry_max_accel_mps2, config.odometry_max_jump_m))
+        self._implausible: str | None = None  # why the last implausible odometry was refused
         self._lock = threading.RLock()
         self._vehicle = VehicleState()
         self._autopilot: Autopilot | None = None
@@ -80,7 +96,8 @@ class MavlinkLink:
         self._seen: dict[int, float] = {}
         self._requested: dict[int, float] = {}
         self._last_ack: dict | None = None
-        counters = ("suppressed", "hover_suppressed", "nonfinite", "reordered", "deadman_hovers", "deadman_engaged")
+        counters = ("suppressed", "hover_suppressed", "nonfinite", "reordered", "implausible", "bounded",
+                    "deadman_hovers", "deadman_engaged")
         self._counts = dict.fromkeys(counters, 0)
         self._deadman_on = False
         self._closing = threading.Event()
@@ -129,29 +146,31 @@ class MavlinkLink:
                     "deadman": self._deadman_on,
                     "streams": {mavlink.mavlink_map[i].msgname: i in self._seen for i in self._streams},
                     "time_reboots": self._time.reboots,
+                    "last_implausible": self._implausible,
                     **self._counts,
                     "codec": self._codec.counters(),
                     "transport": self._transport.counters(),
                 },
             )
 
-    def send(self, command, now: float) -> None:
+    def send(self, command, now: float) -> dict | None:
+        """The setpoint that went out (its MAVLink fields), or None when none did."""
         with self._lock:
             if self._refusal(now) is not None:
                 self._counts["suppressed"] += 1
-                return
+                return None
             u = np.asarray(command, dtype=np.float64).reshape(4)
             if not np.all(np.isfinite(u)):
                 self._counts["nonfinite"] += 1
                 u = np.zeros(4)
-            self._send_setpoint(self._autopilot.setpoint(u, self._vehicle, now), now)
+            return self._send_setpoint(self._autopilot.setpoint(u, self._vehicle, now), now)
 
-    def hover(self, now: float) -> None:
+    def hover(self, now: float) -> dict | None:
         with self._lock:
             if not self._ours_and_armed() or (self._sequence and self._sequence.streaming):
                 self._counts["hover_suppressed"] += 1
-                return
-            self._send_setpoint(self._autopilot.hover(self._vehicle, now), now)
+                return None
+            return self._send_setpoint(self._autopilot.hover(self._vehicle, now), now)
 
     def land(self, now: float) -> None:
         """Start landing unless it is under way, done, or the pilot has since taken the vehicle back."""
@@ -231,7 +250,7 @@ class MavlinkLink:
         """Why our movement commands would not act now; None when they would."""
         connection = self._connection(now)
         if connection is Connection.CONNECTING:
-            return "no HEARTBEAT from the vehicle yet"
+            return self._transport.fault or "no HEARTBEAT from the vehicle yet"
         if connection is Connection.LOST:
             return f"no HEARTBEAT for {now - self._heartbeat:.1f} s"
         if self._unfit:
@@ -327,10 +346,18 @@ class MavlinkLink:
         if self._latest is not None and measured < self._latest.time:
             self._counts["reordered"] += 1  # an older estimate overtaken by a newer one: keep the newer
             return
-        v.position, v.velocity = position, velocity
+        implausible = self._odometry_check.check(measured, frames.ned_to_enu(position), frames.ned_to_enu(velocity))
+        if implausible is None:
+            v.position, v.velocity = position, velocity
+        else:  # published for the supervisor's fault; our setpoints keep the last plausible estimate
+            self._counts["implausible"] += 1
+            self._implausible = implausible
+            if self._counts["implausible"] == 1 or self._counts["implausible"] % 1000 == 0:
+                log.warning("implausible odometry (%d so far): %s", self._counts["implausible"], implausible)
         if v.yaw is not None:
             odometry = frames.odometry_from_ned(position, velocity, v.yaw)
-            self._latest = OdometrySample(odometry, time=measured, received=now, landed=v.landed)
+            self._latest = OdometrySample(odometry, time=measured, received=now, landed=v.landed,
+                                          implausible=implausible)
 
     def _on_extended_sys_state(self, m, now: float) -> None:
         self._vehicle.landed_state = m.landed_state
@@ -357,12 +384,39 @@ class MavlinkLink:
     def _write(self, message) -> None:
         self._transport.write(self._codec.encode(message))
 
-    def _send_setpoint(self, message, now: float) -> None:
+    def _send_setpoint(self, message, now: float) -> dict | None:
+        message = self._bounded(message)
         if message is None:  # the autopilot cannot build one yet (e.g. no attitude known)
             self._counts["suppressed"] += 1
-            return
+            return None
         self._write(message)
         self._last_setpoint = now
+        return sent_fields(message)
+
+    def _bounded(self, message):
+        """`message` within the limits every setpoint we send keeps, whoever built it; None if it cannot be."""
+        if message is None:
+            return None
+        if message.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            limit = self.config.max_velocity_mps
+            v = np.array([message.vx, message.vy, message.vz], dtype=np.float64)
+            if not np.all(np.isfinite(v)) or not math.isfinite(message.yaw_rate):
+                self._counts["bounded"] += 1
+                message.vx = message.vy = message.vz = message.yaw_rate = 0.0  # hover
+                return message
+            speed = math.hypot(v[0], v[1])
+            if speed > limit or abs(v[2]) > limit:
+                self._counts["bounded"] += 1
+                scale = min(1.0, limit / speed) if speed > 0.0 else 1.0
+                message.vx, message.vy = float(v[0] * scale), float(v[1] * scale)
+                message.vz = float(np.clip(v[2], -limit, limit))
+            return message
+        if message.get_type() == "SET_ATTITUDE_TARGET":
+            values = [*message.q, message.thrust]
+            if not all(math.isfinite(x) for x in values) or not 0.0 <= message.thrust <= 1.0:
+                self._counts["bounded"] += 1
+                return None  # built bounded (max_tilt_deg, thrust in [0, 1]): anything else is a bug
+        return message
 
     def _periodic(self, now: float) -> None:
         with self._lock:
@@ -372,7 +426,7 @@ class MavlinkLink:
                     mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE,
                     HEARTBEAT_MAVLINK_VERSION,
                 ))  # fmt: skip
-            if self._codec.vehicle is not None:
+            if self._heartbeat is not None:
                 self._request_streams(now)
             if self._sequence and self._sequence.running:
                 self._step_sequence(now)
@@ -413,7 +467,7 @@ class MavlinkLink:
                 streaming = self._sequence is not None and self._sequence.streaming
                 engaged = quiet and not streaming and self._ours_and_armed()
                 if engaged:
-                    message = self._autopilot.hover(self._vehicle, now)
+                    message = self._bounded(self._autopilot.hover(self._vehicle, now))
                     if message is not None:
                         self._write(message)
                         self._counts["deadman_hovers"] += 1
@@ -423,3 +477,12 @@ class MavlinkLink:
                         log.warning("dead-man: hovering (%s)", f"no setpoint for {quiet_ms:.0f} ms"
                                     if math.isfinite(quiet_ms) else "no setpoint yet in our mode")
                 self._deadman_on = engaged
+
+
+def sent_fields(message) -> dict:
+    """A setpoint message as the flight log records it: its type and fields (numbers as floats)."""
+    fields = {"type": message.get_type()}
+    for name in message.get_fieldnames():
+        value = getattr(message, name)
+        fields[name] = [float(x) for x in value] if isinstance(value, (list, tuple)) else value
+    return fields
