@@ -817,3 +817,40 @@ def test_mavsdk_connects_reads_telemetry_arms_and_flies_both_vehicles_in_offboar
                 peer.kill()
                 peer.wait(5)
             assert vehicle.stop() == 0
+
+
+# -- signing ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", [SimArduCopter, SimPX4])
+def test_signing_setup_then_only_signed_frames_act(cls):
+    from follower.links.mavlink.codec import Codec
+
+    bench = Bench(cls)
+    try:
+        key = bytes(range(1, 33))
+        ours = Codec(255, 190, key=key, timestamp=1_000_000)  # the companion's signing codec
+        bench.send(bench.mav.setup_signing_encode(1, 1, list(key), 1_000_000))
+        assert bench.vehicle.signing
+        bench.run(1.1)
+        sent = [m for _, m in bench.inbox]
+        assert sent and all(m.get_msgbuf()[2] & mavlink.MAVLINK_IFLAG_SIGNED for m in sent)  # all signed now
+        heard = ours.feed(b"".join(m.get_msgbuf() for m in sent), datagram=True)
+        assert [m.get_type() for m in heard] == [m.get_type() for m in sent]  # ... with our key
+        # An unsigned (or wrongly signed) arm changes nothing; a signed one arms.
+        arm = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        for frame in (bench.pack(arm), Codec(255, 190, key=bytes(32), timestamp=2_000_000).encode(arm)):
+            bench.vehicle.receive(frame, bench.t)
+        bench.run(0.05)
+        assert not bench.vehicle.armed and bench.vehicle.unsigned == 2
+        assert bench.vehicle.received["COMMAND_LONG"] == 0
+        # Nor can an unsigned SETUP_SIGNING take the key away.
+        bench.send(bench.mav.setup_signing_encode(1, 1, [0] * 32, 0))
+        assert bench.vehicle.signing
+        bench.vehicle.receive(ours.encode(arm), bench.t)
+        bench.run(0.05)
+        assert bench.vehicle.armed
+        bench.vehicle.receive(ours.encode(bench.mav.setup_signing_encode(1, 1, [0] * 32, 0)), bench.t)
+        assert not bench.vehicle.signing  # the key holder may switch it off
+    finally:
+        bench.close()

@@ -5,6 +5,10 @@
 `outgoing(now)` returns the datagrams due (heartbeat, requested streams, acknowledgements), so a test
 can drive it with plain numbers. `run()` is the thin asyncio shell around it on a loopback UDP socket.
 
+Signing, as the autopilots do it: SETUP_SIGNING addressed to us installs its key (all zeros: signing
+off). From then on everything we send is signed, and only frames signed with the key are acted on;
+others are counted (`unsigned`). A vehicle with a key takes a new SETUP_SIGNING only signed with it.
+
 The codec is pymavlink's generated MAVLink object, used directly: independent of the companion-side
 adapter in follower.links.mavlink, so the two sides of the wire check each other.
 
@@ -16,6 +20,8 @@ origin (the "EKF origin") is the world origin; GLOBAL_POSITION_INT places it at 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import hmac
 import ipaddress
 import logging
 import math
@@ -173,6 +179,18 @@ class Param:
     type: int  # MAV_PARAM_TYPE_*
 
 
+class _Parser(mavlink.MAVLink):
+    """pymavlink's parser, with the signature checked before a stream's timestamp is recorded, as the
+    autopilots' C library does (pymavlink records it first, so one forged frame with a far-future
+    timestamp would make every genuine frame after it look replayed)."""
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
+        expected = hashlib.sha256(self.signing.secret_key + msgbuf[:-6]).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            return False
+        return super().check_signature(msgbuf, srcSystem, srcComponent)
+
+
 # -- the loops an autopilot closes around the world's drone --------------------------------------
 
 
@@ -264,6 +282,7 @@ class MavlinkVehicle:
         self.acks: deque = deque(maxlen=32)
         self.statustexts: deque = deque(maxlen=16)
         self.param_misses: Counter = Counter()
+        self.unsigned = 0  # frames dropped because signing is on and they were not signed with its key
         self.setpoint: dict | None = None  # the last setpoint message, as received
         self.setpoint_time: float | None = None
         self.odometry_fault: dict | None = None  # see inject(): mode, until, and the frozen messages
@@ -276,6 +295,7 @@ class MavlinkVehicle:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
+            "SETUP_SIGNING": self._on_setup_signing,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
             "SET_ATTITUDE_TARGET": self._on_setpoint,
         }
@@ -465,8 +485,9 @@ class MavlinkVehicle:
 
     def receive(self, datagram: bytes, now: float) -> None:
         """Decode one datagram and act on every message in it; bad bytes are dropped and counted."""
-        parser = mavlink.MAVLink(None)  # one per datagram: a truncated message cannot swallow the next
+        parser = _Parser(None)  # one per datagram: a truncated message cannot swallow the next
         parser.robust_parsing = True
+        parser.signing = self.mav.signing  # one signing state (key, stream timestamps) for the link
         try:
             messages = parser.parse_buffer(datagram) or []
         except Exception:  # pymavlink may raise on odd input despite robust parsing
@@ -477,7 +498,10 @@ class MavlinkVehicle:
         for msg in messages:
             kind = msg.get_type()
             if kind == "BAD_DATA":
-                self.malformed += 1
+                if self.signing and "signature" in getattr(msg, "reason", ""):
+                    self.unsigned += 1
+                else:
+                    self.malformed += 1
                 continue
             self.received[kind] += 1
             handler = self.handlers.get(kind)
@@ -491,6 +515,24 @@ class MavlinkVehicle:
             except Exception:  # our bug: say so, and keep serving
                 self.rejected += 1
                 log.exception("%s from %s dropped", kind, msg.get_srcSystem())
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    def _on_setup_signing(self, msg, now: float) -> None:
+        if msg.target_system != SYSTEM_ID or msg.target_component not in (0, COMPONENT_ID):
+            return
+        key = bytes(msg.secret_key)
+        signing = self.mav.signing
+        if not any(key):
+            signing.secret_key, signing.sign_outgoing = None, False
+            log.info("signing off")
+            return
+        signing.secret_key, signing.sign_outgoing = key, True
+        signing.timestamp = max(signing.timestamp, int(msg.initial_timestamp))
+        signing.stream_timestamps.clear()
+        log.info("signing on")
 
     def update(self, now: float) -> None:
         """Run the autopilot up to `now`: land detection, automatic disarm, the modes' loops."""
