@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "follower.commands.demo",
     "follower.commands.replay",
     "follower.commands.console",
+    "follower.commands.mavlink",
     "follower.commands.data",
     "follower.commands.sim",
     "follower.commands.learn",

@@ -463,10 +463,11 @@ class SimVehicle:
     """A simulated vehicle (world, protocol, side channel) on its own thread and event loop, so that a
     test can block the link's loop while the vehicle flies on and records what reaches it."""
 
-    def __init__(self, protocol_cls, listen: str, *, start=(0.0, 0.0, 0.0, 0.7), seed: int = 0):
+    def __init__(self, protocol_cls, listen: str, *, start=(0.0, 0.0, 0.0, 0.7), seed: int = 0, **options):
         from follower.sim.vehicles.world import TruthClient
 
         self.protocol_cls, self.listen, self.start, self.seed = protocol_cls, listen, start, seed
+        self.options = options  # for the protocol (e.g. signing_key)
         self.endpoint = f"tcp://{LOCALHOST}:{free_port(socket.SOCK_STREAM)}"
         self.client = TruthClient(self.endpoint, timeout=2.0)
         self._ready = threading.Event()
@@ -501,7 +502,7 @@ class SimVehicle:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         params = getattr(self.protocol_cls, "drone_params", DroneParams())  # the airframe the autopilot flies
         world = VehicleWorld(self.seed, start=self.start, params=params)
-        protocol = self.protocol_cls(world, self.listen)
+        protocol = self.protocol_cls(world, self.listen, **self.options)
         serving = (world.run(), protocol.run(), serve_truth(self.endpoint, world, protocol))
         tasks = [asyncio.ensure_future(c) for c in serving]
         self._ready.set()  # the protocol bound its socket when constructed

@@ -28,6 +28,7 @@ import math
 import os
 import socket
 import struct
+import time
 from collections import Counter, deque
 from dataclasses import dataclass
 
@@ -80,6 +81,7 @@ POSITION_MESSAGES = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_
 ODOMETRY_FAULT_MODES = ("stop", "freeze")
 ODOMETRY_MESSAGES = (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
 MAX_FAULT_S = 30.0
+SIGNING_EPOCH = 1420070400  # 2015-01-01 UTC: signing timestamps count 10 us from here
 
 
 # -- addresses ------------------------------------------------------------------------------------
@@ -237,7 +239,8 @@ class MavlinkVehicle:
     UNKNOWN_MESSAGE_RESULT: int
     SET_MODE_ACK_COMMAND: int
 
-    def __init__(self, world, listen: str, *, ekf_origin_delay: float = 0.0, params: dict | None = None):
+    def __init__(self, world, listen: str, *, ekf_origin_delay: float = 0.0, params: dict | None = None,
+                 signing_key: bytes | None = None):
         self.world = world
         self.address = parse_address(listen)
         if not (math.isfinite(ekf_origin_delay) and ekf_origin_delay >= 0.0):
@@ -249,6 +252,11 @@ class MavlinkVehicle:
                 raise ValueError(f"{self.NAME} has no simulated parameter {name!r} (known: {', '.join(self.params)})")
             self.params[name].value = float(value)
         self.mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        if signing_key is not None:  # as if installed by SETUP_SIGNING before this run (autopilots keep it)
+            if len(signing_key) != 32:
+                raise ValueError(f"a signing key has 32 bytes, not {len(signing_key)}")
+            self.mav.signing.secret_key, self.mav.signing.sign_outgoing = bytes(signing_key), True
+            self.mav.signing.timestamp = int((time.time() - SIGNING_EPOCH) * 100_000)  # 10 us since 2015
         # Bound now, so a bad or busy address fails at construction; run() serves it.
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -856,6 +864,8 @@ class MavlinkVehicle:
             "acks": list(self.acks),
             "malformed": self.malformed,
             "rejected": self.rejected,
+            "signing": self.signing,
+            "unsigned": self.unsigned,
             "setpoint": self.setpoint,
             "setpoint_time": self.setpoint_time,
             "streams": {str(m): round(1.0 / i, 3) for m, i in self.intervals.items()},
