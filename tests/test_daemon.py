@@ -217,3 +217,56 @@ def test_a_garbage_collection_shows_in_the_next_tick_record(renderer):
     assert any(r.gc_generation is not None and r.gc_generation >= 1 and r.gc_ms > 0.0 for r in around)
     assert all(r.gc_ms == 0.0 for r in records if r.gc_generation is None)
     assert daemon._collector._callback not in gc.callbacks  # removed when the flight ended
+
+
+class ForgedOdometryLink:
+    """The simulated link, its odometry forged to 40 m/s between two times and judged by
+    follower.core.plausibility as the MAVLink link judges its own; send() and hover() say what went out."""
+
+    def __init__(self, inner, start: float, end: float):
+        from follower.core.plausibility import OdometryCheck
+
+        self.inner, self.start, self.end = inner, start, end
+        self.check = OdometryCheck()
+        self.outgoing: list[dict] = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def latest(self):
+        import dataclasses
+
+        sample = self.inner.latest()
+        if sample is None:
+            return None
+        odometry = sample.odometry
+        if self.start <= sample.received < self.end:
+            odometry = dataclasses.replace(odometry, vx=40.0, vy=0.0, velocity_world=(40.0, 0.0, 0.0))
+        verdict = self.check.check(sample.time, odometry.position, odometry.velocity_world)
+        return dataclasses.replace(sample, odometry=odometry, implausible=verdict)
+
+    def send(self, command, now: float) -> dict:
+        self.inner.send(command, now)
+        self.outgoing.append({"type": "sim", "command": [float(v) for v in command]})
+        return self.outgoing[-1]
+
+    def hover(self, now: float) -> dict:
+        return self.send(np.zeros(4), now)
+
+
+def test_implausible_odometry_holds_within_one_tick_and_the_log_has_what_was_sent(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    start = clock.now() + 2.0
+    daemon.link = forged = ForgedOdometryLink(link, start, start + 0.2)
+    asyncio.run(fly(daemon, clock, 3.5, [(0.5, lambda: daemon.request("engage"))]))
+    forged_ticks = [r for r in records if start + 1 / 30 <= r.time < start + 0.2]
+    assert forged_ticks and all(
+        r.state == "hold" and r.output == "hover" and r.raw is None and "odometry_implausible" in r.faults
+        and "40 m/s beyond 10" in r.reason for r in forged_ticks)
+    faulted = [r for r in records if "odometry_implausible" in r.faults]
+    assert faulted[0].time < start + 1 / 30 + 1e-9  # the first tick that sees the forged odometry hovers
+    assert all(r.output == "hover" and r.raw is None for r in faulted)  # nothing computed from it
+    assert any(r.state == "engaged" for r in records if r.time > start + 1.0)  # back once the odometry is
+    flown = [r for r in records if r.command is not None]
+    assert [r.sent for r in flown] == forged.outgoing[: len(flown)]  # the log has what the link sent
+    assert all(r.sent is None for r in records if r.command is None)
