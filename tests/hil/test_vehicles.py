@@ -198,9 +198,12 @@ def test_a_flood_of_malformed_packets_at_the_daemon_leaves_the_tick_and_the_flig
     assert rate > 27.0, f"the tick ran at {rate:.1f} Hz during the flood"
     assert after["deadline_misses"] - before["deadline_misses"] <= 3
     assert after["state"] == "engaged" and after["link"]["connection"] == "connected"
-    codec = after["link"]["codec"]
-    dropped = codec["malformed_frames"] if protocol == "bebop" else codec["dropped"]
-    assert dropped >= 500, f"the link's codec counted too little dropped: {codec}"
+    if protocol == "bebop":
+        codec = after["link"]["codec"]
+        assert codec["malformed_frames"] >= 500, f"the link's codec counted too little dropped: {codec}"
+    else:  # not from the vehicle's address: dropped unread, before the codec
+        transport = after["link"]["transport"]
+        assert transport["spoofed"] >= 500, f"the link counted too little spoofed: {transport}"
 
 
 def console_garbage(count: int, seed: int = 1) -> list[bytes]:
