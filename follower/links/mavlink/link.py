@@ -252,7 +252,8 @@ class MavlinkLink:
         if connection is Connection.CONNECTING:
             return self._transport.fault or "no HEARTBEAT from the vehicle yet"
         if connection is Connection.LOST:
-            return f"no HEARTBEAT for {now - self._heartbeat:.1f} s"
+            fault = self._transport.fault  # a serial device gone, a TCP peer refusing: say so
+            return f"no HEARTBEAT for {now - self._heartbeat:.1f} s" + (f" ({fault})" if fault else "")
         if self._unfit:
             return self._unfit
         v, ours = self._vehicle, self._autopilot.our_mode
