@@ -970,3 +970,18 @@ def test_a_taken_link_port_is_a_clear_reason_and_the_link_keeps_trying():
         asyncio.run(main())
     finally:
         taken.close()
+
+
+def test_an_implausible_sample_from_the_future_does_not_hold_back_the_genuine_ones():
+    link, far, clock = px4_in_offboard()
+    try:
+        for k in range(5):
+            clock.t += 1 / 30
+            link._on_bytes(local_position(far, 1000 + 33 * k, (0.0, 0.0, 0.0)), True)
+        link._on_bytes(local_position(far, 1170, (40.0, 0.0, 0.0)), True)  # implausible, and newer
+        assert link.latest().implausible
+        clock.t += 1 / 30
+        link._on_bytes(local_position(far, 1166, (0.0, 0.0, 0.0)), True)  # genuine, measured just before it
+        assert link.latest().implausible is None and link.health(clock.t).detail["reordered"] == 0
+    finally:
+        link.close()

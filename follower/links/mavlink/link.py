@@ -74,6 +74,7 @@ class MavlinkLink:
         self._odometry_check = OdometryCheck(OdometryLimits(
             config.odometry_max_speed_mps, config.odometry_max_accel_mps2, config.odometry_max_jump_m))
         self._implausible: str | None = None  # why the last implausible odometry was refused
+        self._plausible_time = -math.inf  # measurement time of the newest plausible LOCAL_POSITION_NED
         self._lock = threading.RLock()
         self._vehicle = VehicleState()
         self._autopilot: Autopilot | None = None
@@ -344,12 +345,13 @@ class MavlinkLink:
             return
         v = self._vehicle
         measured = self._time.to_clock(m.time_boot_ms, now)
-        if self._latest is not None and measured < self._latest.time:
+        if measured < self._plausible_time:
             self._counts["reordered"] += 1  # an older estimate overtaken by a newer one: keep the newer
             return
         implausible = self._odometry_check.check(measured, frames.ned_to_enu(position), frames.ned_to_enu(velocity))
         if implausible is None:
             v.position, v.velocity = position, velocity
+            self._plausible_time = measured  # (an implausible sample's time, maybe forged, orders nothing)
         else:  # published for the supervisor's fault; our setpoints keep the last plausible estimate
             self._counts["implausible"] += 1
             self._implausible = implausible
