@@ -377,16 +377,19 @@ async def _until(predicate, timeout: float = 2.0) -> None:
         await asyncio.sleep(0.01)
 
 
-def test_udpin_answers_the_last_sender():
+def test_udpin_answers_the_vehicle_only_and_ignores_other_senders():
     async def main():
         got = Received()
         port = free_port(socket.SOCK_DGRAM)
-        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect,
+                                   peer_timeout=0.3)
         task = asyncio.ensure_future(transport.run())
         peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         peer.bind((LOCALHOST, 0))
         peer.settimeout(2.0)
         intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        intruder.bind((LOCALHOST, 0))
+        intruder.setblocking(False)
         try:
             await _until(lambda: transport.connected)
             assert not transport.write(b"nobody yet")  # no peer until the vehicle speaks
@@ -398,11 +401,28 @@ def test_udpin_answers_the_last_sender():
             assert got.chunks == [(b"junk", True), (b"valid hello", True)] and got.connects == 1
             assert transport.write(b"reply")
             assert peer.recvfrom(100)[0] == b"reply"
-            intruder.sendto(b"junk from elsewhere", (LOCALHOST, port))
-            await got.wait(3)
+            # A hijack flood: valid-looking frames from another port are dropped unread, replies stay.
+            for _ in range(50):
+                intruder.sendto(b"valid hijack", (LOCALHOST, port))
+                peer.sendto(b"valid vehicle", (LOCALHOST, port))
+            await got.wait(52)
+            await asyncio.sleep(0.05)
+            assert all(data == b"valid vehicle" for data, _ in got.chunks[2:]) and len(got.chunks) == 52
             assert transport.write(b"still to the vehicle")
             assert peer.recvfrom(100)[0] == b"still to the vehicle"
-            assert transport.counters()["write_drops"] == 2
+            with pytest.raises(BlockingIOError):
+                intruder.recv(100)
+            counters = transport.counters()
+            assert counters["spoofed"] == 50 and counters["write_drops"] == 2
+            assert counters["peer"] == f"{LOCALHOST}:{peer.getsockname()[1]}"
+            # The vehicle falls silent past peer_timeout: the next valid sender is the vehicle now.
+            await asyncio.sleep(0.4)
+            intruder.sendto(b"valid moved", (LOCALHOST, port))
+            await got.wait(53)
+            await _until(lambda: transport.counters()["peer_moves"] == 1)
+            assert transport.write(b"to the new address")
+            await asyncio.sleep(0.05)
+            assert intruder.recv(100) == b"to the new address"
         finally:
             transport.close()
             peer.close()
@@ -410,6 +430,33 @@ def test_udpin_answers_the_last_sender():
             await asyncio.wait_for(task, 2.0)
 
     asyncio.run(main())
+
+
+def test_udpin_on_a_taken_port_says_so_and_binds_once_it_is_free(caplog):
+    async def main():
+        got = Received()
+        taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        taken.bind((LOCALHOST, 0))
+        port = taken.getsockname()[1]
+        transport = open_transport(parse_address(f"udpin:{LOCALHOST}:{port}"), got.on_bytes, got.on_connect)
+        task = asyncio.ensure_future(transport.run())
+        try:
+            await _until(lambda: transport.fault is not None)
+            assert transport.fault == f"MAVLink udpin:{LOCALHOST}:{port}: cannot bind: Address already in use"
+            await asyncio.sleep(0.6)  # a few tries (0.25 s, then 0.5 s): still one line in the journal
+            assert not task.done() and not transport.connected
+            taken.close()
+            await _until(lambda: transport.connected, timeout=3.0)
+            assert transport.fault is None and got.connects == 1
+        finally:
+            taken.close()
+            transport.close()
+            await asyncio.wait_for(task, 2.0)
+
+    with caplog.at_level("INFO", logger="follower.links.mavlink.transport"):
+        asyncio.run(main())
+    lines = [r for r in caplog.records if "cannot bind" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].exc_info is None and "retrying" in lines[0].getMessage()
 
 
 def test_udpout_sends_and_hears_replies():
@@ -525,7 +572,7 @@ class SimVehicle:
         from follower.sim.vehicles.world import TruthClient
 
         self.protocol_cls, self.listen, self.start, self.seed = protocol_cls, listen, start, seed
-        self.options = options
+        self.options = options  # for the protocol (e.g. signing_key)
         self.endpoint = f"tcp://{LOCALHOST}:{free_port(socket.SOCK_STREAM)}"
         self.client = TruthClient(self.endpoint, timeout=2.0)
         self._ready = threading.Event()
@@ -718,7 +765,8 @@ def test_ardupilot_flight():
         assert abs(roll) < 1e-6 and abs(pitch) < 1e-6
         assert np.abs(truth["tilt"]).max() < 0.03  # level
 
-        # A flood of junk at the link's socket: odometry keeps flowing, replies still reach the vehicle.
+        # A flood of junk at the link's socket from another port: dropped unread, odometry keeps flowing,
+        # replies still reach the vehicle.
         real = Codec(1, 1).encode(mavlink.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))
         packets = flood_packets(10_000, real)
         flooder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -742,7 +790,7 @@ def test_ardupilot_flight():
         gaps = np.diff([began, *received_at, began + lasted])
         assert gaps.max() < SupervisorSection().odometry_max_age_ms / 1000.0, gaps
         assert len(received_at) > 0.5 * min(len(times_seen), 30 * lasted)
-        assert h.detail["codec"]["dropped"] >= 8_000, h.detail["codec"]
+        assert h.detail["transport"]["spoofed"] >= 8_000, h.detail["transport"]  # not the vehicle's address
         hovers = received(vehicle.truth(), "SET_ATTITUDE_TARGET")  # the dead-man's, while we were quiet
         await until(lambda: received(vehicle.truth(), "SET_ATTITUDE_TARGET") > hovers, 1.0, "our replies at the vehicle")
 
@@ -1058,3 +1106,120 @@ def test_ten_px4_takeoffs_from_boot_report_done_only_when_airborne():
         with SimVehicle(SimPX4, f"udpin:{LOCALHOST}:{port}", seed=boot) as vehicle:
             asyncio.run(main(vehicle))
     assert len(heights) == 10
+# -- forged odometry, bounded setpoints, the port taken (the link fed bytes directly) ----------------
+
+
+class _FixedClock:
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+
+def px4_in_offboard(**changes):
+    """A PX4 link (not run) that has heard a flying PX4 in OFFBOARD, and the vehicle's encoder."""
+    from follower.links.mavlink.link import MavlinkLink
+
+    clock = _FixedClock()
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{free_port(socket.SOCK_DGRAM)}", autopilot="px4",
+                              **changes), clock)
+    far = Codec(1, 1)
+    _, main, sub = mavlink_px4_offboard()
+    armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    custom = (main << 16) | (sub << 24)
+    link._on_bytes(far.encode(mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, armed, custom, mavlink.MAV_STATE_ACTIVE, 3)), True)
+    link._on_bytes(far.encode(mavlink.MAVLink_extended_sys_state_message(0, mavlink.MAV_LANDED_STATE_IN_AIR)), True)
+    link._on_bytes(far.encode(mavlink.MAVLink_attitude_message(1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)), True)
+    return link, far, clock
+
+
+def mavlink_px4_offboard():
+    from follower.links.mavlink.codec import mavutil
+
+    return mavutil.px4_map["OFFBOARD"]
+
+
+def local_position(far: Codec, ms: int, velocity, position=(0.0, 0.0, -1.2)) -> bytes:
+    return far.encode(mavlink.MAVLink_local_position_ned_message(ms, *position, *velocity))
+
+
+@pytest.mark.parametrize("forged", [1e30, 40.0])
+def test_forged_odometry_is_flagged_and_never_reaches_a_setpoint(forged):
+    link, far, clock = px4_in_offboard()
+    try:
+        for k in range(10):  # hovering, then flying north at 0.5 m/s
+            clock.t += 1 / 30
+            link._on_bytes(local_position(far, 1000 + 33 * k, (0.5 if k >= 5 else 0.0, 0.0, 0.0)), True)
+        assert link.health(clock.t).accepts_commands and link.latest().implausible is None
+        clock.t += 1 / 30
+        link._on_bytes(local_position(far, 1400, (forged, 0.0, 0.0)), True)
+        sample = link.latest()
+        assert sample.implausible and "beyond 10 m/s" in sample.implausible  # the supervisor's fault
+        sent = link.send([1.0, 0.0, 0.0, 0.0], clock.t)  # the reference starts at the last plausible velocity
+        assert sent["type"] == "SET_POSITION_TARGET_LOCAL_NED"
+        assert (sent["vx"], sent["vy"], sent["vz"], sent["afx"]) == pytest.approx((0.5, 0.0, 0.0, 1.0))
+        h = link.health(clock.t)
+        assert h.detail["implausible"] == 1 and "beyond" in h.detail["last_implausible"]
+    finally:
+        link.close()
+
+
+def test_every_px4_velocity_setpoint_is_bounded():
+    link, far, clock = px4_in_offboard(max_velocity_mps=3.0)
+    try:
+        for k in range(20):
+            clock.t += 1 / 30
+            link._on_bytes(local_position(far, 1000 + 33 * k, (2.9, 0.0, 0.0), (2.9 * k / 30, 0.0, -1.2)), True)
+        for _ in range(10):  # a third of a second of accelerating north-west: the reference leads 2.9 m/s
+            clock.t += 1 / 30
+            sent = link.send([1.0, 1.0, 4.0, 0.0], clock.t)  # climbing 4 m/s
+        assert math.hypot(sent["vx"], sent["vy"]) == pytest.approx(3.0) and sent["vz"] == -3.0
+        assert sent["vy"] < 0.0 < sent["vx"]  # the direction kept
+        assert link.hover(clock.t)["vx"] == 0.0
+        assert link.health(clock.t).detail["bounded"] >= 1
+    finally:
+        link.close()
+
+
+def test_a_taken_link_port_is_a_clear_reason_and_the_link_keeps_trying():
+    from follower.links.mavlink.link import MavlinkLink
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind((LOCALHOST, 0))
+    port = taken.getsockname()[1]
+    link = MavlinkLink(config(address=f"udpin:{LOCALHOST}:{port}"), _Clock())
+
+    async def main():
+        task = asyncio.ensure_future(link.run())
+        try:
+            await _until(lambda: "cannot bind" in link.health(time.monotonic()).reason)
+            h = link.health(time.monotonic())
+            assert h.connection.value == "connecting" and not task.done()
+            assert h.reason == f"MAVLink udpin:{LOCALHOST}:{port}: cannot bind: Address already in use"
+            taken.close()
+            await _until(lambda: link.health(time.monotonic()).reason == "no HEARTBEAT from the vehicle yet", 3.0)
+        finally:
+            link.close()
+            await asyncio.wait_for(task, 2.0)
+
+    try:
+        asyncio.run(main())
+    finally:
+        taken.close()
+
+
+def test_an_implausible_sample_from_the_future_does_not_hold_back_the_genuine_ones():
+    link, far, clock = px4_in_offboard()
+    try:
+        for k in range(5):
+            clock.t += 1 / 30
+            link._on_bytes(local_position(far, 1000 + 33 * k, (0.0, 0.0, 0.0)), True)
+        link._on_bytes(local_position(far, 1170, (40.0, 0.0, 0.0)), True)  # implausible, and newer
+        assert link.latest().implausible
+        clock.t += 1 / 30
+        link._on_bytes(local_position(far, 1166, (0.0, 0.0, 0.0)), True)  # genuine, measured just before it
+        assert link.latest().implausible is None and link.health(clock.t).detail["reordered"] == 0
+    finally:
+        link.close()

@@ -200,9 +200,10 @@ def test_a_flood_of_malformed_packets_at_the_daemon_leaves_the_tick_and_the_flig
     assert after["state"] == "engaged" and after["link"]["connection"] == "connected"
     if protocol == "bebop":  # from another port than the drone's: refused before decoding
         dropped, counted = after["link"]["foreign_datagrams"], after["link"]
-    else:
-        dropped, counted = after["link"]["codec"]["dropped"], after["link"]["codec"]
-    assert dropped >= 500, f"the link counted too little dropped: {counted}"
+        assert dropped >= 500, f"the link counted too little dropped: {counted}"
+    else:  # not from the vehicle's address: dropped unread, before the codec
+        transport = after["link"]["transport"]
+        assert transport["spoofed"] >= 500, f"the link counted too little spoofed: {transport}"
 
 
 def console_garbage(count: int, seed: int = 1) -> list[bytes]:
