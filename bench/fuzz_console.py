@@ -138,7 +138,7 @@ def build_daemon(rate_hz: float = 30.0, on_tick=None):
     config = parse_config({
         "daemon": {"rate_hz": rate_hz},
         "policies": {"load": ["still", "other"], "active": "still"},
-        "console": {"command": "tcp://127.0.0.1:*", "status": "tcp://127.0.0.1:*"},
+        "console": {"command": "tcp://127.0.0.1:*", "status": "tcp://127.0.0.1:*", "unauthenticated_loopback": True},
     })
     clock = MonotonicClock()
     camera, link = StillCamera(clock), HoveringLink(clock)

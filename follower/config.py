@@ -206,26 +206,46 @@ def _is_loopback(endpoint: str) -> bool:
         return False
 
 
+def _is_file_socket(endpoint: str) -> bool:
+    """ipc://PATH (a socket file, whose permissions decide who connects) or inproc:// (this process only).
+    ipc://@NAME is Linux's abstract namespace: no file, no permissions, any local user connects."""
+    return endpoint.startswith("inproc://") or (endpoint.startswith("ipc://") and not endpoint.startswith("ipc://@"))
+
+
 class ConsoleSection(_Model):
-    command: str = Field("tcp://127.0.0.1:5555", description="REP socket for commands")
-    status: str = Field("tcp://127.0.0.1:5556", description="PUB socket streaming status at 10 Hz")
+    # None: ipc://<runtime directory>/console.sock and status.sock (follower.daemon.console.runtime_dir),
+    # sockets only the daemon's user and group can open.
+    command: str | None = Field(None, description="REP socket for commands (default: ipc:// in the runtime directory)")
+    status: str | None = Field(None, description="PUB socket streaming status at 10 Hz (default: ipc:// beside it)")
     curve_secret_key: LaxPath | None = Field(None, description="server key file from `follower console keys`")
     curve_authorized_keys: LaxPath | None = Field(None, description="folder of the clients' public keys")
+    # TCP on loopback has no permissions: every local user (nobody included) could arm and fly.
+    unauthenticated_loopback: bool = Field(
+        False, description="allow tcp:// on loopback without CURVE keys: any local user can then command the daemon")
 
     @field_validator("command", "status")
     @classmethod
-    def _endpoint_port(cls, endpoint: str) -> str:
-        if endpoint.startswith(("tcp://", "udp://", "ws://", "wss://")):
+    def _endpoint_port(cls, endpoint: str | None) -> str | None:
+        if endpoint is not None and endpoint.startswith(("tcp://", "udp://", "ws://", "wss://")):
             _check_port(endpoint)
         return endpoint
 
     @model_validator(mode="after")
-    def _remote_needs_curve(self) -> "ConsoleSection":
-        remote = [e for e in (self.command, self.status) if not _is_loopback(e)]
-        if remote and (self.curve_secret_key is None or self.curve_authorized_keys is None):
+    def _access_is_controlled(self) -> "ConsoleSection":
+        endpoints = [e for e in (self.command, self.status) if e is not None]
+        curve = self.curve_secret_key is not None and self.curve_authorized_keys is not None
+        remote = [e for e in endpoints if not _is_loopback(e)]
+        if remote and not curve:
             raise ValueError(
                 f"console binds {remote[0]} beyond loopback: set console.curve_secret_key and "
                 "console.curve_authorized_keys (generate them with `follower console keys`)"
+            )
+        open_locally = [e for e in endpoints if not _is_file_socket(e)]
+        if open_locally and not curve and not self.unauthenticated_loopback:
+            raise ValueError(
+                f"console binds {open_locally[0]}, which every local user can reach: leave console.command and "
+                "console.status unset (ipc:// sockets of the daemon's user and group), set CURVE keys, or opt in "
+                "with console.unauthenticated_loopback = true"
             )
         return self
 

@@ -25,7 +25,7 @@ def test_defaults_are_the_designs():
     assert c.fence.x == (-2.4, 2.4) and c.fence.z == (0.5, 2.0) and c.fence.delay == 0.1
     assert c.controller is None  # each A1 policy flies with its manifest's controller parameters
     assert parse_config({"controller": {"distance": 2.0}}).controller.tau == 0.5
-    assert c.console.command.startswith("tcp://127.0.0.1")
+    assert c.console.command is None and not c.console.unauthenticated_loopback  # ipc:// in the runtime directory
 
 
 @pytest.mark.parametrize(

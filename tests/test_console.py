@@ -29,7 +29,8 @@ from follower.daemon.console import (
 
 pytestmark = pytest.mark.timeout(30)
 
-ANY_PORT = ConsoleSection(command="tcp://127.0.0.1:*", status="tcp://127.0.0.1:*")
+# TCP on loopback, opted in: these tests are about the protocol (tests/test_console_access.py: who may talk).
+ANY_PORT = ConsoleSection(command="tcp://127.0.0.1:*", status="tcp://127.0.0.1:*", unauthenticated_loopback=True)
 
 
 class Recorder:
@@ -156,6 +157,29 @@ BAD = [
     (b'{"cmd": "set", "param": "Bad Name", "value": 1}', "set: param"),
     (json.dumps({"cmd": "status", "pad": "x" * MAX_REQUEST}).encode(), "too large"),
 ]
+
+
+@pytest.mark.parametrize("raw", [
+    b'{"cmd": "status", "cmd": "engage"}',
+    b'{"cmd": "use", "policy": "a1", "policy": "a3"}',
+    b'{"cmd": "set", "param": "gain", "value": {"a": 1, "a": 2}}',
+])
+def test_duplicate_keys_are_refused_not_last_one_wins(raw):
+    with pytest.raises(RequestError, match="duplicate key '(cmd|policy|a)'"):
+        parse_request(raw)
+
+
+@pytest.mark.parametrize("value, shown", [
+    ("null", "null"), ("[1]", "[1]"), ("1e400", "infinity"), ("-1e400", "-infinity"), ('{"a": 1}', '{"a": 1}'),
+    ('"' + "x" * 300 + '"', '"xxxx'),
+])
+def test_a_bad_set_value_names_the_parameter_and_the_types_it_may_have(value, shown):
+    with pytest.raises(RequestError) as exc:
+        parse_request(('{"cmd": "set", "param": "controller.distance", "value": %s}' % value).encode())
+    message = str(exc.value)
+    assert message.startswith("set: value for 'controller.distance' must be true or false, a finite number or a "
+                              "string of at most 256 characters, got " + shown), message
+    assert "\n" not in message and len(message) < 200 and "bool" not in message.replace("true or false", "")
 
 
 @pytest.mark.parametrize("raw, words", BAD, ids=[f"bad{i}" for i in range(len(BAD))])
@@ -303,7 +327,8 @@ def test_cli_refused_request_exits_1(served, capsys):
 
 def test_cli_reads_endpoints_from_config(served, tmp_path, capsys):
     cfg = tmp_path / "f.toml"
-    cfg.write_text(f'[console]\ncommand = "{served.server.command_endpoint}"\nstatus = "{served.server.status_endpoint}"\n')
+    cfg.write_text(f'[console]\ncommand = "{served.server.command_endpoint}"\nstatus = "{served.server.status_endpoint}"\n'
+                   'unauthenticated_loopback = true\n')
     assert main(["console", "status", "--config", str(cfg)]) == 0
     assert main(["console", "status", "--config", str(tmp_path / "missing.toml")]) == 2  # a bad argument
     assert "no such file" in capsys.readouterr().err
@@ -420,7 +445,7 @@ def test_cli_with_unreadable_keys_exits_1(tmp_path, capsys):
 
 
 def test_taken_port_raises_oserror_naming_the_endpoint(served):
-    taken = ConsoleSection(command=served.server.command_endpoint, status="tcp://127.0.0.1:*")
+    taken = ConsoleSection(command=served.server.command_endpoint, status="tcp://127.0.0.1:*", unauthenticated_loopback=True)
     with pytest.raises(OSError, match="cannot bind the console to tcp://127.0.0.1:"):
         ConsoleServer(taken, Recorder())
     assert ask(served.server.command_endpoint, {"cmd": "status"})["ok"]  # the first server is unharmed

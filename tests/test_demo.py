@@ -62,7 +62,7 @@ def test_run_starts_passive_and_exits_0_on_sigterm(tmp_path):
     config = tmp_path / "sim.toml"
     config.write_text(
         f'[policies]\ndir = "{POLICIES}"\nload = ["a1"]\nactive = "a1"\n'
-        f'[console]\ncommand = "tcp://127.0.0.1:*"\nstatus = "tcp://127.0.0.1:*"\n'
+        f'[console]\ncommand = "tcp://127.0.0.1:*"\nstatus = "tcp://127.0.0.1:*"\nunauthenticated_loopback = true\n'
         f'[log]\ndir = "{tmp_path / "logs"}"\n'
     )
     notify = tmp_path / "notify.sock"

@@ -99,7 +99,7 @@ def test_the_reported_examples():
                         ({"fence": {"wz_max": math.inf}}, "fence.wz_max = inf"),
                         ({"daemon": {"rate_hz": 1e-300}}, "daemon.rate_hz = 1e-300: must be a number between 1 and 200 Hz"),
                         ({"link": {"kind": "bebop", "d2c_port": 65536}}, "link.d2c_port = 65536: must be an integer between 1 and 65535"),
-                        ({"console": {"command": "tcp://127.0.0.1:65536"}}, "port must be between 1 and 65535"),
+                        ({"console": {"command": "tcp://127.0.0.1:65536", "unauthenticated_loopback": True}}, "port must be between 1 and 65535"),
                         ({"link": {"kind": "mavlink", "address": "udpin:127.0.0.1:99999"}}, "port must be between 1 and 65535"),
                         ({"link": {"kind": "bebop", "pose_feed": "127.0.0.1:70000"}}, "port must be between 1 and 65535"),
                         ({"log": {"frames": 1}}, "log.frames = 1: must be true or false"),
@@ -110,7 +110,7 @@ def test_the_reported_examples():
         with pytest.raises(ConfigError) as info:
             parse_config(data, "x.toml")
         assert words in str(info.value), str(info.value)
-    assert parse_config({"console": {"command": "tcp://127.0.0.1:65535"}}).console.command.endswith("65535")
+    assert parse_config({"console": {"command": "tcp://127.0.0.1:65535", "unauthenticated_loopback": True}}).console.command.endswith("65535")
     assert parse_config({"daemon": {"rate_hz": 30}}).daemon.rate_hz == 30.0  # an integer where a float is asked
 
 

@@ -325,6 +325,7 @@ def write_config(tmp_path: Path, log_dir: Path, command_port: int | None = None)
     path.write_text(
         f'[policies]\ndir = "{ROOT / "policies"}"\nload = ["a1"]\nactive = "a1"\n'
         f'[console]\ncommand = "tcp://127.0.0.1:{command_port}"\nstatus = "tcp://127.0.0.1:{free_port()}"\n'
+        'unauthenticated_loopback = true\n'
         f'[log]\ndir = "{log_dir}"\n'
     )
     return path

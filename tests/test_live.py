@@ -154,6 +154,7 @@ def test_a_live_port_taken_is_one_line_and_exit_2_and_leaves_no_flight_log(tmp_p
         cfg.write_text(
             f'[policies]\ndir = "{ROOT / "policies"}"\nload = ["a1"]\nactive = "a1"\n'
             f'[console]\ncommand = "tcp://127.0.0.1:{free_port()}"\nstatus = "tcp://127.0.0.1:{free_port()}"\n'
+            'unauthenticated_loopback = true\n'
             f'[log]\ndir = "{tmp_path / "flights"}"\n[live]\nport = {port}\n'
         )
         assert main(["run", "--config", str(cfg), "--live", "--duration", "1"]) == 2

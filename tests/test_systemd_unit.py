@@ -90,3 +90,16 @@ def test_systemd_analyze_verify(tmp_path):
 def test_ahead_of_other_work_but_not_real_time(unit):
     assert -20 <= int(one(unit, "Service", "Nice")) < 0
     assert one(unit, "Service", "RestrictRealtime") == "yes" and "CPUSchedulingPolicy" not in unit["Service"]
+
+
+def test_the_console_sockets_live_in_a_runtime_directory_of_the_daemons_user_and_group(unit):
+    from follower.daemon.console import SYSTEMD_RUNTIME_DIR, default_endpoints
+
+    name = one(unit, "Service", "RuntimeDirectory")
+    mode = int(one(unit, "Service", "RuntimeDirectoryMode"), 8)
+    assert mode & 0o007 == 0 and mode & 0o020 == 0, "others must not enter it, nor the group write to it"
+    assert one(unit, "Service", "Group") not in ("root", "0")
+    # systemd sets RUNTIME_DIRECTORY=/run/<name>; `follower console` looks there without a config.
+    assert Path("/run") / name == SYSTEMD_RUNTIME_DIR
+    assert default_endpoints({"RUNTIME_DIRECTORY": f"/run/{name}"}, create=False)[0] == f"ipc:///run/{name}/console.sock"
+    assert "AF_UNIX" in one(unit, "Service", "RestrictAddressFamilies").split()

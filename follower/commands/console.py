@@ -7,7 +7,8 @@
     follower console keys --out DIR [--client NAME]
 
 Endpoints come from --endpoint / --status-endpoint, else from --config FILE's [console] section,
-else the loopback defaults. CURVE keys: --keys DIR (the folder `keys` wrote), else the folder of the
+else the daemon's defaults: ipc:// sockets in its runtime directory ($RUNTIME_DIRECTORY, else
+$XDG_RUNTIME_DIR/follower or /tmp/follower-UID; else systemd's /run/follower where a daemon listens). CURVE keys: --keys DIR (the folder `keys` wrote), else the folder of the
 config's console.curve_secret_key when the config sets one. Replies are printed as JSON; a refused
 request or no answer within --timeout prints one line on stderr and exits 1.
 """
@@ -48,7 +49,7 @@ def register(sub) -> None:
                        description=__doc__.split("\n\n")[0])
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", metavar="FILE", type=InputFile(), help="daemon config whose [console] section names the endpoints")
-    common.add_argument("--endpoint", metavar="EP", type=Endpoint(), help="command (REP) endpoint, e.g. tcp://127.0.0.1:5555")
+    common.add_argument("--endpoint", metavar="EP", type=Endpoint(), help="command (REP) endpoint, e.g. ipc:///run/follower/console.sock")
     common.add_argument("--status-endpoint", metavar="EP", type=Endpoint(), help="status (PUB) endpoint, for watch")
     common.add_argument("--timeout", type=TIMEOUT, default=2.0, metavar="S",
                         help="seconds to wait for the daemon, above 0 and at most 3600 (default 2)")
@@ -85,7 +86,7 @@ class _Refused(Exception):
 def _settings(args):
     """(command endpoint, status endpoint, CurveClientKeys | None) from the arguments."""
     from follower.config import ConfigError, ConsoleSection, load_config
-    from follower.daemon.console import CurveClientKeys
+    from follower.daemon.console import CurveClientKeys, find_endpoints
 
     section = ConsoleSection()
     if args.config:
@@ -100,7 +101,11 @@ def _settings(args):
             curve = CurveClientKeys.from_dir(keys_dir, args.client)
         except (OSError, ValueError) as exc:
             raise _Refused(f"cannot load CURVE keys from {keys_dir}: {exc}") from None
-    return args.endpoint or section.command, args.status_endpoint or section.status, curve
+    command, status = section.command, section.status
+    if command is None or status is None:  # the daemon's default: its runtime directory's sockets
+        default_command, default_status = find_endpoints()
+        command, status = command or default_command, status or default_status
+    return args.endpoint or command, args.status_endpoint or status, curve
 
 
 def _value(text: str):

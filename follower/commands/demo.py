@@ -12,7 +12,9 @@ commands overlaid).
 from __future__ import annotations
 
 import asyncio
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -132,12 +134,14 @@ def run(args) -> int:
         print(f"error: {args.out}: {exc.strerror}", file=sys.stderr)
         return 2
 
+    sockets = Path(tempfile.mkdtemp(prefix="follower-demo-"))
     config = parse_config({
         # On the virtual clock simulated time stands still while the CPU works, so the inference
         # deadline would only measure how loaded this machine is; on the wall clock it applies.
         "daemon": {"inference_deadline_ms": 25 if args.realtime else 1000},
         "policies": {"dir": str(args.policies), "load": list(SEGMENTS), "active": "a1"},
-        "console": {"command": "tcp://127.0.0.1:*", "status": "tcp://127.0.0.1:*"},
+        # ipc:// sockets in a private (0700) folder of this run: no other user can reach the demo's console.
+        "console": {"command": f"ipc://{sockets}/console.sock", "status": f"ipc://{sockets}/status.sock"},
         "log": {"dir": str(args.out)},
     })
     clock = MonotonicClock() if args.realtime else VirtualClock(0.0)
@@ -163,7 +167,10 @@ def run(args) -> int:
         finally:
             console.close()
 
-    stats, operator = asyncio.run(main())
+    try:
+        stats, operator = asyncio.run(main())
+    finally:
+        shutil.rmtree(sockets, ignore_errors=True)
     summary = recorder.summary(stats, daemon.period)
     summary["operator"] = [{"t": round(t, 3), "request": req, "reply": rep.get("message", rep)} for t, req, rep in operator.replies]
     (args.out / "summary.json").write_text(to_json(summary, indent=2) + "\n")

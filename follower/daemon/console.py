@@ -13,8 +13,9 @@ Requests are one JSON object per message, validated with pydantic before the han
     | {"cmd": "hold"} | {"cmd": "land"} | {"cmd": "release"} | {"cmd": "set", "param": P, "value": V}
     | {"cmd": "vehicle", "action": "arm" | "disarm" | "takeoff" | "guided" | "emergency"}
 
-Anything else (not JSON, not an object, NaN, over MAX_REQUEST bytes, nested deeper than MAX_DEPTH,
-several frames, an unknown command, a missing or extra or mistyped argument) gets {"ok": false,
+Anything else (not JSON, not an object, NaN, a key twice in one object, over MAX_REQUEST bytes, nested
+deeper than MAX_DEPTH, several frames, an unknown command, a missing or extra or mistyped argument;
+a bad `set` value is named with its parameter and the types allowed) gets {"ok": false,
 "error": "..."} and the handler is not called. Nothing a client sends can raise out of poll(): an
 unexpected exception anywhere in parsing, handling or answering is logged, counted in
 `ConsoleServer.errors`, and answered with an error reply; the tick goes on. A handler that raises,
@@ -24,6 +25,11 @@ reply), so a client cannot make the daemon allocate much.
 
 Status messages are two frames: the topic b"status" and a JSON object.
 
+Who may connect: by default both sockets are ipc:// files in the daemon's runtime directory
+(`runtime_dir`: systemd's RuntimeDirectory, else a private folder), mode 0660, so only the daemon's
+user and group reach them; TCP needs CURVE keys, or, on loopback, the config's explicit
+`unauthenticated_loopback` (follower.config.ConsoleSection; docs/operations.md, "Threat model").
+
 Client: `ConsoleClient(endpoint).request({...})` with a timeout (raises ConsoleTimeout, and opens
 a fresh socket afterwards, since a REQ socket without its reply cannot send again); `StatusWatcher`
 subscribes to status. Both take optional CurveClientKeys.
@@ -31,11 +37,16 @@ subscribes to status. Both take optional CurveClientKeys.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import math
+import os
 import re
 import shutil
+import socket
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Callable, Literal, Union
@@ -133,6 +144,26 @@ def _reject_constant(name: str):
     raise RequestError(f"{name} is not valid JSON")
 
 
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
+    """json's object_pairs_hook: {"cmd": "status", "cmd": "engage"} would otherwise be the last key's."""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        duplicate = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise RequestError(f"duplicate key {duplicate!r} in a JSON object")
+    return obj
+
+
+SET_VALUE_TYPES = "true or false, a finite number or a string of at most 256 characters"
+
+
+def _shown_value(value: Any) -> str:
+    if isinstance(value, float) and math.isinf(value):
+        return "infinity" if value > 0 else "-infinity"
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _nesting(raw: bytes) -> int:
     """How deep the JSON arrays and objects in raw nest (brackets inside strings do not count)."""
     if raw.count(b"[") + raw.count(b"{") <= MAX_DEPTH:
@@ -177,7 +208,7 @@ def _parse(raw: bytes) -> dict:
     if _nesting(raw) > MAX_DEPTH:
         raise RequestError(f"request nested too deep (limit {MAX_DEPTH} levels)")
     try:
-        data = json.loads(raw, parse_constant=_reject_constant)
+        data = json.loads(raw, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
     except RequestError:
         raise
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
@@ -197,6 +228,11 @@ def _parse(raw: bytes) -> dict:
             raise RequestError(f"{data['cmd']}: unexpected argument {loc!r}") from None
         if err["type"] == "missing":
             raise RequestError(f"{data['cmd']}: missing argument {loc!r}") from None
+        if data["cmd"] == "set" and loc.partition(".")[0] == "value":  # the union's own error names a member
+            param = data.get("param")
+            name = repr(param) if isinstance(param, str) and len(param) <= 64 else "the parameter"
+            raise RequestError(f"set: value for {name} must be {SET_VALUE_TYPES}, "
+                               f"got {_shown_value(data['value'])}") from None
         raise RequestError(f"{data['cmd']}: {loc}: {err['msg']}") from None
 
 
@@ -267,6 +303,75 @@ def create_keys(out_dir: str | Path, client: str = "client", force: bool = False
     return paths
 
 
+# -- where the console listens -------------------------------------------------------------------
+
+COMMAND_SOCKET = "console.sock"
+STATUS_SOCKET = "status.sock"
+SYSTEMD_RUNTIME_DIR = Path("/run/follower")  # systemd/follower.service's RuntimeDirectory=follower
+SOCKET_MODE = 0o660  # the daemon's user and group; the folder's mode keeps everyone else out as well
+
+
+def runtime_dir(environ=None, *, create: bool = True) -> Path:
+    """The folder of the daemon's console sockets: $RUNTIME_DIRECTORY (systemd makes it, with the unit's
+    RuntimeDirectoryMode and group), else $XDG_RUNTIME_DIR/follower, else /tmp/follower-<uid>. The last
+    two are made 0700 and refused (OSError) unless they are this user's own folders that nobody else
+    can write to: a folder someone else made could hand our socket to them."""
+    env = os.environ if environ is None else environ
+    if env.get("RUNTIME_DIRECTORY"):
+        return Path(env["RUNTIME_DIRECTORY"].split(":")[0])
+    base = env.get("XDG_RUNTIME_DIR")
+    folder = Path(base) / "follower" if base else Path("/tmp") / f"follower-{os.getuid()}"
+    if create:
+        try:
+            folder.mkdir(mode=0o700)
+        except FileExistsError:
+            pass
+        info = os.lstat(folder)
+        if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid() or info.st_mode & 0o022:
+            raise OSError(errno.EACCES, f"{folder} is not a folder of this user's that only it can write to; "
+                                        "remove it, or set console.command and console.status")
+    return folder
+
+
+def default_endpoints(environ=None, *, create: bool = True) -> tuple[str, str]:
+    """The daemon's (command, status) endpoints when the config leaves them unset."""
+    folder = runtime_dir(environ, create=create)
+    return f"ipc://{folder / COMMAND_SOCKET}", f"ipc://{folder / STATUS_SOCKET}"
+
+
+def find_endpoints(environ=None) -> tuple[str, str]:
+    """For a client without a config that names them: the endpoints of the daemon this user can find
+    (the one started here with the same environment, else systemd's under /run/follower); the
+    daemon's defaults when no socket exists yet."""
+    own = default_endpoints(environ, create=False)
+    for command, status in (own, (f"ipc://{SYSTEMD_RUNTIME_DIR / COMMAND_SOCKET}", f"ipc://{SYSTEMD_RUNTIME_DIR / STATUS_SOCKET}")):
+        if os.path.exists(socket_path(command)):
+            return command, status
+    return own
+
+
+def socket_path(endpoint: str) -> str | None:
+    """The socket file of an ipc:// endpoint (None for others, and for the abstract ipc://@NAME)."""
+    if endpoint.startswith("ipc://") and not endpoint.startswith("ipc://@"):
+        return endpoint[len("ipc://"):]
+    return None
+
+
+def _refuse_if_listening(path: str, endpoint: str) -> None:
+    """libzmq replaces an existing socket file on bind, which would silently take a running daemon's
+    console from it: refuse when something answers there (a leftover file is replaced)."""
+    if not os.path.exists(path):
+        return
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(path)
+    except OSError:
+        return  # nobody listens: a leftover of a daemon that died
+    finally:
+        probe.close()
+    raise OSError(errno.EADDRINUSE, f"cannot bind the console to {endpoint}: another process listens there")
+
+
 # -- server -------------------------------------------------------------------------------------
 
 
@@ -286,6 +391,7 @@ class ConsoleServer:
         self._next_status = -math.inf
         self.errors = 0  # unexpected exceptions caught at the boundary (logged); the tick went on
         self.rep = self.pub = None
+        self._socket_files: list[str] = []  # ipc:// files this server bound, removed on close
         try:
             curve = config.curve_secret_key is not None
             if curve:
@@ -300,25 +406,43 @@ class ConsoleServer:
                 self.auth = ThreadAuthenticator(self.context, log=logging.getLogger(__name__ + ".auth"))
                 self.auth.start()
                 self.auth.configure_curve(domain="*", location=str(config.curve_authorized_keys))
+            command, status = config.command, config.status
+            if command is None or status is None:
+                default_command, default_status = default_endpoints()
+                command, status = command or default_command, status or default_status
             self.rep = self._socket(zmq.REP, curve and (public, secret))
             self.rep.setsockopt(zmq.MAXMSGSIZE, MAX_WIRE)
-            self._bind(self.rep, config.command)
+            self._bind(self.rep, command)
             self.pub = self._socket(zmq.PUB, curve and (public, secret))
             self.pub.setsockopt(zmq.SNDHWM, 50)  # a slow subscriber loses status, never stalls us
             self.pub.setsockopt(zmq.MAXMSGSIZE, 1024)  # subscribers send only subscriptions
-            self._bind(self.pub, config.status)
+            self._bind(self.pub, status)
         except BaseException:
             self.close()
             raise
         self.command_endpoint = self.rep.getsockopt_string(zmq.LAST_ENDPOINT)
         self.status_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
 
-    @staticmethod
-    def _bind(sock: zmq.Socket, endpoint: str) -> None:
+    def _bind(self, sock: zmq.Socket, endpoint: str, *, ours: bool = False) -> None:
+        """Bind, as OSError on failure; an ipc:// socket file gets SOCKET_MODE. `ours`: the endpoint is
+        this server's own (a reset), so what listens there is no other daemon."""
+        path = socket_path(endpoint)
+        if path is not None and not ours:
+            _refuse_if_listening(path, endpoint)
+        # The socket file is born 0660 (bind creates it in this thread): never open to others, not even
+        # for the moment before a chmod.
+        previous = os.umask(0o117) if path is not None else None
         try:
             sock.bind(endpoint)
         except zmq.ZMQError as exc:  # as OSError, so "port taken" is handled like any socket error
             raise OSError(exc.errno, f"cannot bind the console to {endpoint}: {exc.strerror}") from exc
+        finally:
+            if previous is not None:
+                os.umask(previous)
+        if path is not None:
+            os.chmod(path, SOCKET_MODE)
+            if path not in self._socket_files:
+                self._socket_files.append(path)
 
     def _socket(self, kind: int, keys) -> zmq.Socket:
         sock = self.context.socket(kind)
@@ -381,7 +505,7 @@ class ConsoleServer:
             self.rep.close(linger=0)
             self.rep = self._socket(zmq.REP, keys)
             self.rep.setsockopt(*opts)
-            self.rep.bind(endpoint)
+            self._bind(self.rep, endpoint, ours=True)
         except Exception:  # noqa: BLE001
             self.errors += 1
             log.exception("console command socket could not be reset")
@@ -446,6 +570,10 @@ class ConsoleServer:
         if self.auth is not None:
             self.auth.stop()
             self.auth = None
+        for path in self._socket_files:  # libzmq leaves them behind; `follower console` would find them
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        self._socket_files = []
         if self._own_context:
             self.context.term()
 
@@ -491,11 +619,19 @@ class ConsoleClient:
         if not sock.poll(int(self.timeout * 1000), zmq.POLLIN):
             sock.close(linger=0)
             self._sock = None
-            raise ConsoleTimeout(f"no reply from {self.endpoint} within {self.timeout:g} s (is the daemon running?)")
+            raise ConsoleTimeout(f"no reply from {self.endpoint} within {self.timeout:g} s ({self._why_silent()})")
         return json.loads(sock.recv())
 
     def request(self, request: dict) -> dict:
         return self.request_raw(json.dumps(request).encode())
+
+    def _why_silent(self) -> str:
+        # libzmq retries a refused ipc:// connect silently; the file's permissions say why.
+        path = socket_path(self.endpoint)
+        if path is not None and os.path.exists(path) and not os.access(path, os.W_OK):
+            return (f"permission denied on {path}: the console is for the daemon's user and group; "
+                    "ask for membership of that group")
+        return "is the daemon running?"
 
     def close(self) -> None:
         if self._sock is not None:

@@ -186,7 +186,7 @@ def start_daemon(vehicle: Vehicle, tmp_path: Path, policy: str = "a1", policies_
         "video": vehicle.video_section,
         "link": vehicle.link_section,
         "policies": {"dir": str(policies_dir), "load": [policy], "active": policy},
-        "console": {"command": command, "status": f"tcp://127.0.0.1:{free_port()}"},
+        "console": {"command": command, "status": f"tcp://127.0.0.1:{free_port()}", "unauthenticated_loopback": True},
         "log": {"dir": str(tmp_path / "flights"), "frames": False},
     })
     process = Process(f"daemon-{vehicle.protocol}", FOLLOWER + ["run", "--config", str(config)], tmp_path)
