@@ -182,10 +182,16 @@ class BebopLink(_Model):
         return feed
 
 
+WARMUP_TIMEOUT_S = 10.0  # the shipped policies warm up (5 steps) in 3-10 ms on a 2-core development machine
+
+
 class PoliciesSection(_Model):
     dir: LaxPath = Path("policies")
     load: list[str] = Field(default_factory=lambda: ["a1", "a2", "a3"], min_length=1)
     active: str = "a1"
+    # Per policy; the start (all of them, before READY=1) must fit systemd's TimeoutStartSec=60.
+    warmup_timeout_s: float = Field(WARMUP_TIMEOUT_S, gt=0.0, le=60.0,
+                                    description="a policy whose warm-up runs longer is refused at start")
 
     @model_validator(mode="after")
     def _active_is_loaded(self) -> "PoliciesSection":

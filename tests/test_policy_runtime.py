@@ -178,3 +178,90 @@ def test_the_nchwc_layout_is_kept_except_on_intel_avx512():
     assert nchwc_pays("AuthenticAMD", frozenset({"avx2", "fma"}))
     assert nchwc_pays("GenuineIntel", frozenset({"avx2"}))
     assert ("NchwcTransformer" in DISABLED_OPTIMIZERS) == (not nchwc_pays(cpu_vendor(), cpu_flags()))
+
+
+# -- a graph that never ends ----------------------------------------------------------------------
+
+
+def spinning_m2(path: Path) -> None:
+    """An M2 with A2's inputs and outputs whose control waits on a Loop of 2^62 iterations."""
+    import onnx
+    from onnx import TensorProto as T
+    from onnx import helper as h
+
+    body = h.make_graph(
+        [h.make_node("Identity", ["cond"], ["cond_out"]), h.make_node("Add", ["x", "one"], ["x_out"])], "body",
+        [h.make_tensor_value_info("i", T.INT64, []), h.make_tensor_value_info("cond", T.BOOL, []),
+         h.make_tensor_value_info("x", T.FLOAT, [])],
+        [h.make_tensor_value_info("cond_out", T.BOOL, []), h.make_tensor_value_info("x_out", T.FLOAT, [])],
+        [h.make_tensor("one", T.FLOAT, [], [1.0])])
+    graph = h.make_graph(
+        [h.make_node("Loop", ["trips", "keep", "zero"], ["spun"], body=body),
+         h.make_node("Concat", ["odom", "odom"], ["both"], axis=1),
+         h.make_node("Add", ["both", "spun"], ["control"])], "spin",
+        [h.make_tensor_value_info("image", T.UINT8, ["N", *IMAGE_SHAPE]), h.make_tensor_value_info("odom", T.FLOAT, ["N", 2])],
+        [h.make_tensor_value_info("control", T.FLOAT, ["N", 4])],
+        [h.make_tensor("trips", T.INT64, [], [2**62]), h.make_tensor("keep", T.BOOL, [], [True]),
+         h.make_tensor("zero", T.FLOAT, [], [0.0])])
+    model = h.make_model(graph, opset_imports=[h.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+@pytest.fixture
+def spinning_policies(tmp_path):
+    """A policies folder whose a2 is the shipped manifest over a spinning M2 (its sha256 updated)."""
+    import re
+
+    from follower.policy.manifest import sha256_file
+
+    folder = tmp_path / "policies" / "a2"
+    shutil.copytree(POLICIES / "a2", folder)
+    spinning_m2(folder / "m2.onnx")
+    manifest = folder / "policy.toml"
+    text = manifest.read_text()
+    manifest.write_text(re.sub(r'(\[models\.m2\]\nfile = "m2.onnx"\nsha256 = ")[0-9a-f]{64}', r"\g<1>" + sha256_file(folder / "m2.onnx"), text))
+    return folder.parent
+
+
+def test_a_warm_up_that_does_not_end_refuses_the_policy_in_bounded_time(spinning_policies):
+    import time
+
+    start = time.monotonic()
+    with pytest.raises(PolicyError) as exc:
+        load_policies(spinning_policies, ["a2"], warmup_timeout_s=0.5)
+    took = time.monotonic() - start
+    assert took < 0.5 + 5.0, f"refused after {took:.1f} s"
+    message = str(exc.value)
+    assert "a2" in message and "warm-up did not finish within 0.5 s" in message and "\n" not in message
+
+
+def test_follower_run_refuses_a_spinning_policy_before_ready(spinning_policies, tmp_path):
+    """Under systemd (NOTIFY_SOCKET): exit 2 with one line, and READY=1 never sent."""
+    import os
+    import socket
+    import subprocess
+    import time
+
+    config = tmp_path / "run.toml"
+    config.write_text(f'[policies]\ndir = "{spinning_policies}"\nload = ["a2"]\nactive = "a2"\nwarmup_timeout_s = 1.0\n'
+                      f'[log]\ndir = "{tmp_path / "logs"}"\n')
+    notify = tmp_path / "notify.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind(str(notify))
+        sock.setblocking(False)
+        env = {**os.environ, "NOTIFY_SOCKET": str(notify), "RUNTIME_DIRECTORY": str(tmp_path)}
+        start = time.monotonic()
+        proc = subprocess.run([sys.executable, "-m", "follower.cli", "run", "--config", str(config), "--duration", "10"],
+                              env=env, capture_output=True, text=True, timeout=60)
+        took = time.monotonic() - start
+        messages = []
+        while True:
+            try:
+                messages.append(sock.recv(4096).decode())
+            except BlockingIOError:
+                break
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and "warm-up did not finish within 1 s" in proc.stderr, proc.stderr
+    assert not any("READY=1" in m for m in messages), messages
+    assert took < 30, f"took {took:.1f} s"

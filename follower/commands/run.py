@@ -49,7 +49,8 @@ def run(args) -> int:
         return fail(f"{args.config}: the simulated camera and the simulated link fly one simulated world: "
                     f"video kind {config.video.kind!r} with link kind {config.link.kind!r} cannot be mixed")
     try:
-        policies = load_policies(config.policies.dir, config.policies.load)
+        policies = load_policies(config.policies.dir, config.policies.load,
+                                 warmup_timeout_s=config.policies.warmup_timeout_s)
     except (PolicyError, ModelError) as exc:
         return fail(str(exc))
 

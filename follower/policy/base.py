@@ -8,6 +8,7 @@ single-frame call of the 30 Hz tick.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -83,12 +84,41 @@ class Policy:
         out = self.infer(image[None], np.asarray(odom, dtype=np.float32).reshape(1, 2))
         return Outputs(*(None if a is None else a[0] for a in (out.control, out.pose, out.view)))
 
-    def warm_up(self, steps: int = 5) -> None:
-        """Run a few frames so that the first real tick pays no allocation or graph set-up cost."""
+    def warm_up(self, steps: int = 5, timeout: float | None = None) -> None:
+        """Run a few frames so that the first real tick pays no allocation or graph set-up cost.
+
+        With `timeout` (seconds), a warm-up still running then is cancelled (OnnxModel.cancel) and the
+        policy refused with PolicyError: a graph can loop for ever (an ONNX Loop of 2^62 iterations),
+        and the daemon must neither hang at start nor fly it."""
         frame = np.full(IMAGE_SHAPE, 128, dtype=np.uint8)
-        for _ in range(steps):
-            self.step(frame, (0.0, 0.0))
-        self.reset()
+
+        def steps_then_reset():
+            for _ in range(steps):
+                self.step(frame, (0.0, 0.0))
+            self.reset()
+
+        if timeout is None:
+            steps_then_reset()
+            return
+        failure: list[BaseException] = []
+
+        def worker():
+            try:
+                steps_then_reset()
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                failure.append(exc)
+
+        thread = threading.Thread(target=worker, name=f"warm-up {self.name}", daemon=True)
+        thread.start()
+        thread.join(timeout)
+        if thread.is_alive():
+            for model in self.models.values():
+                model.cancel()
+            thread.join(5.0)  # a cancelled run ends at its next node; daemon=True if it does not
+            raise PolicyError(f"policy {self.name} ({self.folder}): warm-up did not finish within {timeout:g} s "
+                              "(policies.warmup_timeout_s); refused")
+        if failure:
+            raise failure[0]
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r} from {self.folder}>"

@@ -75,6 +75,9 @@ def session(path: str | Path | bytes, *, threads: int = 1, options: ort.SessionO
 class OnnxModel:
     def __init__(self, path: str | Path, *, threads: int = 1):
         self.path = Path(path)
+        # Shared by every run, so that cancel() from another thread stops the one in progress.
+        self._run_options = ort.RunOptions()
+        self._run_options.log_severity_level = 4  # a cancelled run is reported by us, in one line
         try:
             self.session = session(self.path, threads=threads)
         except Exception as exc:  # onnxruntime raises its own exception types
@@ -88,7 +91,12 @@ class OnnxModel:
             raise ModelError(f"{self.path}: inputs {sorted(feeds)} given, model takes {sorted(self.inputs)}")
         cast = {name: np.ascontiguousarray(feeds[name], dtype=self.inputs[name][1]) for name in self.inputs}
         try:
-            values = self.session.run(self.outputs, cast)
+            values = self.session.run(self.outputs, cast, self._run_options)
         except Exception as exc:
             raise ModelError(f"{self.path}: inference failed: {exc}") from None
         return dict(zip(self.outputs, values))
+
+    def cancel(self) -> None:
+        """Stop the run in progress (from any thread; ONNX Runtime checks between nodes and Loop
+        iterations) and every later one: for a model that is being given up."""
+        self._run_options.terminate = True

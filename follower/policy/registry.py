@@ -15,6 +15,7 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 from pathlib import Path
 
+from follower.config import WARMUP_TIMEOUT_S
 from follower.policy.approaches import A1, A2, A3
 from follower.policy.base import Policy, PolicyError
 
@@ -54,11 +55,12 @@ def load_policy(folder: str | Path) -> Policy:
     return cls.from_manifest(folder, manifest)
 
 
-def load_policies(directory: str | Path, names: list[str]) -> dict[str, Policy]:
-    """Load and warm up the named policies from `directory/<name>/`."""
+def load_policies(directory: str | Path, names: list[str], *, warmup_timeout_s: float = WARMUP_TIMEOUT_S) -> dict[str, Policy]:
+    """Load and warm up the named policies from `directory/<name>/`; a warm-up that takes longer than
+    warmup_timeout_s refuses its policy (PolicyError)."""
     policies = {}
     for name in names:
         policy = load_policy(Path(directory) / name)
-        policy.warm_up()
+        policy.warm_up(timeout=warmup_timeout_s)
         policies[name] = policy
     return policies
