@@ -265,3 +265,24 @@ def test_follower_run_refuses_a_spinning_policy_before_ready(spinning_policies, 
     assert proc.stderr.strip().count("\n") == 0 and "warm-up did not finish within 1 s" in proc.stderr, proc.stderr
     assert not any("READY=1" in m for m in messages), messages
     assert took < 30, f"took {took:.1f} s"
+
+
+# -- every file a manifest names lies inside its folder ---------------------------------------------
+
+
+@pytest.mark.parametrize("named", ["../a2/m2.onnx", "ABSOLUTE", "/etc/shadow", "sub/../../a2/m2.onnx", "link.onnx"])
+def test_a_manifest_naming_a_file_outside_its_folder_is_refused(tmp_path, named):
+    shutil.copytree(POLICIES / "a2", tmp_path / "a2")
+    other = tmp_path / "other"  # a2's manifest, naming a2's own (valid, hash-matching) model from elsewhere
+    other.mkdir()
+    if named == "ABSOLUTE":
+        named = str(tmp_path / "a2" / "m2.onnx")
+    if named == "link.onnx":
+        (other / "link.onnx").symlink_to(tmp_path / "a2" / "m2.onnx")
+    text = (tmp_path / "a2" / "policy.toml").read_text().replace('file = "m2.onnx"', f'file = "{named}"')
+    (other / "policy.toml").write_text(text)
+    with pytest.raises(PolicyError) as exc:
+        load_policy(other)
+    message = str(exc.value)
+    assert "models.m2.file" in message and "inside the policy folder" in message, message
+    assert "sha256 is" not in message  # nothing outside is read, let alone hashed

@@ -48,7 +48,7 @@ class Policy:
         missing = [r for r in cls.roles if r not in manifest.models]
         if missing:
             raise PolicyError(f"{folder / 'policy.toml'}: approach {cls.approach} needs models {missing}")
-        models = {role: OnnxModel(folder / manifest.models[role].file) for role in cls.roles}
+        models = {role: OnnxModel(manifest.path(role)) for role in cls.roles}  # loaded from `folder`
         return cls(manifest.name, folder, manifest, models)
 
     def estimate_head(self, images: np.ndarray) -> dict[str, np.ndarray]:

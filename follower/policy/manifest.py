@@ -65,7 +65,8 @@ Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]
 Shape entries are integers or a name for a dynamic dimension ("N", the batch). `load_manifest(folder)`
 validates the file (unknown keys are refused), the roles the approach needs (A1 {m1}, A2 {m2},
 A3 {m1, m3}), the role contracts (input and output names, shapes, dtypes the runtime feeds), and every
-ONNX file: present, sha256 equal, its graph's inputs and outputs equal to what the manifest declares
+ONNX file: inside the folder (no absolute path, no "..", no symbolic link out of it; checked before
+anything is read), present, sha256 equal, its graph's inputs and outputs equal to what the manifest declares
 (read with ONNX Runtime), and its precision (int8 exactly when the graph holds quantization operators).
 Any mismatch raises PolicyError naming the file and the mismatch.
 """
@@ -77,10 +78,10 @@ import json
 import math
 import re
 import tomllib
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from follower.config import ControllerParams
 from follower.core.types import CONTROL_FIELDS, IMAGE_SHAPE, POSE_FIELDS
@@ -138,6 +139,9 @@ class InputSpec(_Model):
     scaling: str = Field(min_length=1, description="what the graph does to its raw inputs, in words")
 
 
+INSIDE = "must name a file inside the policy folder"
+
+
 class ModelEntry(_Model):
     file: str = Field(min_length=1)
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
@@ -146,6 +150,16 @@ class ModelEntry(_Model):
     precision: Literal["fp32", "int8"] = "fp32"
     inputs: dict[str, TensorSpec] = Field(min_length=1)
     outputs: dict[str, TensorSpec] = Field(min_length=1)
+
+    @field_validator("file")
+    @classmethod
+    def _relative_and_inside(cls, file: str) -> str:
+        # Checked before anything is opened: a manifest must not make us read (or print the digest of)
+        # another policy's model, or /etc/shadow. Symbolic links are checked on load (Manifest.path).
+        parts = PurePosixPath(file).parts
+        if file.startswith(("/", "\\")) or "\\" in file or ".." in parts or "\0" in file:
+            raise ValueError(INSIDE)
+        return file
 
 
 class TrainingProvenance(_Model):
@@ -299,10 +313,15 @@ class Manifest(_Model):
         return self._folder
 
     def path(self, role: str) -> Path:
-        """The ONNX file of `role`, inside the manifest's folder."""
+        """The ONNX file of `role`, inside the manifest's folder (PolicyError where a symbolic link
+        leads out of it)."""
         if self._folder is None:
             raise PolicyError(f"manifest {self.name!r} was not loaded from a folder")
-        return self._folder / self.models[role].file
+        path = self._folder / self.models[role].file
+        if not path.resolve().is_relative_to(self._folder.resolve()):
+            raise PolicyError(f"{self._folder / MANIFEST}: models.{role}.file = {self.models[role].file!r}: "
+                              f"{INSIDE} (it leads to {path.resolve()})")
+        return path
 
 
 # --- loading and checking ---------------------------------------------------------------------------
@@ -445,7 +464,7 @@ def load_manifest(folder: str | Path, *, check_files: bool = True) -> Manifest:
         _check_contract(str(source), role, entry, manifest.input)
     if check_files:
         for role, entry in manifest.models.items():
-            path = folder / entry.file
+            path = manifest.path(role)
             if not path.is_file():
                 raise PolicyError(f"{path}: no such file (models.{role}.file in {source})")
             digest = sha256_file(path)
