@@ -23,6 +23,7 @@ from pydantic.fields import FieldInfo
 
 from follower.core import controller as C
 from follower.core.fence import Fence
+from follower.core.types import IMAGE_SHAPE
 from follower.tomlfile import read_toml
 
 
@@ -102,6 +103,9 @@ class StreamVideo(_Model):
     # Only for a camera on this host that paints its render time below the picture (the simulated
     # vehicles' `--timecode`): the strip is cropped and the time read (follower/video/timecode.py).
     timecode: bool = Field(False, description="frames carry their render time in a strip below the picture")
+    # A smaller picture would be stretched into the policy's 108x60 (2x2, 2048x16): not a view to fly on.
+    min_width: int = Field(IMAGE_SHAPE[1], ge=1, le=8192, description="a narrower picture is a frame fault")
+    min_height: int = Field(IMAGE_SHAPE[0], ge=1, le=8192, description="a lower picture is a frame fault")
 
     @model_validator(mode="after")
     def _url_fits_kind(self) -> "StreamVideo":

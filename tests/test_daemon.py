@@ -149,6 +149,41 @@ def test_frozen_camera_holds_then_resumes_after_holdoff(renderer):
     assert records[-1].state == "engaged"  # fault gone for the hold-off: back on its own
 
 
+def test_a_frame_of_the_wrong_size_is_a_fault_and_not_flown_on(renderer):
+    """A source marks a frame whose picture had the wrong size (follower.video.stream); the daemon
+    holds on it as on a corrupt frame, and flies again once good frames are back."""
+    import dataclasses
+
+    daemon, flight, clock, link, records = build(renderer)
+    camera = daemon.camera
+    wrong = {"on": False}
+
+    class WrongSizeCamera:
+        def run(self):
+            return camera.run()
+
+        def latest(self):
+            frame = camera.latest()
+            if wrong["on"] and frame is not None:
+                return dataclasses.replace(frame, fault="picture 2x2 is below the minimum 108x60")
+            return frame
+
+        def health(self, now):
+            return camera.health(now)
+
+        def close(self):
+            camera.close()
+
+    daemon.camera = WrongSizeCamera()
+    script = [(0.2, lambda: daemon.request("engage")), (2.0, lambda: wrong.update(on=True)),
+              (3.0, lambda: wrong.update(on=False))]
+    asyncio.run(fly(daemon, clock, 5.0, script))
+    t0 = records[0].time
+    during = [r for r in records if 2.05 < r.time - t0 < 3.0]
+    assert during and all(r.state == "hold" and "frame_corrupt" in r.faults and r.output != "policy" for r in during)
+    assert records[-1].state == "engaged"
+
+
 def test_outside_margin_hovers_and_needs_operator(renderer):
     config = parse_config({"daemon": {"inference_deadline_ms": 1000}, "policies": {"load": ["truth"], "active": "truth"},
                            "fence": {"x": [-0.6, 0.6], "margin": 0.1}})

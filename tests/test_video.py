@@ -201,6 +201,41 @@ def test_frames_arrive_preprocessed_in_order_with_capture_times(processes):
     asyncio.run(scenario())
 
 
+@needs_gstreamer
+def test_a_stream_of_pictures_below_the_minimum_size_is_a_frame_fault(processes):
+    _, url = processes.rtsp_server("--size", "2048x16")
+
+    async def scenario():
+        async with streaming("rtsp", url) as source:
+            await until(source, lambda h: h.wrong_size >= 10, 10, "ten wrong-size frames")
+            health = source.health(time.monotonic())
+            frame = source.latest()
+        assert frame.fault == "picture 2048x16 is below the minimum 108x60 (video.min_width, video.min_height)"
+        assert health.wrong_size >= 10 and health.as_dict()["wrong_size"] == health.wrong_size
+        assert health.detail["frame_fault"] == frame.fault and health.detail["source_size"] == "2048x16"
+
+    asyncio.run(scenario())
+
+
+def test_a_picture_unlike_the_announced_size_or_too_small_is_marked_and_counted():
+    config = StreamVideo(kind="rtsp", url="rtsp://127.0.0.1:1/x", min_width=160, min_height=90)
+    source = StreamSource(config, MonotonicClock())
+    source._announced_size = (320, 240)  # as _open reads it from the capture
+    picture = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    assert source._accept(picture, 1.0, 0.0) and source.latest().fault is None
+    for shape, words in (((2, 2, 3), "picture 2x2, the stream announced 320x240"),
+                         ((16, 2048, 3), "picture 2048x16, the stream announced 320x240")):
+        assert source._accept(np.zeros(shape, np.uint8), 2.0, 0.1)
+        assert source.latest().fault == words and source.latest().image.shape == IMAGE_SHAPE
+    source._announced_size = (150, 240)
+    assert source._accept(np.zeros((240, 150, 3), np.uint8), 3.0, 0.2)
+    assert source.latest().fault == "picture 150x240 is below the minimum 160x90 (video.min_width, video.min_height)"
+    health = source.health(3.0)
+    assert health.wrong_size == 3 and health.frames == 4 and health.dropped == 0
+    with pytest.raises(ConfigError, match="video.min_width"):
+        parse_config({"video": {"kind": "rtsp", "url": "rtsp://h/p", "min_width": 0}})
+
+
 def quadrants(width: int, height: int, colours_bgr) -> np.ndarray:
     """A BGR picture of four solid quadrants: top left, top right, bottom left, bottom right."""
     picture = np.zeros((height, width, 3), np.uint8)

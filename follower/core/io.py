@@ -32,6 +32,9 @@ class Frame:
     time: float  # capture time, on the daemon's clock (the camera's own time, mapped, where known)
     seq: int  # increases by one per decoded frame
     received: float | None = None  # when our process had it decoded; None = same as `time`
+    # Why the source judged the picture unusable (its size was not the stream's, or below the minimum):
+    # the supervisor treats the frame as corrupt, so it is never flown on.
+    fault: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,6 +107,7 @@ class VideoHealth:
     reconnects: int = 0
     reason: str = ""
     detail: dict = field(default_factory=dict)
+    wrong_size: int = 0  # frames (among `frames`) whose picture had the wrong size: marked Frame.fault
 
     def as_dict(self) -> dict:
         return {
@@ -111,6 +115,7 @@ class VideoHealth:
             "last_receive": self.last_receive,
             "frames": self.frames,
             "dropped": self.dropped,
+            "wrong_size": self.wrong_size,
             "reconnects": self.reconnects,
             "reason": self.reason,
             **self.detail,

@@ -333,11 +333,15 @@ class FrameVerdict(NamedTuple):
     reason: str | None  # None when the frame is fine
 
 
-def judge_frame(frame, black_level: float, shape: tuple[int, ...] = IMAGE_SHAPE) -> FrameVerdict:
-    """Is a preprocessed frame usable? Black: mean level below `black_level`. Corrupt: not a uint8
+def judge_frame(frame, black_level: float, shape: tuple[int, ...] = IMAGE_SHAPE, *,
+                fault: str | None = None) -> FrameVerdict:
+    """Is a preprocessed frame usable? Black: mean level below `black_level`. Corrupt: what its source
+    found wrong (`fault`, follower.core.io.Frame.fault: a picture of the wrong size); not a uint8
     array of `shape` (a float array could hold NaN); one flat colour (a decoder that lost the stream
     fills grey or green); or no picture at all, only noise (a decoder fed garbage). Tens of
     microseconds on 60x108x3."""
+    if fault is not None:
+        return FrameVerdict(False, True, fault)
     if not isinstance(frame, np.ndarray):
         return FrameVerdict(False, True, f"frame is a {type(frame).__name__}, not an array")
     if frame.dtype != np.uint8:

@@ -295,7 +295,7 @@ class Daemon:
         odo = sample.odometry if sample else None
         policy = self.policies[self.active]
 
-        verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level) if frame else None
+        verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level, fault=frame.fault) if frame else None
         position = odo.position if odo else None
         outside = bool(position is not None and np.all(np.isfinite(position)) and fence_mod.outside_margin(position, self.fence))
 

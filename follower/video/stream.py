@@ -20,6 +20,9 @@ Measured on loopback (bench/video_latency.py, shared/notes/MEASURED.md):
   after two or three read timeouts, and close() waits for that at most.
 - OpenCV scales a picture whose size changes mid-stream to the size the capture opened with; the
   stretch to the policy's 108x60 is the same either way, and the new size shows after a reconnect.
+- A picture whose size is not the one the capture announced, or below video.min_width x
+  video.min_height (2x2, 2048x16: nothing to fly on once stretched to 108x60), is a frame fault: the
+  frame is marked (Frame.fault) and counted (VideoHealth.wrong_size), and the supervisor holds on it.
 - Pictures sent as several slices each (x264's sliced threads) arrive with parts of every picture
   stale, silently (no decoder error). The senders here use one slice per picture; a camera that slices
   its pictures must be checked (as tests/test_video.py's quadrant test does) before it flies.
@@ -108,6 +111,8 @@ class StreamSource:
         self.timecode = config.timecode
         self._timecode_misses = 0  # time-coded frames whose code did not read (or was not believable)
         self._probe_fully = config.kind == "sdp"  # or, for RTSP, once a quick probe found no picture size
+        self.min_size = (config.min_width, config.min_height)
+        self._announced_size: tuple[int, int] | None = None  # the open capture's picture size
 
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -115,6 +120,8 @@ class StreamSource:
         self._frame: Frame | None = None
         self._seq = 0
         self._dropped = 0
+        self._wrong_size = 0
+        self._frame_fault = ""  # why the last wrong-size frame was one
         self._reconnects = 0
         self._reason = f"opening {self.url}"
         self._source_size: tuple[int, int] | None = None
@@ -151,7 +158,7 @@ class StreamSource:
         with self._lock:
             frame, reason = self._frame, self._reason
             frames, dropped, reconnects = self._seq, self._dropped, self._reconnects
-            timecode_misses = self._timecode_misses
+            timecode_misses, wrong_size, frame_fault = self._timecode_misses, self._wrong_size, self._frame_fault
             times, size = tuple(self._receive_times), self._source_size
         last = frame.received if frame is not None else None
         if last is None:
@@ -171,7 +178,9 @@ class StreamSource:
             detail["source_size"] = f"{size[0]}x{size[1]}"
         if self.timecode:
             detail["timecode_misses"] = timecode_misses
-        return VideoHealth(connection, last, frames, dropped, reconnects, reason, detail)
+        if frame_fault:
+            detail["frame_fault"] = frame_fault
+        return VideoHealth(connection, last, frames, dropped, reconnects, reason, detail, wrong_size)
 
     def close(self) -> None:
         """Ask the decoder to stop; it ends within open_timeout or about 3 read timeouts, and run() returns."""
@@ -234,6 +243,7 @@ class StreamSource:
                 return None, f"no picture size in the first packet of {self.url}; probing fully"
             return None, f"no picture parameters from {self.url} within {self.open_timeout_ms} ms"
         self._timing.reset()
+        self._announced_size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         return capture, ""
 
     def _read_until_failure(self, capture: cv2.VideoCapture) -> tuple[bool, str]:
@@ -250,8 +260,22 @@ class StreamSource:
             return decoded, f"decoder error: {str(exc).strip().splitlines()[-1]}"
         return decoded, "closed"
 
+    def _size_fault(self, carried: tuple[int, int], picture: tuple[int, int]) -> str | None:
+        """Why a picture's size makes it a frame fault, or None: `carried` (what the stream sends, strip
+        included) differs from the size the capture announced, or `picture` (what the policy would
+        see) is below the configured minimum."""
+        if self._announced_size is not None and carried != self._announced_size:
+            return (f"picture {carried[0]}x{carried[1]}, the stream announced "
+                    f"{self._announced_size[0]}x{self._announced_size[1]}")
+        if picture[0] < self.min_size[0] or picture[1] < self.min_size[1]:
+            return (f"picture {picture[0]}x{picture[1]} is below the minimum {self.min_size[0]}x{self.min_size[1]} "
+                    "(video.min_width, video.min_height)")
+        return None
+
     def _accept(self, image, received: float, pts: float) -> bool:
-        """Preprocess a decoded picture and make it the newest frame; drop and count one that is unusable."""
+        """Preprocess a decoded picture and make it the newest frame; drop and count one that is unusable.
+        A picture of the wrong size (_size_fault) is made the newest frame marked with its fault, and
+        counted: the supervisor then holds on it, as on a corrupt frame."""
         usable = isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] == 3 and image.size > 0
         usable = usable and (not self.timecode or image.shape[0] > timecode.STRIP_ROWS)
         if not usable or image.dtype != np.uint8:
@@ -268,9 +292,13 @@ class StreamSource:
             else:
                 with self._lock:
                     self._timecode_misses += 1
+        fault = self._size_fault(size, (image.shape[1], image.shape[0]))
         policy_image = preprocess(image, color="bgr")
         with self._lock:
-            self._frame = Frame(image=policy_image, time=capture_time, seq=self._seq, received=received)
+            self._frame = Frame(image=policy_image, time=capture_time, seq=self._seq, received=received, fault=fault)
+            if fault is not None:
+                self._wrong_size += 1
+                self._frame_fault = fault
             self._seq += 1
             self._source_size = size
             self._receive_times.append(received)
