@@ -515,7 +515,7 @@ def describe_error(error: dict, prefix: tuple[str, ...] = ()) -> str:
     message = error["msg"].removeprefix("Value error, ")
     value = error.get("input")
     if error["type"] == "extra_forbidden":
-        return f"unknown key {key!r} (= {value!r})"
+        return f"unknown key {key!r} (= {_shown(value)})"
     if error["type"] == "missing":
         return f"missing key {key!r}"
     if error["type"] == "union_tag_invalid":
@@ -531,7 +531,10 @@ def describe_error(error: dict, prefix: tuple[str, ...] = ()) -> str:
 
 
 def _shown(value) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except (RecursionError, ValueError):  # nested past the recursion limit; an int of over 4300 digits
+        return f"<a {type(value).__name__} too deep or too long to show>"
     return text if len(text) <= 80 else text[:77] + "..."
 
 
@@ -542,10 +545,16 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        more = len(exc.errors()) - 1
+        try:
+            errors = exc.errors()
+            message = _describe(errors[0])
+        except (RecursionError, ValueError):  # a value nested past the recursion limit, or an int too long
+            raise ConfigError(f"{source}: a value nested too deep or too long to check") from None
+        more = len(errors) - 1
         tail = f" (and {more} more)" if more else ""
-        raise ConfigError(f"{source}: {_describe(first)}{tail}") from None
+        raise ConfigError(f"{source}: {message}{tail}") from None
+    except (RecursionError, ValueError, OverflowError) as exc:  # in the models' own checks: never a traceback
+        raise ConfigError(f"{source}: cannot be checked ({type(exc).__name__}: {str(exc)[:120]})") from None
 
 
 def load_config(path: str | Path) -> Config:

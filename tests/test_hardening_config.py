@@ -182,6 +182,29 @@ def test_values_in_range_are_accepted_as_given(data):
     _check(f, value)
 
 
+DEEP = 2000  # beyond the interpreter's recursion limit, in the parser or in any repr()
+HUGE = "9" * 5000  # beyond Python's 4300 digits of int(str)
+
+
+@pytest.mark.parametrize("text, where", [
+    ("[daemon]\nrate_hz = " + "[" * DEEP + "]" * DEEP + "\n", "line 2 (daemon.rate_hz)"),
+    ("[daemon]\nrate_hz = " + "{a = " * DEEP + "1" + "}" * DEEP + "\n", "line 2 (daemon.rate_hz)"),
+    ("[" + ".".join(["a"] * 3000) + "]\n", "unknown key 'a'"),
+    ("[daemon]\nrate_hz = " + HUGE + "\n", "line 2 (daemon.rate_hz)"),
+    ("[daemon]\nrate_hz = 30\n\n[fence]\nx = [-1, " + HUGE + "]\n", "line 5 (fence.x)"),
+    ("[daemon]\nxx = " + "9" * 4000 + "\n", "unknown key 'daemon.xx'"),
+], ids=["deep-array", "deep-table", "deep-headers", "5000-digits", "5000-digits-in-a-list", "4000-digits-unknown"])
+def test_a_file_that_fails_to_parse_or_convert_is_one_line_naming_file_and_key(tmp_path, capsys, text, where):
+    from follower.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    assert main(["config", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: ") and err.count("\n") == 1 and len(err) < 300, err
+    assert where in err, err
+
+
 def test_shipped_configs_still_load():
     for path in sorted((ROOT / "configs").glob("*.toml")):
         assert isinstance(load_config(path), Config)

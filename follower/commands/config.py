@@ -19,13 +19,14 @@ def register(sub) -> None:
 
 
 def _load(path: str):
+    """The config, or None after printing the one line of a ConfigError (the caller exits 2)."""
     from follower.config import ConfigError, load_config
 
     try:
         return load_config(path)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+        return None
 
 
 def _check(args) -> int:
@@ -34,6 +35,8 @@ def _check(args) -> int:
     from follower.video import camera_class
 
     config = _load(args.file)
+    if config is None:
+        return 2
     try:  # the adapters must be installed: a kind that only a missing plugin knows fails here, not in flight
         if config.link.kind != "sim":
             link_class(config.link.kind)
@@ -53,5 +56,8 @@ def _check(args) -> int:
 
 
 def _show(args) -> int:
-    print(_load(args.file).model_dump_json(indent=2))
+    config = _load(args.file)
+    if config is None:
+        return 2
+    print(config.model_dump_json(indent=2))
     return 0
