@@ -204,16 +204,19 @@ class PoliciesSection(_Model):
         return self
 
 
-def _is_loopback(endpoint: str) -> bool:
-    if endpoint.startswith(("ipc://", "inproc://")):
-        return True
-    host = urlparse(endpoint).hostname or ""
+def _is_loopback_host(host: str) -> bool:
     if host == "localhost":
         return True
     try:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
-        return False
+        return False  # a name other than localhost may resolve to any interface
+
+
+def _is_loopback(endpoint: str) -> bool:
+    if endpoint.startswith(("ipc://", "inproc://")):
+        return True
+    return _is_loopback_host(urlparse(endpoint).hostname or "")
 
 
 def _is_file_socket(endpoint: str) -> bool:
@@ -271,8 +274,18 @@ class LiveSection(_Model):
     enabled: bool = Field(False, description="stream the live view to Foxglove (or `follower run --live`)")
     # Loopback by default: the server has no authentication, and anyone who reaches it sees the camera.
     host: str = Field("127.0.0.1", min_length=1, max_length=253, pattern=r"^[A-Za-z0-9_.:-]+$",
-                      description="address to bind (0.0.0.0: every interface)")
+                      description="address to bind (0.0.0.0: every interface, with beyond_loopback)")
     port: int = Field(8765, ge=1, le=MAX_PORT, description="TCP port of the WebSocket server")
+    beyond_loopback: bool = Field(False, description="let host be off loopback: whoever reaches it sees the camera")
+
+    @model_validator(mode="after")
+    def _loopback_unless_asked(self) -> "LiveSection":
+        if not self.beyond_loopback and not _is_loopback_host(self.host):
+            raise ValueError(
+                f"live.host = {self.host!r} is beyond loopback, and the live view has no authentication (anyone "
+                "who reaches it sees the camera): bind 127.0.0.1 and tunnel (ssh -L), or set live.beyond_loopback = true"
+            )
+        return self
 
 
 class _PluginSection(BaseModel):

@@ -142,6 +142,20 @@ def test_live_section_is_off_by_default_and_strict():
         assert "live." in str(exc.value) and "\n" not in str(exc.value)
 
 
+@pytest.mark.parametrize("host", ["0.0.0.0", "::", "192.168.42.10", "ground-station.local"])
+def test_the_live_view_beyond_loopback_needs_the_explicit_opt_in(tmp_path, capsys, host):
+    from follower.cli import main
+
+    config = tmp_path / "live.toml"
+    config.write_text(f'[live]\nhost = "{host}"\n')
+    assert main(["config", "check", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert f"live.host = {host!r}" in err and "live.beyond_loopback = true" in err and err.count("\n") == 1, err
+    assert parse_config({"live": {"host": host, "beyond_loopback": True}}).live.host == host
+    for loopback in ("127.0.0.1", "127.0.0.2", "::1", "localhost"):
+        assert parse_config({"live": {"host": loopback}}).live.host == loopback
+
+
 def test_a_live_port_taken_is_one_line_and_exit_2_and_leaves_no_flight_log(tmp_path, capsys):
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
