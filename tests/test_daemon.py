@@ -175,11 +175,11 @@ def test_a_frame_of_the_wrong_size_is_a_fault_and_not_flown_on(renderer):
             camera.close()
 
     daemon.camera = WrongSizeCamera()
-    script = [(0.2, lambda: daemon.request("engage")), (2.0, lambda: wrong.update(on=True)),
-              (3.0, lambda: wrong.update(on=False))]
-    asyncio.run(fly(daemon, clock, 5.0, script))
+    script = [(0.2, lambda: daemon.request("engage")), (1.0, lambda: wrong.update(on=True)),
+              (2.0, lambda: wrong.update(on=False))]
+    asyncio.run(fly(daemon, clock, 3.2, script))
     t0 = records[0].time
-    during = [r for r in records if 2.05 < r.time - t0 < 3.0]
+    during = [r for r in records if 1.05 < r.time - t0 < 2.0]
     assert during and all(r.state == "hold" and "frame_corrupt" in r.faults and r.output != "policy" for r in during)
     assert records[-1].state == "engaged"
 
