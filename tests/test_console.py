@@ -369,7 +369,12 @@ def test_cli_without_daemon_fails_fast_with_a_clear_error():
 def curve(tmp_path, capsys):
     keys = tmp_path / "keys"
     assert main(["console", "keys", "--out", str(keys)]) == 0
-    assert "curve_secret_key" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    # The [console] it prints is a config that binds TCP with those keys.
+    snippet = out[out.index("[console]"):out.index("\non a client")]
+    import tomllib
+    printed = parse_config(tomllib.loads(snippet)).console
+    assert printed.command.startswith("tcp://") and printed.curve_secret_key == (keys / "server.key_secret").resolve()
     # A second pair that is NOT authorized.
     stranger = tmp_path / "stranger"
     stranger.mkdir()

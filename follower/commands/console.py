@@ -183,6 +183,8 @@ def _keys(args) -> int:
     print(f"authorized keys:  {paths['authorized']} (copy further client .key files here)")
     print("\nin the daemon's config:\n")
     print("[console]")
+    print('command = "tcp://0.0.0.0:5555"')
+    print('status = "tcp://0.0.0.0:5556"')
     print(f'curve_secret_key = "{out / "server.key_secret"}"')
     print(f'curve_authorized_keys = "{out / "authorized"}"')
     print(f"\non a client: follower console status --endpoint tcp://HOST:5555 --keys DIR --client {args.client}")
