@@ -4,25 +4,39 @@ vehicle of that kind end to end, with video, as the README shows: connect, take 
 The MAVLink configs are used exactly as shipped (their addresses and ports are loopback). The Bebop's
 is used with its host moved to loopback and its SDP file replaced by the one the simulated Bebop writes
 for its RTP stream to a free local port: its shipped addresses are the real drone's access point, and
-tests send nothing beyond this machine.
+tests send nothing beyond this machine. The console is the configs' default, the ipc:// sockets of the
+runtime directory (a private one per test, as systemd's RuntimeDirectory would be), which the client
+finds as `follower console` does.
 """
 
 from __future__ import annotations
 
+import shutil
 import socket
+import tempfile
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from follower.config import load_config
-from follower.daemon.console import ConsoleClient, ConsoleTimeout
+from follower.daemon.console import ConsoleClient, ConsoleTimeout, find_endpoints
 from follower.sim.vehicles.world import TruthClient
 from tests.hil.conftest import FOLLOWER, ROOT, Daemon, Process, Vehicle, free_port, wait_for, write_config
 from tests.hil.test_vehicles import fly_engaged, take_off_and_engage
 from tests.sockets import port_is_free
 
 pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def runtime_directory(monkeypatch):
+    """$RUNTIME_DIRECTORY for the daemon (its child inherits it) and the client: short, for a socket path."""
+    folder = Path(tempfile.mkdtemp(prefix="fh-"))
+    monkeypatch.setenv("RUNTIME_DIRECTORY", str(folder))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
 
 
 def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
@@ -50,7 +64,7 @@ def vehicle_for(config_path, tmp_path, protocol: str, truth: str) -> Process:
 
 @pytest.mark.parametrize("name,protocol", [("ardupilot", "ardupilot"), ("px4", "px4"), ("bebop", "bebop"),
                                            ("sim-bebop", "bebop")])
-def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, protocol, tmp_path):
+def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, protocol, tmp_path, runtime_directory):
     """The README's walkthrough: the vehicle, `follower run --config configs/NAME.toml`, then the operator's
     take-off, guided and engage; the vehicle (its truth, not the daemon's account) follows the user."""
     data = tomllib.loads((ROOT / "configs" / f"{name}.toml").read_text())
@@ -68,7 +82,10 @@ def test_follower_run_with_the_shipped_config_flies_the_simulated_vehicle(name, 
     process = vehicle_for(path, tmp_path, protocol, truth)
     daemon_process = Process(f"daemon-{name}", FOLLOWER + ["run", "--config", str(path)], tmp_path)
     try:
-        with ConsoleClient(config.console.command, timeout=2.0) as console:
+        assert config.console.command is None  # the shipped configs leave the console at its default
+        command, _ = find_endpoints()
+        assert command == f"ipc://{runtime_directory / 'console.sock'}"
+        with ConsoleClient(command, timeout=2.0) as console:
             def connected():
                 if daemon_process.proc.poll() is not None:
                     pytest.fail(f"the daemon exited with {daemon_process.proc.returncode}:\n{daemon_process.tail()}")
