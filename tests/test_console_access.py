@@ -124,6 +124,9 @@ def test_another_user_cannot_send_any_command_but_the_daemons_user_and_group_can
                         {"cmd": "vehicle", "action": "arm"}, {"cmd": "vehicle", "action": "takeoff"}):
             outcome = request_as(NOBODY, [], server.command_endpoint, request, timeout=0.5)
             assert outcome.startswith("timeout") and "permission denied" in outcome, (request, outcome)
+        runtime.chmod(0o750)  # as systemd's RuntimeDirectoryMode: the folder is closed to nobody as well
+        outcome = request_as(NOBODY, [], server.command_endpoint, {"cmd": "engage"}, timeout=0.5)
+        assert outcome.startswith("timeout") and "permission denied" in outcome, outcome
         assert handler.calls == []  # nothing nobody sent reached the daemon
         # The daemon's group (the socket's group, root's here) may, and so may its own user.
         daemon_gid = os.stat(socket_path(server.command_endpoint)).st_gid

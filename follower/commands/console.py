@@ -8,8 +8,9 @@
 
 Endpoints come from --endpoint / --status-endpoint, else from --config FILE's [console] section,
 else the daemon's defaults: ipc:// sockets in its runtime directory ($RUNTIME_DIRECTORY, else
-$XDG_RUNTIME_DIR/follower or /tmp/follower-UID; else systemd's /run/follower where a daemon listens). CURVE keys: --keys DIR (the folder `keys` wrote), else the folder of the
-config's console.curve_secret_key when the config sets one. Replies are printed as JSON; a refused
+$XDG_RUNTIME_DIR/follower or /tmp/follower-UID where a daemon listens; else systemd's
+/run/follower; follower.daemon.console.find_endpoints). CURVE keys: --keys DIR (the folder `keys`
+wrote), else the folder of the config's console.curve_secret_key when the config sets one. Replies are printed as JSON; a refused
 request or no answer within --timeout prints one line on stderr and exits 1.
 """
 

@@ -340,14 +340,13 @@ def default_endpoints(environ=None, *, create: bool = True) -> tuple[str, str]:
 
 
 def find_endpoints(environ=None) -> tuple[str, str]:
-    """For a client without a config that names them: the endpoints of the daemon this user can find
-    (the one started here with the same environment, else systemd's under /run/follower); the
-    daemon's defaults when no socket exists yet."""
+    """For a client without a config that names them: the endpoints of the daemon started with this
+    environment where its socket exists, else systemd's under /run/follower where that folder exists
+    (whether or not this user may enter it: the client then says so), else the daemon's defaults."""
     own = default_endpoints(environ, create=False)
-    for command, status in (own, (f"ipc://{SYSTEMD_RUNTIME_DIR / COMMAND_SOCKET}", f"ipc://{SYSTEMD_RUNTIME_DIR / STATUS_SOCKET}")):
-        if os.path.exists(socket_path(command)):
-            return command, status
-    return own
+    if os.path.exists(socket_path(own[0])) or not SYSTEMD_RUNTIME_DIR.is_dir():
+        return own
+    return f"ipc://{SYSTEMD_RUNTIME_DIR / COMMAND_SOCKET}", f"ipc://{SYSTEMD_RUNTIME_DIR / STATUS_SOCKET}"
 
 
 def socket_path(endpoint: str) -> str | None:
@@ -628,7 +627,13 @@ class ConsoleClient:
     def _why_silent(self) -> str:
         # libzmq retries a refused ipc:// connect silently; the file's permissions say why.
         path = socket_path(self.endpoint)
-        if path is not None and os.path.exists(path) and not os.access(path, os.W_OK):
+        try:
+            denied = path is not None and os.stat(path) is not None and not os.access(path, os.W_OK)
+        except PermissionError:  # its folder is closed to us
+            denied = True
+        except OSError:  # no such file: no daemon there
+            denied = False
+        if denied:
             return (f"permission denied on {path}: the console is for the daemon's user and group; "
                     "ask for membership of that group")
         return "is the daemon running?"
