@@ -23,6 +23,7 @@ from pydantic.fields import FieldInfo
 
 from follower.core import controller as C
 from follower.core.fence import Fence
+from follower.core.types import IMAGE_SHAPE
 from follower.tomlfile import read_toml
 
 
@@ -102,6 +103,9 @@ class StreamVideo(_Model):
     # Only for a camera on this host that paints its render time below the picture (the simulated
     # vehicles' `--timecode`): the strip is cropped and the time read (follower/video/timecode.py).
     timecode: bool = Field(False, description="frames carry their render time in a strip below the picture")
+    # A smaller picture would be stretched into the policy's 108x60 (2x2, 2048x16): not a view to fly on.
+    min_width: int = Field(IMAGE_SHAPE[1], ge=1, le=8192, description="a narrower picture is a frame fault")
+    min_height: int = Field(IMAGE_SHAPE[0], ge=1, le=8192, description="a lower picture is a frame fault")
 
     @model_validator(mode="after")
     def _url_fits_kind(self) -> "StreamVideo":
@@ -209,10 +213,16 @@ class BebopLink(_Model):
         return self
 
 
+WARMUP_TIMEOUT_S = 10.0  # the shipped policies warm up (5 steps) in 3-10 ms on a 2-core development machine
+
+
 class PoliciesSection(_Model):
     dir: LaxPath = Path("policies")
     load: list[str] = Field(default_factory=lambda: ["a1", "a2", "a3"], min_length=1)
     active: str = "a1"
+    # Per policy; the start (all of them, before READY=1) must fit systemd's TimeoutStartSec=60.
+    warmup_timeout_s: float = Field(WARMUP_TIMEOUT_S, gt=0.0, le=60.0,
+                                    description="a policy whose warm-up runs longer is refused at start")
 
     @model_validator(mode="after")
     def _active_is_loaded(self) -> "PoliciesSection":
@@ -221,38 +231,61 @@ class PoliciesSection(_Model):
         return self
 
 
-def _is_loopback(endpoint: str) -> bool:
-    if endpoint.startswith(("ipc://", "inproc://")):
-        return True
-    host = urlparse(endpoint).hostname or ""
+def _is_loopback_host(host: str) -> bool:
     if host == "localhost":
         return True
     try:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
-        return False
+        return False  # a name other than localhost may resolve to any interface
+
+
+def _is_loopback(endpoint: str) -> bool:
+    if endpoint.startswith(("ipc://", "inproc://")):
+        return True
+    return _is_loopback_host(urlparse(endpoint).hostname or "")
+
+
+def _is_file_socket(endpoint: str) -> bool:
+    """ipc://PATH (a socket file, whose permissions decide who connects) or inproc:// (this process only).
+    ipc://@NAME is Linux's abstract namespace: no file, no permissions, any local user connects."""
+    return endpoint.startswith("inproc://") or (endpoint.startswith("ipc://") and not endpoint.startswith("ipc://@"))
 
 
 class ConsoleSection(_Model):
-    command: str = Field("tcp://127.0.0.1:5555", description="REP socket for commands")
-    status: str = Field("tcp://127.0.0.1:5556", description="PUB socket streaming status at 10 Hz")
+    # None: ipc://<runtime directory>/console.sock and status.sock (follower.daemon.console.runtime_dir),
+    # sockets only the daemon's user and group can open.
+    command: str | None = Field(None, description="REP socket for commands (default: ipc:// in the runtime directory)")
+    status: str | None = Field(None, description="PUB socket streaming status at 10 Hz (default: ipc:// beside it)")
     curve_secret_key: LaxPath | None = Field(None, description="server key file from `follower console keys`")
     curve_authorized_keys: LaxPath | None = Field(None, description="folder of the clients' public keys")
+    # TCP on loopback has no permissions: every local user (nobody included) could arm and fly.
+    unauthenticated_loopback: bool = Field(
+        False, description="allow tcp:// on loopback without CURVE keys: any local user can then command the daemon")
 
     @field_validator("command", "status")
     @classmethod
-    def _endpoint_port(cls, endpoint: str) -> str:
-        if endpoint.startswith(("tcp://", "udp://", "ws://", "wss://")):
+    def _endpoint_port(cls, endpoint: str | None) -> str | None:
+        if endpoint is not None and endpoint.startswith(("tcp://", "udp://", "ws://", "wss://")):
             _check_port(endpoint)
         return endpoint
 
     @model_validator(mode="after")
-    def _remote_needs_curve(self) -> "ConsoleSection":
-        remote = [e for e in (self.command, self.status) if not _is_loopback(e)]
-        if remote and (self.curve_secret_key is None or self.curve_authorized_keys is None):
+    def _access_is_controlled(self) -> "ConsoleSection":
+        endpoints = [e for e in (self.command, self.status) if e is not None]
+        curve = self.curve_secret_key is not None and self.curve_authorized_keys is not None
+        remote = [e for e in endpoints if not _is_loopback(e)]
+        if remote and not curve:
             raise ValueError(
                 f"console binds {remote[0]} beyond loopback: set console.curve_secret_key and "
                 "console.curve_authorized_keys (generate them with `follower console keys`)"
+            )
+        open_locally = [e for e in endpoints if not _is_file_socket(e)]
+        if open_locally and not curve and not self.unauthenticated_loopback:
+            raise ValueError(
+                f"console binds {open_locally[0]}, which every local user can reach: leave console.command and "
+                "console.status unset (ipc:// sockets of the daemon's user and group), set CURVE keys, or opt in "
+                "with console.unauthenticated_loopback = true"
             )
         return self
 
@@ -268,8 +301,18 @@ class LiveSection(_Model):
     enabled: bool = Field(False, description="stream the live view to Foxglove (or `follower run --live`)")
     # Loopback by default: the server has no authentication, and anyone who reaches it sees the camera.
     host: str = Field("127.0.0.1", min_length=1, max_length=253, pattern=r"^[A-Za-z0-9_.:-]+$",
-                      description="address to bind (0.0.0.0: every interface)")
+                      description="address to bind (0.0.0.0: every interface, with beyond_loopback)")
     port: int = Field(8765, ge=1, le=MAX_PORT, description="TCP port of the WebSocket server")
+    beyond_loopback: bool = Field(False, description="let host be off loopback: whoever reaches it sees the camera")
+
+    @model_validator(mode="after")
+    def _loopback_unless_asked(self) -> "LiveSection":
+        if not self.beyond_loopback and not _is_loopback_host(self.host):
+            raise ValueError(
+                f"live.host = {self.host!r} is beyond loopback, and the live view has no authentication (anyone "
+                "who reaches it sees the camera): bind 127.0.0.1 and tunnel (ssh -L), or set live.beyond_loopback = true"
+            )
+        return self
 
 
 class _PluginSection(BaseModel):
@@ -512,7 +555,7 @@ def describe_error(error: dict, prefix: tuple[str, ...] = ()) -> str:
     message = error["msg"].removeprefix("Value error, ")
     value = error.get("input")
     if error["type"] == "extra_forbidden":
-        return f"unknown key {key!r} (= {value!r})"
+        return f"unknown key {key!r} (= {_shown(value)})"
     if error["type"] == "missing":
         return f"missing key {key!r}"
     if error["type"] == "union_tag_invalid":
@@ -528,7 +571,10 @@ def describe_error(error: dict, prefix: tuple[str, ...] = ()) -> str:
 
 
 def _shown(value) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except (RecursionError, ValueError):  # nested past the recursion limit; an int of over 4300 digits
+        return f"<a {type(value).__name__} too deep or too long to show>"
     return text if len(text) <= 80 else text[:77] + "..."
 
 
@@ -539,10 +585,16 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        more = len(exc.errors()) - 1
+        try:
+            errors = exc.errors()
+            message = _describe(errors[0])
+        except (RecursionError, ValueError):  # a value nested past the recursion limit, or an int too long
+            raise ConfigError(f"{source}: a value nested too deep or too long to check") from None
+        more = len(errors) - 1
         tail = f" (and {more} more)" if more else ""
-        raise ConfigError(f"{source}: {_describe(first)}{tail}") from None
+        raise ConfigError(f"{source}: {message}{tail}") from None
+    except (RecursionError, ValueError, OverflowError) as exc:  # in the models' own checks: never a traceback
+        raise ConfigError(f"{source}: cannot be checked ({type(exc).__name__}: {str(exc)[:120]})") from None
 
 
 def load_config(path: str | Path) -> Config:

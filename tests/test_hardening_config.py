@@ -99,7 +99,7 @@ def test_the_reported_examples():
                         ({"fence": {"wz_max": math.inf}}, "fence.wz_max = inf"),
                         ({"daemon": {"rate_hz": 1e-300}}, "daemon.rate_hz = 1e-300: must be a number between 1 and 200 Hz"),
                         ({"link": {"kind": "bebop", "d2c_port": 65536}}, "link.d2c_port = 65536: must be an integer between 1 and 65535"),
-                        ({"console": {"command": "tcp://127.0.0.1:65536"}}, "port must be between 1 and 65535"),
+                        ({"console": {"command": "tcp://127.0.0.1:65536", "unauthenticated_loopback": True}}, "port must be between 1 and 65535"),
                         ({"link": {"kind": "mavlink", "address": "udpin:127.0.0.1:99999"}}, "port must be between 1 and 65535"),
                         ({"link": {"kind": "bebop", "pose_feed": "127.0.0.1:70000"}}, "port must be between 1 and 65535"),
                         ({"log": {"frames": 1}}, "log.frames = 1: must be true or false"),
@@ -110,7 +110,7 @@ def test_the_reported_examples():
         with pytest.raises(ConfigError) as info:
             parse_config(data, "x.toml")
         assert words in str(info.value), str(info.value)
-    assert parse_config({"console": {"command": "tcp://127.0.0.1:65535"}}).console.command.endswith("65535")
+    assert parse_config({"console": {"command": "tcp://127.0.0.1:65535", "unauthenticated_loopback": True}}).console.command.endswith("65535")
     assert parse_config({"daemon": {"rate_hz": 30}}).daemon.rate_hz == 30.0  # an integer where a float is asked
 
 
@@ -180,6 +180,29 @@ def test_values_in_range_are_accepted_as_given(data):
     f = data.draw(st.sampled_from([f for f in FIELDS if f[1] is not Fence or f[2] not in ("a_max", "a_brake")]))
     value = data.draw(_in_range(f))
     _check(f, value)
+
+
+DEEP = 2000  # beyond the interpreter's recursion limit, in the parser or in any repr()
+HUGE = "9" * 5000  # beyond Python's 4300 digits of int(str)
+
+
+@pytest.mark.parametrize("text, where", [
+    ("[daemon]\nrate_hz = " + "[" * DEEP + "]" * DEEP + "\n", "line 2 (daemon.rate_hz)"),
+    ("[daemon]\nrate_hz = " + "{a = " * DEEP + "1" + "}" * DEEP + "\n", "line 2 (daemon.rate_hz)"),
+    ("[" + ".".join(["a"] * 3000) + "]\n", "unknown key 'a'"),
+    ("[daemon]\nrate_hz = " + HUGE + "\n", "line 2 (daemon.rate_hz)"),
+    ("[daemon]\nrate_hz = 30\n\n[fence]\nx = [-1, " + HUGE + "]\n", "line 5 (fence.x)"),
+    ("[daemon]\nxx = " + "9" * 4000 + "\n", "unknown key 'daemon.xx'"),
+], ids=["deep-array", "deep-table", "deep-headers", "5000-digits", "5000-digits-in-a-list", "4000-digits-unknown"])
+def test_a_file_that_fails_to_parse_or_convert_is_one_line_naming_file_and_key(tmp_path, capsys, text, where):
+    from follower.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    assert main(["config", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: ") and err.count("\n") == 1 and len(err) < 300, err
+    assert where in err, err
 
 
 def test_shipped_configs_still_load():
