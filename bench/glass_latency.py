@@ -5,7 +5,7 @@ it reaches the vehicle, through the network camera and the vehicle protocol, nex
 
 Paths, in one run, one after the other, each flown by the same policy from ENGAGED:
 - rtsp:   `follower sim vehicle --protocol ardupilot --camera-port P --timecode` (its own process; camera
-          over scripts/rtsp_server.py's RTSP) and `follower run` (its own process), MAVLink on loopback;
+          over follower/sim/vehicles/camera_sender.py's RTSP) and `follower run` (its own process), MAVLink on loopback;
 - sdp:    the same with the simulated Bebop: camera as H.264 RTP to the daemon's UDP port, described by
           an SDP file, ARSDK3 on loopback;
 - inproc: the simulated world in the daemon's process (`follower demo --realtime`-style: SimCamera and

@@ -3,7 +3,7 @@ sender and come out of follower.video.stream.StreamSource.latest().
 
     .venv/bin/python bench/video_latency.py [--kind rtsp|sdp] [--seconds 15] [--size 640x480] [--fps 30]
 
-rtsp: scripts/rtsp_server.py --stdin (GStreamer RTSP server, x264 zero-latency), read over TCP.
+rtsp: follower/sim/vehicles/camera_sender.py --stdin (GStreamer RTSP server, x264 zero-latency), read over TCP.
 sdp:  gst-launch-1.0 fdsrc ! x264enc ! rtph264pay ! udpsink, read through an SDP file (the Bebop's way).
 "Glass" is the moment a frame is written into the sender's stdin: the figure covers encoding,
 packetising, the loopback hop, decoding and preprocessing to 108x60. The frame's index is painted as 16
@@ -68,7 +68,7 @@ def start_sender(kind: str, width: int, height: int, fps: int, workdir: Path):
     """The sender process (frames go to its stdin) and the StreamSource url."""
     if kind == "rtsp":
         server = subprocess.Popen(
-            ["/usr/bin/python3", str(ROOT / "scripts" / "rtsp_server.py"), "--port", "0", "--stdin",
+            ["/usr/bin/python3", str(ROOT / "follower" / "sim" / "vehicles" / "camera_sender.py"), "--port", "0", "--stdin",
              "--size", f"{width}x{height}", "--fps", str(fps)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
         )  # fmt: skip

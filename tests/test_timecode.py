@@ -44,7 +44,7 @@ def pictures(count: int, rng) -> list[np.ndarray]:
 
 
 def through_h264(frames: list[np.ndarray], tmp_path, fps: int = 30) -> list[np.ndarray]:
-    """Encode with the senders' x264 settings (scripts/rtsp_server.py), decode with OpenCV's FFmpeg."""
+    """Encode with the senders' x264 settings (follower/sim/vehicles/camera_sender.py), decode with OpenCV's FFmpeg."""
     height, width = frames[0].shape[:2]
     path = tmp_path / "coded.mkv"
     pipeline = (

@@ -1,5 +1,5 @@
 """The network camera (follower.video.stream) against real servers on loopback: GStreamer's RTSP server
-(scripts/rtsp_server.py) and an RTP sender described by an SDP file, started, frozen, killed and
+(follower/sim/vehicles/camera_sender.py) and an RTP sender described by an SDP file, started, frozen, killed and
 restarted as separate processes. Every wait is bounded."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from follower.video.stream import StreamSource, _StreamTime
 from tests.sockets import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-SERVER = ROOT / "scripts" / "rtsp_server.py"
+SERVER = ROOT / "follower" / "sim" / "vehicles" / "camera_sender.py"
 DEBIAN_PYTHON = "/usr/bin/python3"  # python3-gi is not visible from the virtual environment
 
 # Short timeouts so that failures show quickly; the bound on close() follows from them.

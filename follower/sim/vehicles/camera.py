@@ -2,7 +2,7 @@
 
 The world's flight is rendered at 30 frames/s (what the camera saw `camera_latency` ago) at 216x120,
 twice the policy's input on each side, as the dataset's frames were rendered before the shared
-preprocessing shrank them; the frames go to scripts/rtsp_server.py (GStreamer, run by Debian's python3)
+preprocessing shrank them; the frames go to camera_sender.py beside this file (GStreamer, run by Debian's python3)
 on its standard input, which serves them over RTSP (the MAVLink vehicles) or sends them as RTP to a UDP
 port described by an SDP file that this writes (the Bebop 2's way: transport "rtp"). The daemon reads
 them back like any network camera. With `timecode`, each frame carries its render time (the host's
@@ -42,7 +42,7 @@ from follower.video import timecode as timecode_strip
 log = logging.getLogger(__name__)
 
 SIZE = (216, 120)  # width, height
-SERVER = Path(__file__).resolve().parents[3] / "scripts" / "rtsp_server.py"
+SERVER = Path(__file__).resolve().with_name("camera_sender.py")  # a file Debian's python3 runs, not imported
 SYSTEM_PYTHON = "/usr/bin/python3"  # python3-gi is Debian's; a virtual environment does not see it
 
 FAULTS = ("black", "corrupt", "freeze", "kill")

@@ -2,9 +2,9 @@
 """The simulated cameras' GStreamer senders on loopback, for the video tests, the benchmarks and the
 simulated vehicles: an RTSP server, or (--udp) an RTP sender to a UDP port, as the Bebop 2 streams.
 
-    /usr/bin/python3 scripts/rtsp_server.py --port 8554 --path /front                 # test pattern
-    producer | /usr/bin/python3 scripts/rtsp_server.py --stdin --size 640x480 --fps 30  # raw BGR frames
-    producer | /usr/bin/python3 scripts/rtsp_server.py --stdin --udp 55004              # RTP to 127.0.0.1:55004
+    /usr/bin/python3 follower/sim/vehicles/camera_sender.py --port 8554 --path /front                 # test pattern
+    producer | /usr/bin/python3 follower/sim/vehicles/camera_sender.py --stdin --size 640x480 --fps 30  # raw BGR frames
+    producer | /usr/bin/python3 follower/sim/vehicles/camera_sender.py --stdin --udp 55004              # RTP to 127.0.0.1:55004
 
 Run it with Debian's python3: python3-gi is not visible from a virtual environment. H.264 with x264's
 zero-latency tuning, the same encoder for both. RTSP: every client gets its own pipeline, so its
@@ -129,7 +129,7 @@ def main():
     server.set_service(str(args.port))
     server.get_mount_points().add_factory(args.path, factory)
     if server.attach(None) == 0:
-        sys.exit(f"rtsp_server: cannot listen on {HOST}:{args.port}")
+        sys.exit(f"camera_sender: cannot listen on {HOST}:{args.port}")
 
     run_until_signal(loop, f"ready rtsp://{HOST}:{server.get_bound_port()}{args.path}")
 
@@ -150,7 +150,7 @@ def send_rtp(launch, args, width, height, loop):
 
     bus.connect("message::error", on_error)
     if pipeline.set_state(Gst.State.PLAYING) == Gst.StateChangeReturn.FAILURE:
-        sys.exit(f"rtsp_server: cannot start the RTP pipeline to {HOST}:{args.udp}")
+        sys.exit(f"camera_sender: cannot start the RTP pipeline to {HOST}:{args.udp}")
     if args.stdin:
         threading.Thread(target=feed.read_forever, name="stdin", daemon=True).start()
     run_until_signal(loop, f"ready rtp://{HOST}:{args.udp}", failed)
@@ -167,7 +167,7 @@ def run_until_signal(loop, ready, failed=()):
     print(ready, flush=True)
     loop.run()
     if failed:
-        print(f"rtsp_server: {failed[0]}", file=sys.stderr, flush=True)
+        print(f"camera_sender: {failed[0]}", file=sys.stderr, flush=True)
     # The stdin reader may be blocked in read(): interpreter shutdown would wait on (and abort over)
     # its buffer's lock, so leave without it.
     sys.stdout.flush()
