@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ipaddress
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union, get_args, get_origin
@@ -23,6 +24,7 @@ from pydantic.fields import FieldInfo
 
 from follower.core import controller as C
 from follower.core.fence import Fence
+from follower.shipped import POLICIES
 from follower.tomlfile import read_toml
 
 
@@ -183,7 +185,7 @@ class BebopLink(_Model):
 
 
 class PoliciesSection(_Model):
-    dir: LaxPath = Path("policies")
+    dir: LaxPath = Field(POLICIES, description="folder of the policies (default: those installed with the package)")
     load: list[str] = Field(default_factory=lambda: ["a1", "a2", "a3"], min_length=1)
     active: str = "a1"
 
@@ -519,5 +521,60 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
 
 
 def load_config(path: str | Path) -> Config:
-    """Load and validate a TOML configuration; raises ConfigError with one readable line."""
-    return parse_config(read_toml(path, ConfigError), str(path))
+    """Load and validate a TOML configuration; raises ConfigError with one readable line. Relative
+    paths in it are relative to the file's folder (resolve_paths)."""
+    return parse_config(resolve_paths(read_toml(path, ConfigError), Path(path).parent), str(path))
+
+
+# -- paths and where the config is -------------------------------------------------------------------
+
+# The keys that name a file or folder ([video] url too, for kind "sdp").
+PATH_KEYS = (("policies", "dir"), ("log", "dir"), ("console", "curve_secret_key"),
+             ("console", "curve_authorized_keys"), ("link", "sdp_path"))
+
+
+def resolve_paths(data: dict, base: Path) -> dict:
+    """`data` with each relative path in it joined to `base`: a config means the same files whatever
+    folder the daemon starts in (systemd's is /var/lib/follower). Keys left out keep their defaults:
+    the installed policies, and runs/flights in the working folder. Values of the wrong type are left
+    for the validation to name."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    keys = list(PATH_KEYS)
+    video = out.get("video")
+    if isinstance(video, dict) and video.get("kind") == "sdp" and "://" not in str(video.get("url", "://")):
+        keys.append(("video", "url"))
+    for section, key in keys:
+        table = out.get(section)
+        if isinstance(table, dict) and isinstance(table.get(key), str) and table[key]:
+            path = Path(table[key]).expanduser()
+            table[key] = str(path if path.is_absolute() else base / path)
+    return out
+
+
+CONFIG_NAME = "follower.toml"
+SYSTEM_CONFIG_DIR = Path("/etc/follower")
+
+
+def config_search_path(environ=None, system_dir: Path = SYSTEM_CONFIG_DIR) -> list[Path]:
+    """Where a command looks for the config when --config is not given, in order:
+    $XDG_CONFIG_HOME/follower/follower.toml (~/.config when unset; the XDG spec ignores a relative
+    one), then /etc/follower/follower.toml."""
+    environ = os.environ if environ is None else environ
+    xdg = environ.get("XDG_CONFIG_HOME", "")
+    if not os.path.isabs(xdg):
+        home = environ.get("HOME", "")
+        xdg = os.path.join(home, ".config") if os.path.isabs(home) else ""
+    user = [Path(xdg) / "follower" / CONFIG_NAME] if xdg else []
+    return [*user, system_dir / CONFIG_NAME]
+
+
+def find_config(explicit: str | Path | None = None, environ=None, system_dir: Path = SYSTEM_CONFIG_DIR) -> Path | None:
+    """--config if given, else the first file of config_search_path() that exists, else None."""
+    if explicit is not None:
+        return Path(explicit)
+    return next((p for p in config_search_path(environ, system_dir) if p.exists()), None)
+
+
+def no_config_message(environ=None, system_dir: Path = SYSTEM_CONFIG_DIR) -> str:
+    places = " or ".join(str(p) for p in config_search_path(environ, system_dir))
+    return f"no configuration: give --config FILE, or put one at {places} (`follower station install` does)"

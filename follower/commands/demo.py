@@ -19,6 +19,7 @@ import numpy as np
 
 from follower.commands.args import SEED, InputDir, OutputDir, add_force, seconds
 from follower.core.jsonable import to_json
+from follower.shipped import POLICIES
 
 SEGMENTS = ("a1", "a2", "a3")
 OUTPUTS = ("summary.json", "flight.mcap", "camera.mp4")
@@ -31,7 +32,8 @@ def register(sub) -> None:
                    help="seconds of flight (split among A1, A2, A3)")
     p.add_argument("--out", type=OutputDir(*OUTPUTS), default="runs/demo",
                    help="folder for summary.json, flight.mcap, camera.mp4")
-    p.add_argument("--policies", type=InputDir(), default="policies", help="folder holding a1/, a2/, a3/")
+    p.add_argument("--policies", type=InputDir(), default=str(POLICIES),
+                   help="folder holding a1/, a2/, a3/ (default: the policies installed with the package)")
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of a virtual one")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")

@@ -15,7 +15,9 @@ from follower.commands.args import SEED, InputFile, seconds
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run the control daemon (starts passive; engage from the console)")
-    p.add_argument("--config", required=True, type=InputFile(), help="TOML configuration (see configs/)")
+    p.add_argument("--config", type=InputFile(),
+                   help="TOML configuration (examples: follower/shipped/configs); default: "
+                        "$XDG_CONFIG_HOME/follower/follower.toml, else /etc/follower/follower.toml")
     p.add_argument("--duration", type=seconds(0, 1e7), default=None, help="stop after this many seconds (tests)")
     p.add_argument("--seed", type=SEED, default=0, help="simulated world seed (video and link kind 'sim')")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -29,7 +31,7 @@ def fail(message: str) -> int:
 
 
 def run(args) -> int:
-    from follower.config import ConfigError, load_config
+    from follower.config import ConfigError, find_config, load_config, no_config_message
     from follower.daemon.app import run_daemon
     from follower.daemon.clock import MonotonicClock
     from follower.daemon.flightlog import FlightLog, flight_path
@@ -41,6 +43,9 @@ def run(args) -> int:
     from follower.policy.registry import load_policies
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    args.config = find_config(args.config)
+    if args.config is None:
+        return fail(no_config_message())
     try:
         config = load_config(args.config)
     except ConfigError as exc:
