@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "follower.commands.demo",
     "follower.commands.replay",
     "follower.commands.console",
+    "follower.commands.station",
     "follower.commands.data",
     "follower.commands.sim",
     "follower.commands.learn",
@@ -61,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
+        if isinstance(exc, BrokenPipeError) and _reader_gone():
+            return 0  # `follower console watch | head`: the reader had enough, as for any Unix filter
         if _is_interrupt(exc):
             print("interrupted", file=sys.stderr)
             return 130
@@ -69,6 +72,23 @@ def main(argv: list[str] | None = None) -> int:
         detail = " ".join(str(exc).split()) or "no message"
         print(f"error: {detail} ({type(exc).__name__}; FOLLOWER_TRACEBACK=1 shows where)", file=sys.stderr)
         return 1
+
+
+def _reader_gone() -> bool:
+    """True if stdout is a pipe whose reader has closed it (poll says POLLERR on its write end); stdout
+    then goes to /dev/null, so that the interpreter's last flush does not print a second error."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        gone = any(events & select.POLLERR for _, events in poller.poll(0))
+    except (OSError, ValueError):  # no real stdout (a test's capture)
+        return False
+    if gone:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+    return gone  # else the broken pipe was another one (a socket): a real error
 
 
 def _is_interrupt(exc: Exception) -> bool:

@@ -274,7 +274,7 @@ def test_publish_if_due_gives_10_hz_from_30_hz_ticks():
 
 def test_cli_status_and_commands(served, capsys):
     ep = served.server.command_endpoint
-    assert main(["console", "status", "--endpoint", ep]) == 0
+    assert main(["console", "status", "--json", "--endpoint", ep]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["state"] == "passive"
     assert main(["console", "use", "a2", "--endpoint", ep]) == 0

@@ -6,10 +6,13 @@
     follower console watch [--count N]
     follower console keys --out DIR [--client NAME]
 
-Endpoints come from --endpoint / --status-endpoint, else from --config FILE's [console] section,
-else the loopback defaults. CURVE keys: --keys DIR (the folder `keys` wrote), else the folder of the
-config's console.curve_secret_key when the config sets one. Replies are printed as JSON; a refused
-request or no answer within --timeout prints one line on stderr and exits 1.
+Endpoints come from --endpoint / --status-endpoint, else from the [console] section of --config FILE
+or of the config `follower run` finds on its own (follower.config.config_search_path), else the
+loopback defaults. CURVE keys: --keys DIR (the folder `keys` wrote), else the folder of the
+config's console.curve_secret_key when the config sets one. `status` prints a summary for a person
+(render_status); every other reply, and `status --json`, is printed as JSON, and `watch` prints one
+JSON line per message. A refused request or no answer within --timeout prints one line on stderr and
+exits 1.
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ def register(sub) -> None:
         elif name == "set":
             a.add_argument("param", metavar="PARAM")
             a.add_argument("value", metavar="VALUE", help="a JSON number, true/false, or text")
+        elif name == "status":
+            a.add_argument("--json", action="store_true", help="the whole status as JSON (for scripts)")
         a.set_defaults(handler=_request)
     w = csub.add_parser("watch", help="print the status stream, one JSON line per message", parents=[common])
     w.add_argument("--count", type=count(), metavar="N", help="exit after N messages (with --timeout: exit 1 if silent)")
@@ -84,13 +89,14 @@ class _Refused(Exception):
 
 def _settings(args):
     """(command endpoint, status endpoint, CurveClientKeys | None) from the arguments."""
-    from follower.config import ConfigError, ConsoleSection, load_config
+    from follower.config import ConfigError, ConsoleSection, find_config, load_config
     from follower.daemon.console import CurveClientKeys
 
     section = ConsoleSection()
-    if args.config:
+    path = find_config(args.config) if not (args.endpoint and args.status_endpoint) else args.config
+    if path is not None:
         try:
-            section = load_config(args.config).console
+            section = load_config(path).console
         except ConfigError as exc:
             raise _Refused(str(exc)) from None
     keys_dir = args.keys or (Path(section.curve_secret_key).parent if section.curve_secret_key else None)
@@ -136,8 +142,86 @@ def _request(args) -> int:
             return _fail(str(exc))
     if not reply.get("ok", False):
         return _fail(str(reply.get("error", reply)))
-    print(to_json(reply, indent=2))
+    print(render_status(reply) if args.action == "status" and not args.json else to_json(reply, indent=2))
     return 0
+
+
+# -- the status for a person ---------------------------------------------------------------------------
+
+MESSAGES_SHOWN = 5
+
+
+def _ms(seconds) -> str:
+    return "-" if not isinstance(seconds, (int, float)) else f"{seconds * 1000:.0f} ms"
+
+
+def _flag(value, yes: str, no: str) -> str:
+    return "?" if value is None else yes if value else no
+
+
+def _battery(battery) -> str:
+    if not isinstance(battery, dict):
+        return "no battery report"
+    parts = []
+    if isinstance(battery.get("voltage_v"), (int, float)):
+        parts.append(f"{battery['voltage_v']:.1f} V")
+    if isinstance(battery.get("remaining_pct"), (int, float)):
+        parts.append(f"{battery['remaining_pct']:.0f} %")
+    return ", ".join(parts) or "no battery report"
+
+
+def render_status(status: dict) -> str:
+    """The daemon's status as a short report for the operator, the way a ground control station shows
+    it: state and policy, the vehicle, battery, link and video quality, faults, the vehicle's last
+    messages. Keys a daemon does not send show as "?" or "-"; `--json` has everything."""
+    now = status.get("time")
+    link = status.get("link") if isinstance(status.get("link"), dict) else None
+    video = status.get("video") if isinstance(status.get("video"), dict) else None
+    rows = []
+    state = str(status.get("state", "?")).upper()
+    reason = status.get("reason") or ""
+    rows.append(("state", f"{state}" + (f" ({reason})" if reason and reason != state.lower() else "")))
+    policy = status.get("policy", "?")
+    policies = status.get("policies")
+    loaded = f" of {', '.join(policies)}" if isinstance(policies, list) else ""
+    inference = status.get("inference_ms")
+    latency = f", inference {inference:.1f} ms" if isinstance(inference, (int, float)) else ""
+    rows.append(("policy", f"{policy}{loaded}{latency}"))
+    faults = status.get("faults") or []
+    rows.append(("faults", ", ".join(map(str, faults)) if faults else "none"))
+    if link is None:
+        rows.append(("vehicle", "no link report"))
+    else:
+        mode = link.get("mode") or "mode ?"
+        commands = "accepts our commands" if link.get("accepts_commands") else f"not ours: {link.get('reason') or '?'}"
+        rows.append(("vehicle", f"{mode}, {_flag(link.get('armed'), 'armed', 'disarmed')}, "
+                                f"{_flag(link.get('airborne'), 'airborne', 'on the ground')}; {commands}"))
+        rows.append(("battery", _battery(link.get("battery"))))
+        heard = link.get("last_receive")
+        ago = f", heard {_ms(now - heard)} ago" if isinstance(heard, (int, float)) and isinstance(now, (int, float)) else ""
+        rows.append(("link", f"{link.get('connection', '?')}{ago}, odometry {_ms(status.get('odometry_age'))} old"))
+    if video is not None:
+        rows.append(("video", f"{video.get('connection', '?')}, frame {_ms(status.get('frame_age'))} old, "
+                              f"{video.get('frames', '?')} frames, {video.get('dropped', '?')} dropped, "
+                              f"{video.get('reconnects', '?')} reconnects"))
+    rows.append(("ticks", f"{status.get('ticks', '?')}, {status.get('deadline_misses', '?')} deadline misses, "
+                          f"{status.get('late_inferences', '?')} late inferences"))
+    log = status.get("flight_log")
+    if isinstance(log, dict):
+        error = f": {log['error']}" if log.get("error") else ""
+        rows.append(("flight log", f"{log.get('state', '?')}{error} ({log.get('written', '?')} written, "
+                                   f"{log.get('dropped', '?')} dropped) {log.get('where', '')}".rstrip()))
+    messages = link.get("messages") if link else None
+    if isinstance(messages, list) and messages:
+        for i, m in enumerate(messages[-MESSAGES_SHOWN:]):
+            m = m if isinstance(m, dict) else {}
+            when = m.get("time")
+            ago = f"{now - when:5.1f} s ago " if isinstance(when, (int, float)) and isinstance(now, (int, float)) else ""
+            rows.append(("messages" if i == 0 else "", f"{ago}{m.get('severity', '?'):<8} {m.get('text', '')}"))
+    else:
+        rows.append(("messages", "none from the vehicle"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
 def _watch(args) -> int:

@@ -195,8 +195,10 @@ class Daemon:
     def status(self) -> dict:
         r = self.last
         return {
+            "time": self.clock.now(),  # the daemon's clock: the link's last_receive and messages' times are on it
             "state": self.supervisor.state.value,
             "policy": self.active,
+            "inference_ms": r.inference_ms if r else None,
             "policies": sorted(self.policies),
             "ticks": self.stats.ticks,
             "deadline_misses": self.stats.deadline_misses,

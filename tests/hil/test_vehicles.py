@@ -96,7 +96,7 @@ def test_the_console_shows_link_health_mode_and_armed(hil, protocol):
     reply = daemon.request("engage")
     assert not reply["ok"] and link["reason"].split(":")[0] in reply["message"]
     # The same through the operator's command line.
-    out = subprocess.run(FOLLOWER + ["console", "status", "--endpoint", daemon.console.endpoint],
+    out = subprocess.run(FOLLOWER + ["console", "status", "--json", "--endpoint", daemon.console.endpoint],
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and '"connection": "connected"' in out.stdout and '"armed": false' in out.stdout
     # The operator's take-off, from the command line too: the vehicle climbs.
