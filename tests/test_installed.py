@@ -73,7 +73,7 @@ def test_the_wheel_carries_the_station_files_and_pulls_no_torch_nor_mujoco(stati
         names = set(z.namelist())
         metadata = z.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     for name in ("policies/a1/policy.toml", "policies/a2/m2.onnx", "policies/a3/m3.onnx", "configs/ardupilot.toml",
-                 "configs/bebop.sdp", "systemd/follower.service"):
+                 "configs/bebop.sdp", "systemd/follower.service", "docs/operations.md"):
         assert f"follower/shipped/{name}" in names, name
     assert "follower/sim/vehicles/camera_sender.py" in names
     required = [line.split(":", 1)[1].strip() for line in metadata.splitlines() if line.startswith("Requires-Dist:")]
@@ -144,6 +144,7 @@ def test_from_an_empty_folder_demo_vehicle_and_daemon(station, tmp_path):
             _wait(connected, 40, "the installed daemon to connect to the vehicle and its camera", daemon, vehicle)
         shown = _run(station, empty, "console", "status", "--config", str(config))
         assert shown.returncode == 0, shown.stderr
+        print(shown.stdout)
         rows = {line.split(None, 1)[0]: line.split(None, 1)[1] for line in shown.stdout.splitlines() if line[:1] != " "}
         assert rows["state"].startswith("PASSIVE") and rows["policy"].startswith("a2 of a1, a2, a3")
         assert rows["link"].startswith("connected") and rows["video"].startswith("connected")

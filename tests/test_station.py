@@ -16,7 +16,7 @@ import pytest
 
 from follower.cli import build_parser, main
 from follower.config import config_search_path, find_config, load_config, parse_config
-from follower.shipped import CONFIGS, POLICIES, SYSTEMD_UNIT
+from follower.shipped import CONFIGS, OPERATIONS, POLICIES, SYSTEMD_UNIT
 from tests.test_console import Served
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,7 +37,7 @@ def test_the_package_data_is_the_repository_folders():
         manifest = tomllib.loads((POLICIES / name / "policy.toml").read_text())
         files = {POLICIES / name / "policy.toml"} | {POLICIES / name / m["file"] for m in manifest["models"].values()}
         assert files <= carried, f"policy {name}: {sorted(map(str, files - carried))} not in the wheel"
-    assert {CONFIGS / "bebop.sdp", CONFIGS / "sim.toml", CONFIGS / "ardupilot.toml", SYSTEMD_UNIT} <= carried
+    assert {CONFIGS / "bebop.sdp", CONFIGS / "sim.toml", CONFIGS / "ardupilot.toml", SYSTEMD_UNIT, OPERATIONS} <= carried
 
 
 def test_the_camera_sender_is_part_of_the_package():
@@ -249,8 +249,11 @@ def test_station_install_into_a_root(tmp_path, capsys):
     program, *rest = exec_start.removeprefix("ExecStart=").split()
     assert Path(program).is_absolute() and Path(program).name == "follower"
     assert rest == ["run", "--config", "/etc/follower/follower.toml"]
-    assert unit.replace(exec_start, "") == SYSTEMD_UNIT.read_text().replace(
-        next(l for l in SYSTEMD_UNIT.read_text().splitlines() if l.startswith("ExecStart=")), "")
+    docs = next(line for line in unit.splitlines() if line.startswith("Documentation="))
+    assert Path(docs.removeprefix("Documentation=file://")).is_file()
+    shipped = SYSTEMD_UNIT.read_text().splitlines()
+    installed = unit.splitlines()
+    assert [a for a, b in zip(installed, shipped) if a != b] == [docs, exec_start] and len(installed) == len(shipped)
     assert (tmp_path / "var" / "lib" / "follower").is_dir() and (tmp_path / "var" / "log" / "follower" / "flights").is_dir()
     # An operator's edits are kept unless --force.
     config.write_text(config.read_text() + "\n# edited\n")

@@ -8,6 +8,7 @@ Puts in place, each only if missing (--force replaces the config and the unit):
     /etc/follower/follower.toml          the example config of --vehicle (follower/shipped/configs), with
                                          log.dir = /var/log/follower/flights (bebop: bebop.sdp beside it)
     /etc/systemd/system/follower.service the shipped unit, ExecStart= this installation's `follower`
+                                         and Documentation= its docs/operations.md
     /var/lib/follower, /var/log/follower/flights   the daemon's working folder and its flight logs
 
 and, on the real root only, the system user `follower` (in dialout, for serial links), owner of the two
@@ -31,6 +32,7 @@ UNIT = Path("etc/systemd/system/follower.service")
 STATE_DIR = Path("var/lib/follower")
 LOG_DIR = Path("var/log/follower/flights")
 UNIT_EXEC = "ExecStart=/opt/follower/bin/follower "  # the shipped unit's, for a venv at /opt/follower
+UNIT_DOCS = "Documentation=file:///opt/follower/docs/operations.md"
 
 
 def register(sub) -> None:
@@ -68,12 +70,14 @@ def station_config(vehicle: str) -> str:
 
 
 def station_unit(executable: Path) -> str:
-    from follower.shipped import SYSTEMD_UNIT
+    """The shipped unit with ExecStart= this installation's `follower`, Documentation= its docs."""
+    from follower.shipped import OPERATIONS, SYSTEMD_UNIT
 
     text = SYSTEMD_UNIT.read_text()
-    if UNIT_EXEC not in text:
-        raise ValueError(f"{SYSTEMD_UNIT}: no {UNIT_EXEC.strip()!r} line to point at {executable}")
-    return text.replace(UNIT_EXEC, f"ExecStart={executable} ")
+    for line in (UNIT_EXEC, UNIT_DOCS):
+        if line not in text:
+            raise ValueError(f"{SYSTEMD_UNIT}: no {line.strip()!r} line to point at this installation")
+    return text.replace(UNIT_EXEC, f"ExecStart={executable} ").replace(UNIT_DOCS, f"Documentation={OPERATIONS.as_uri()}")
 
 
 def _install(args) -> int:
