@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "follower.commands.run",
     "follower.commands.demo",
     "follower.commands.replay",
+    "follower.commands.log",
     "follower.commands.console",
     "follower.commands.station",
     "follower.commands.data",

@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from follower.daemon.console import ConsoleClient, ConsoleTimeout
+from follower.daemon.flightlog import FlightReader
 from tests.sockets import free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
@@ -155,7 +156,13 @@ def test_from_an_empty_folder_demo_vehicle_and_daemon(station, tmp_path):
             daemon.stop()
         vehicle.stop()
     print(f"demo {t_demo:.1f} s, all {time.monotonic() - t0:.1f} s")
-    assert list((tmp_path / "flights").glob("flight-*.mcap")), "the daemon's flight log"
+    (log,) = (tmp_path / "flights").glob("flight-*.mcap")
+    reader = FlightReader(log)
+    assert any(topic == "/tick" for topic, _, _ in list(reader)) and reader.complete  # SIGTERM: closed whole
+    meta = reader.metadata
+    assert meta["follower"]["version"] == "0.1.0" and "git_commit" not in meta["follower"]  # no checkout here
+    assert meta["config"]["path"] == str(config) and meta["vehicle"]["autopilot"] == "ardupilot"
+    assert len(meta["policies"]["a2.manifest_sha256"]) == 64
 
 
 class _Started:

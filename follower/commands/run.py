@@ -36,6 +36,7 @@ def run(args) -> int:
     from follower.daemon.clock import MonotonicClock
     from follower.daemon.flightlog import FlightLog, flight_path
     from follower.daemon.notify import Notifier
+    from follower.daemon.provenance import flight_metadata
     from follower.daemon.runtime import Daemon
     from follower.core.plugins import PluginError
     from follower.policy.base import PolicyError
@@ -66,6 +67,8 @@ def run(args) -> int:
     try:
         path = flight_path(config.log.dir)
         flight_log = FlightLog(path, frames=config.log.frames)
+        for name, values in flight_metadata(args.config, config, getattr(args, "argv", [])).items():
+            flight_log.add_metadata(name, values)
     except OSError as exc:  # FlightLog removes a file it could not start
         return fail(f"{args.config}: log.dir {config.log.dir}: cannot write flight logs there: {exc.strerror or exc}")
     live = None

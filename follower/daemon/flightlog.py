@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
-from mcap.records import Channel, Footer, Message, Metadata
+from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -35,7 +35,7 @@ from follower.daemon.topics import (ANNOTATIONS, FRAME, JPEG_QUALITY, SCHEMAS, T
                                     encode_transition, schema_bytes, topics)
 
 __all__ = ["ANNOTATIONS", "FRAME", "TICK", "TRANSITION", "FlightLog", "FlightReader", "flight_path",
-           "log_dir_problem", "read_flight"]
+           "log_dir_problem", "read_flight", "repair"]
 
 
 class _Unbuffered:
@@ -135,6 +135,10 @@ class FlightLog:
         self._last_flush_ns: int | None = None
         self.ticks = 0
         self.frames_skipped = 0
+
+    def add_metadata(self, name: str, values: dict) -> None:
+        """One MCAP metadata record (Foxglove: the file's info): what flew, with what, on what."""
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
 
     def _channel(self, topic: str) -> int:
         schema_id = self._writer.register_schema(SCHEMAS[topic]["title"], "jsonschema", schema_bytes(topic))
@@ -269,3 +273,64 @@ class FlightReader:
 def read_flight(path: str | Path, decode_frames: bool = True) -> Iterator[tuple[str, int, Any]]:
     """(topic, log_time_ns, dict or RGB image) for every message; tolerates a truncated file."""
     return iter(FlightReader(path, decode_frames))
+
+
+# -- repair ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Repaired:
+    messages: int
+    complete: bool  # the file had its footer: nothing was lost, it is rewritten all the same
+    stopped: str | None  # why reading the original ended early
+
+
+def repair(path: str | Path, out: str | Path) -> Repaired:
+    """Rewrite the flight log at `path` (one cut short by a crash: no summary, no footer, a torn last
+    chunk) into `out`, a complete MCAP with every record read up to the last complete chunk: schemas,
+    channels, messages (times and sequence numbers kept), metadata and attachments. The seeking
+    readers (mcap's make_reader, Foxglove's indexed loading) need the summary and footer this writes.
+    `out` is written beside itself and renamed into place, so it is never half a file."""
+    path, out = Path(path), Path(out)
+    partial = out.with_name(out.name + ".partial")
+    complete, stopped, count, started = False, None, 0, False
+    with open(path, "rb") as f, open(partial, "wb") as g:
+        writer = Writer(g, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="follower (log repair)")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        records = StreamReader(f, validate_crcs=True, record_size_limit=256 * 2**20).records
+        try:
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    break
+                except Exception as exc:  # a torn last record, as FlightReader meets it
+                    if not started:  # not a log at all: never "repaired" into an empty one
+                        raise ValueError(f"not an MCAP file ({type(exc).__name__}: {exc})") from None
+                    stopped = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                    break
+                started = True
+                if isinstance(record, Schema) and record.id not in schemas:
+                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel) and record.id not in channels:
+                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                                  schemas.get(record.schema_id, 0), dict(record.metadata))
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    writer.add_message(channels[record.channel_id], log_time=record.log_time, data=record.data,
+                                       publish_time=record.publish_time, sequence=record.sequence)
+                    count += 1
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, dict(record.metadata))
+                elif isinstance(record, Attachment):
+                    writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+                elif isinstance(record, Footer):
+                    complete = True
+            writer.finish()
+        except BaseException:
+            g.close()
+            partial.unlink(missing_ok=True)
+            raise
+    os.replace(partial, out)
+    return Repaired(count, complete, stopped)
