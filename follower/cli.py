@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 
@@ -32,10 +33,44 @@ COMMAND_MODULES = (
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="follower", description=__doc__.splitlines()[0])  # sub-parsers inherit its class
     parser.add_argument("--version", action="version", version=f"follower {_version()}")
+    loud = parser.add_mutually_exclusive_group()
+    loud.add_argument("-v", "--verbose", action="count", default=0,
+                      help="more log lines: -v informational, -vv debugging (`run` logs informational already)")
+    loud.add_argument("-q", "--quiet", action="store_true", help="errors only: no warnings, no progress lines")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
+
+
+def log_level(verbose: int, quiet: bool) -> int:
+    """The level -v / -q ask for: WARNING by default."""
+    return logging.ERROR if quiet else {0: logging.WARNING, 1: logging.INFO}.get(verbose, logging.DEBUG)
+
+
+class _Stderr(logging.StreamHandler):
+    """A handler on whatever sys.stderr is when a line is written (a test's capture too)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
+def setup_logging(verbose: int = 0, quiet: bool = False, root: bool = True) -> None:
+    """Progress lines (follower.progress) on stderr as they are, unless -q; with `root`, every other
+    log line on stderr at the level -v / -q ask for (not where logging is set up already: a test
+    runner's; `follower run` sets up its own, in the journal's format)."""
+    progress = logging.getLogger("follower.progress")
+    progress.handlers[:] = [_Stderr()]
+    progress.handlers[0].setFormatter(logging.Formatter("%(message)s"))
+    progress.propagate = False
+    progress.setLevel(logging.ERROR if quiet else logging.INFO)
+    if root and not logging.getLogger().handlers:
+        logging.basicConfig(level=log_level(verbose, quiet), format="%(levelname)s %(name)s: %(message)s")
 
 
 def _version() -> str:
@@ -52,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # a usage error (2), --help or --version (0): returned, as every other outcome
         return exc.code if isinstance(exc.code, int) else 2
+    setup_logging(args.verbose, args.quiet, root=args.command != "run")
     try:
         args.argv = list(sys.argv[1:] if argv is None else argv)  # for outputs that record their command
         refused = check_outputs(parser, args)

@@ -271,6 +271,7 @@ def inputs(tmp_path_factory):
 BASE = {
     ("demo",): lambda i: ["--policies", str(POLICIES), "--out", "OUT"],
     ("replay",): lambda i: [i["flight"], "--policy", "a1", "--policies", str(POLICIES), "--csv", "OUT"],
+    ("log", "repair"): lambda i: [i["flight"], "--out", "OUT"],
     ("data", "import-bags"): lambda i: [str(i["root"]), "--out", "OUT"],
     ("sim", "acquire"): lambda i: ["--users", "1", "--minutes", "0.01", "--out", "OUT"],
     ("sim", "preview"): lambda i: [i["data"], "--out", "OUT"],

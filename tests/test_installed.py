@@ -133,6 +133,9 @@ def test_from_an_empty_folder_demo_vehicle_and_daemon(station, tmp_path):
     try:
         said = vehicle.wait_for_line("ready", 60)
         assert said == "ready"
+        where = vehicle.wait_for_line("sim vehicle", 5)  # where it listens and streams
+        assert where == (f"sim vehicle ardupilot: MAVLink udpout:127.0.0.1:{mavlink}, "
+                         f"camera rtsp://127.0.0.1:{camera}/front")
         daemon = _Started(station, empty, logs / "daemon.log", "run", "--config", str(config))
         with ConsoleClient(f"tcp://127.0.0.1:{command}", timeout=1.0) as console:
             def connected():

@@ -330,3 +330,38 @@ def test_watch_into_a_pipe_that_closes_ends_quietly():
             watch.kill()
         err = watch.stderr.read().decode()
     assert code == 0 and err == "", err
+
+
+# -- -v / -q and progress lines ----------------------------------------------------------------------------
+
+
+def test_heartbeat_speaks_every_so_often_and_not_with_quiet(capsys):
+    from follower.cli import setup_logging
+    from follower.progress import Heartbeat, say
+
+    now = [0.0]
+    setup_logging()
+    beat = Heartbeat("demo", every=5.0, clock=lambda: now[0])
+    said = []
+    for t in range(0, 16):
+        now[0] = float(t)
+        said.append(beat.beat(f"{t} s"))
+    assert [t for t, s in enumerate(said) if s] == [5, 10, 15]
+    assert capsys.readouterr().err.splitlines() == ["demo: 5 s", "demo: 10 s", "demo: 15 s"]
+    setup_logging(quiet=True)
+    say("where it listens")
+    now[0] = 100.0
+    beat.beat("late")
+    assert capsys.readouterr().err == ""
+    setup_logging()
+
+
+def test_verbose_and_quiet_are_global_and_exclusive(capsys):
+    from follower.cli import log_level
+
+    assert main(["-q", "-v", "--version"]) == 2 and "not allowed with" in capsys.readouterr().err
+    assert main(["-vv", "config", "--help"]) == 0
+    import logging
+
+    assert [log_level(0, False), log_level(1, False), log_level(2, False), log_level(0, True)] == [
+        logging.WARNING, logging.INFO, logging.DEBUG, logging.ERROR]

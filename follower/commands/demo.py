@@ -120,6 +120,7 @@ def run(args) -> int:
     from follower.daemon.flightlog import FlightLog
     from follower.daemon.runtime import Daemon
     from follower.policy.base import PolicyError
+    from follower.progress import Heartbeat, say
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
     from follower.sim.devices import simulated_world
@@ -147,7 +148,16 @@ def run(args) -> int:
     recorder = Recorder(flight, video=not args.no_video)
     flight_log = FlightLog(args.out / "flight.mcap", frames=True)
     daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log)
-    daemon.on_tick = lambda record: recorder(record, daemon.last_frame.image if daemon.last_frame else None)
+    heartbeat = Heartbeat("demo", every=5.0)
+    start_time = clock.now()
+
+    def on_tick(record) -> None:
+        recorder(record, daemon.last_frame.image if daemon.last_frame else None)
+        heartbeat.beat(f"{record.time - start_time:.0f} of {args.duration:g} s flown ({record.policy}, {record.state})")
+
+    daemon.on_tick = on_tick
+    say(f"demo: flying {args.duration:g} s of the simulated world on {'the wall' if args.realtime else 'a virtual'} "
+        f"clock: A1, A2, A3 in turn")
     segment = args.duration / len(SEGMENTS)
     script = [(1.0, {"cmd": "engage"})]
     script += [(i * segment, {"cmd": "use", "policy": name}) for i, name in enumerate(SEGMENTS) if i]

@@ -20,7 +20,8 @@ def register(sub) -> None:
                         "$XDG_CONFIG_HOME/follower/follower.toml, else /etc/follower/follower.toml")
     p.add_argument("--duration", type=seconds(0, 1e7), default=None, help="stop after this many seconds (tests)")
     p.add_argument("--seed", type=SEED, default=0, help="simulated world seed (video and link kind 'sim')")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="default INFO (the journal's transitions and warnings); follower -q: ERROR, -vv: DEBUG")
     p.add_argument("--live", action="store_true", help="stream the live view to Foxglove (as [live] enabled = true)")
     p.set_defaults(handler=run)
 
@@ -43,7 +44,9 @@ def run(args) -> int:
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
 
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    quiet, verbose = getattr(args, "quiet", False), getattr(args, "verbose", 0)
+    level = args.log_level or ("ERROR" if quiet else "DEBUG" if verbose > 1 else "INFO")
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     args.config = find_config(args.config)
     if args.config is None:
         return fail(no_config_message())

@@ -265,6 +265,12 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
     ready = not any(t.done() for t in tasks) and (camera is None or camera.ready.is_set())
     if ready:
         print("ready", flush=True)
+        from follower.progress import say
+
+        camera_at = f", camera {camera.url}" + (f" (SDP {args.sdp})" if args.sdp else "") if camera is not None else ""
+        truth_at = f", side channel {args.truth}" if args.truth else ""
+        say(f"sim vehicle {args.protocol}: {'MAVLink' if args.protocol != 'bebop' else 'ARSDK3 discovery'} "
+            f"{args.listen}{camera_at}{truth_at}")
         await asyncio.wait([*tasks, stopped], return_when=asyncio.FIRST_COMPLETED)
     ended = [t for t in tasks if t.done()]  # these stopped on their own: a failure
     world.close()

@@ -91,18 +91,22 @@ def summarise(tracks: list[Track], period: float) -> dict:
 def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Path, progress: bool = True) -> dict:
     from tqdm import tqdm
 
+    from follower.progress import Heartbeat
     from follower.sim.render import Renderer
 
     out.mkdir(parents=True, exist_ok=True)
     renderer = Renderer()
     named = [(REFERENCE, None)] + [(Path(p).name, p) for p in policy_dirs]
     results, first_tracks = {}, {}
+    heartbeat = Heartbeat("closed loop", every=10.0)  # where there is no bar (a log, a pipe)
     with tqdm(total=len(named) * len(seeds), desc="closed loop", unit="flight", disable=not progress) as bar:
         for name, folder in named:
             tracks = []
             for seed in seeds:
                 tracks.append(fly(folder, seed, seconds, renderer))
                 bar.update()
+                if not progress:
+                    heartbeat.beat(f"{bar.n} of {bar.total} flights ({name}, seed {seed})")
             results[name] = summarise(tracks, 1.0 / 30.0)
             # Each seed draws another person: the spread over people, and who is hardest to follow.
             per_seed = {str(seed): error_summary(tr.errors, 1.0 / 30.0) for seed, tr in zip(seeds, tracks)}
