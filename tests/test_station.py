@@ -9,6 +9,7 @@ import os
 import socket
 import subprocess
 import sys
+import textwrap
 import tomllib
 from pathlib import Path
 
@@ -365,3 +366,27 @@ def test_verbose_and_quiet_are_global_and_exclusive(capsys):
 
     assert [log_level(0, False), log_level(1, False), log_level(2, False), log_level(0, True)] == [
         logging.WARNING, logging.INFO, logging.DEBUG, logging.ERROR]
+
+
+def test_ffmpeg_and_opencv_messages_become_log_lines():
+    """A real OpenCV open that fails (FFmpeg's "Connection refused", OpenCV's WARN) in a process whose
+    stderr is routed: each native line comes out once, as a log line with our logger and level."""
+    code = textwrap.dedent("""
+        import logging, sys, time
+        from follower.video.native_log import route_native_stderr
+        assert route_native_stderr()
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        import cv2
+        cv2.VideoCapture("rtsp://127.0.0.1:1/x", cv2.CAP_FFMPEG)
+        print("python's own stderr", file=sys.stderr, flush=True)
+        time.sleep(0.3)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines.count("python's own stderr") == 1
+    native = [line for line in lines if line != "python's own stderr"]
+    assert native and all(line.startswith(("WARNING follower.video.native: ", "ERROR follower.video.native: ",
+                                           "INFO follower.video.native: ")) for line in native), lines
+    assert any("Connection refused" in line for line in native) and any("[ WARN" in line for line in native)

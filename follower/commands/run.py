@@ -44,9 +44,6 @@ def run(args) -> int:
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
 
-    quiet, verbose = getattr(args, "quiet", False), getattr(args, "verbose", 0)
-    level = args.log_level or ("ERROR" if quiet else "DEBUG" if verbose > 1 else "INFO")
-    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     args.config = find_config(args.config)
     if args.config is None:
         return fail(no_config_message())
@@ -54,6 +51,13 @@ def run(args) -> int:
         config = load_config(args.config)
     except ConfigError as exc:
         return fail(str(exc))
+    if config.video.kind != "sim":  # FFmpeg and OpenCV decode it: their messages become log lines
+        from follower.video.native_log import route_native_stderr
+
+        route_native_stderr()  # before the handlers below, which then write to the real stderr
+    quiet, verbose = getattr(args, "quiet", False), getattr(args, "verbose", 0)
+    level = args.log_level or ("ERROR" if quiet else "DEBUG" if verbose > 1 else "INFO")
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if (config.video.kind == "sim") != (config.link.kind == "sim"):
         return fail(f"{args.config}: the simulated camera and the simulated link fly one simulated world: "
                     f"video kind {config.video.kind!r} with link kind {config.link.kind!r} cannot be mixed")
