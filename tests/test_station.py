@@ -274,6 +274,7 @@ FULL_STATUS = {
     "link": {"connection": "connected", "last_receive": 99.98, "accepts_commands": True, "reason": "",
              "mode": "GUIDED_NOGPS", "armed": True, "airborne": True,
              "battery": {"voltage_v": 11.94, "remaining_pct": 76.0},
+             "codec": {"frames": 5210, "dropped": 3}, "transport": {"transport": "udpin:...", "reconnects": 0},
              "messages": [{"time": 90.0, "severity": "WARNING", "text": "EKF3 IMU0 is using GPS"},
                           {"time": 98.5, "severity": "INFO", "text": "Mode GUIDED_NOGPS"}]},
     "video": {"connection": "connected", "frames": 2990, "dropped": 2, "reconnects": 0},
@@ -290,7 +291,7 @@ def test_status_for_a_person_shows_what_a_ground_station_shows():
     assert rows["policy"] == "a2 of a1, a2, a3, inference 4.2 ms"
     assert rows["vehicle"] == "GUIDED_NOGPS, armed, airborne; accepts our commands"
     assert rows["battery"] == "11.9 V, 76 %"
-    assert rows["link"] == "connected, heard 20 ms ago, odometry 32 ms old"
+    assert rows["link"] == "connected, heard 20 ms ago, odometry 32 ms old, 5210 frames received, 3 dropped"
     assert rows["video"].startswith("connected, frame 41 ms old")
     assert "EKF3 IMU0 is using GPS" in text and "Mode GUIDED_NOGPS" in text and " 1.5 s ago" in text
 
@@ -305,6 +306,8 @@ def test_status_for_a_person_without_battery_faults_or_anything():
     assert "no battery report" in text and "frame 312 ms old" in text and "not ours: mode LOITER" in text
     assert "?, airborne" in text and "none from the vehicle" in text
     assert "state" in render_status({}) and "no link report" in render_status({"link": None})
+    bebop = dict(FULL_STATUS, link={"connection": "connected", "rtt_ms": 12.4, "codec": {"sent": 3}})
+    assert "round trip 12 ms" in render_status(bebop)
 
 
 def test_console_status_is_for_a_person_and_json_for_scripts(capsys):

@@ -170,6 +170,23 @@ def _battery(battery) -> str:
     return ", ".join(parts) or "no battery report"
 
 
+def _link_quality(link: dict) -> str:
+    """What the adapter counts of the link's quality (MAVLink: frames and drops; Bebop: round trip)."""
+    parts = []
+    rtt = link.get("rtt_ms")
+    if isinstance(rtt, (int, float)):
+        parts.append(f"round trip {rtt:.0f} ms")
+    codec = link.get("codec") if isinstance(link.get("codec"), dict) else {}
+    if isinstance(codec.get("frames"), int):
+        parts.append(f"{codec['frames']} frames received")
+    if isinstance(codec.get("dropped"), int):
+        parts.append(f"{codec['dropped']} dropped")
+    transport = link.get("transport") if isinstance(link.get("transport"), dict) else {}
+    if isinstance(transport.get("reconnects"), int) and transport["reconnects"]:
+        parts.append(f"{transport['reconnects']} reconnects")
+    return "".join(f", {p}" for p in parts)
+
+
 def render_status(status: dict) -> str:
     """The daemon's status as a short report for the operator, the way a ground control station shows
     it: state and policy, the vehicle, battery, link and video quality, faults, the vehicle's last
@@ -199,7 +216,8 @@ def render_status(status: dict) -> str:
         rows.append(("battery", _battery(link.get("battery"))))
         heard = link.get("last_receive")
         ago = f", heard {_ms(now - heard)} ago" if isinstance(heard, (int, float)) and isinstance(now, (int, float)) else ""
-        rows.append(("link", f"{link.get('connection', '?')}{ago}, odometry {_ms(status.get('odometry_age'))} old"))
+        rows.append(("link", f"{link.get('connection', '?')}{ago}, odometry {_ms(status.get('odometry_age'))} old"
+                             + _link_quality(link)))
     if video is not None:
         rows.append(("video", f"{video.get('connection', '?')}, frame {_ms(status.get('frame_age'))} old, "
                               f"{video.get('frames', '?')} frames, {video.get('dropped', '?')} dropped, "
