@@ -80,5 +80,6 @@ def test_cli_check_exits_2_with_one_line(tmp_path):
 
 
 def test_cli_check_accepts_a_good_file(capsys):
-    assert main(["config", "check", str(ROOT / "configs" / "bebop.toml")]) == 0
+    # --no-ports: the Bebop's fixed ports (43210 lies in the ephemeral range) may be held by any test's socket.
+    assert main(["config", "check", "--no-ports", str(ROOT / "configs" / "bebop.toml")]) == 0
     assert "ok" in capsys.readouterr().out

@@ -341,7 +341,7 @@ def test_an_unexpected_failure_is_one_line_not_a_traceback(tmp_path):
     full, err = open("/dev/full", "w", buffering=1), io.StringIO()
     try:
         with redirect_stdout(full), redirect_stderr(err):
-            code = main(["config", "check", str(ROOT / "configs" / "sim.toml")])
+            code = main(["config", "check", "--no-ports", str(ROOT / "configs" / "sim.toml")])  # 5555 may be held
     finally:
         try:
             full.close()

@@ -336,7 +336,7 @@ def test_a_log_directory_that_cannot_be_created_is_one_line_and_exit_2(tmp_path,
     blocker.write_text("not a directory")
     log_dir = (blocker if under == "file" else Path("/dev/null")) / "flights"
     cfg = write_config(tmp_path, log_dir)
-    assert main(["config", "check", str(cfg)]) == 2
+    assert main(["config", "check", "--no-ports", str(cfg)]) == 2  # the default console port may be held
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "log.dir" in err and "not a directory" in err
     assert main(["run", "--config", str(cfg), "--duration", "1"]) == 2

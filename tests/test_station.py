@@ -18,6 +18,7 @@ import pytest
 from follower.cli import build_parser, main
 from follower.config import config_search_path, find_config, load_config, parse_config
 from follower.shipped import CONFIGS, OPERATIONS, POLICIES, SYSTEMD_UNIT
+from tests.sockets import free_port
 from tests.test_console import Served
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -155,8 +156,9 @@ def test_console_reads_the_daemons_endpoints_from_the_same_config(xdg, capsys):
 # -- follower config check: what the daemon needs at start ---------------------------------------------
 
 
-def _check(capsys, path) -> tuple[int, list[str]]:
-    code = main(["config", "check", str(path)])
+def _check(capsys, path, ports: bool = False) -> tuple[int, list[str]]:
+    """Ports only where the test is about them: the defaults (console 5555) may be held by another test."""
+    code = main(["config", "check", *([] if ports else ["--no-ports"]), str(path)])
     captured = capsys.readouterr()
     return code, captured.err.strip().splitlines() if code else captured.out.strip().splitlines()
 
@@ -174,8 +176,13 @@ def _bound(kind: int) -> socket.socket:
     return sock
 
 
+def _console() -> str:
+    return f'[console]\ncommand = "tcp://127.0.0.1:{free_port()}"\nstatus = "tcp://127.0.0.1:{free_port()}"\n'
+
+
 def test_check_passes_a_config_the_daemon_can_start_with(tmp_path, capsys):
-    code, lines = _check(capsys, _write(tmp_path / "f.toml", f'[log]\ndir = "{tmp_path / "flights"}"\n'))
+    code, lines = _check(capsys, _write(tmp_path / "f.toml", f'[log]\ndir = "{tmp_path / "flights"}"\n' + _console()),
+                         ports=True)
     assert code == 0 and lines == [f"{tmp_path / 'f.toml'}: ok"]
 
 
@@ -193,8 +200,7 @@ def test_check_refuses_a_missing_policy_folder(tmp_path, capsys):
 
 def test_check_refuses_a_missing_sdp_file_unless_the_link_writes_it(tmp_path, capsys):
     code, lines = _check(capsys, _write(tmp_path / "f.toml", '[video]\nkind = "sdp"\nurl = "cam.sdp"\n'
-                                                              '[link]\nkind = "bebop"\nhost = "127.0.0.1"\n'
-                                                              'd2c_port = 1\nstream_port = 1\nstream_control_port = 1\n'))
+                                                              '[link]\nkind = "bebop"\nhost = "127.0.0.1"\n'))
     assert code == 2 and any(f"video.url {tmp_path / 'cam.sdp'}: no such file" in line for line in lines)
     code, lines = _check(capsys, _write(tmp_path / "f.toml", '[video]\nkind = "sdp"\nurl = "cam.sdp"\n'
                                                               '[link]\nkind = "bebop"\nhost = "127.0.0.1"\n'
@@ -217,8 +223,9 @@ def test_check_refuses_each_taken_port_with_one_line_naming_it(tmp_path, capsys)
         path = _write(tmp_path / "f.toml", f'[video]\nkind = "rtsp"\nurl = "rtsp://127.0.0.1:8554/front"\n'
                                            f'[link]\nkind = "mavlink"\naddress = "udpin:127.0.0.1:{udp_port}"\n'
                                            f'[console]\ncommand = "tcp://127.0.0.1:{tcp_port}"\n'
+                                           f'status = "tcp://127.0.0.1:{free_port()}"\n'
                                            f'[live]\nenabled = true\nport = {tcp_port}\n')
-        code, lines = _check(capsys, path)
+        code, lines = _check(capsys, path, ports=True)
     assert code == 2 and len(lines) == 3, lines
     assert f"link.address udpin:127.0.0.1:{udp_port}: cannot bind UDP 127.0.0.1:{udp_port}: in use" in lines[2]
     assert f"console.command tcp://127.0.0.1:{tcp_port}" in lines[0] and "in use" in lines[0]
@@ -231,7 +238,9 @@ def test_check_refuses_the_bebops_taken_ports(tmp_path, capsys):
         port = d2c.getsockname()[1]
         code, lines = _check(capsys, _write(tmp_path / "f.toml", f'[video]\nkind = "sdp"\nurl = "{CONFIGS / "bebop.sdp"}"\n'
                                                                   f'[link]\nkind = "bebop"\nhost = "127.0.0.1"\n'
-                                                                  f'd2c_port = {port}\n'))
+                                                                  f'd2c_port = {port}\nstream_port = {free_port(socket.SOCK_DGRAM)}\n'
+                                                                  f'stream_control_port = {free_port(socket.SOCK_DGRAM)}\n'
+                                                                  + _console()), ports=True)
     assert code == 2 and len(lines) == 1 and f"link.d2c_port {port}: cannot bind UDP *:{port}: in use" in lines[0]
 
 
@@ -393,3 +402,12 @@ def test_ffmpeg_and_opencv_messages_become_log_lines():
     assert native and all(line.startswith(("WARNING follower.video.native: ", "ERROR follower.video.native: ",
                                            "INFO follower.video.native: ")) for line in native), lines
     assert any("Connection refused" in line for line in native) and any("[ WARN" in line for line in native)
+
+
+def test_check_without_ports_while_the_daemon_holds_them(tmp_path, capsys):
+    with _bound(socket.SOCK_STREAM) as tcp:
+        port = tcp.getsockname()[1]
+        path = _write(tmp_path / "f.toml", f'[console]\ncommand = "tcp://127.0.0.1:{port}"\n'
+                                           f'[log]\ndir = "{tmp_path / "flights"}"\n')
+        assert _check(capsys, path, ports=True)[0] == 2
+        assert _check(capsys, path)[0] == 0

@@ -17,6 +17,8 @@ def register(sub) -> None:
     check = csub.add_parser("check", help="exit 2 naming each bad key, missing file or taken port the daemon would fail on")
     check.add_argument("file", type=InputFile(), nargs="?", help="default: where `follower run` looks")
     check.add_argument("--live", action="store_true", help="also the live view's port (as `follower run --live`)")
+    check.add_argument("--no-ports", action="store_true",
+                       help="do not try the ports (while the daemon runs it holds them; on another machine)")
     check.set_defaults(handler=_check)
     show = csub.add_parser("show", help="print FILE with every default filled in, as JSON")
     show.add_argument("file", type=InputFile(), nargs="?", help="default: where `follower run` looks")
@@ -52,7 +54,7 @@ def _check(args) -> int:
     except PluginError as exc:
         print(f"error: {path}: {exc}", file=sys.stderr)
         return 2
-    found = problems(config, live=True if args.live else None)
+    found = problems(config, live=True if args.live else None, bind=not args.no_ports)
     for problem in found:
         print(f"error: {path}: {problem}", file=sys.stderr)
     if found:

@@ -20,12 +20,13 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 
-def problems(config, live: bool | None = None) -> list[str]:
+def problems(config, live: bool | None = None, bind: bool = True) -> list[str]:
     """One line per thing the daemon would fail on at start; [] if none. `live`: as `follower run
-    --live` (default: the config's [live] enabled)."""
+    --live` (default: the config's [live] enabled); `bind` False: the ports are not tried."""
     found = _policy_problems(config) + _file_problems(config)
     found += [p for p in (_log_dir_problem(config),) if p]
-    found += [p for where, kind, host, port in ports(config, live) if (p := _bind_problem(where, kind, host, port))]
+    if bind:
+        found += [p for where, kind, host, port in ports(config, live) if (p := _bind_problem(where, kind, host, port))]
     return found
 
 
