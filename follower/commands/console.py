@@ -93,6 +93,7 @@ def _settings(args):
     from follower.daemon.console import CurveClientKeys
 
     section = ConsoleSection()
+    # Both endpoints given: no config is looked for (one found but unreadable must not refuse them).
     path = find_config(args.config) if not (args.endpoint and args.status_endpoint) else args.config
     if path is not None:
         try:
