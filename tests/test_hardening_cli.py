@@ -271,6 +271,7 @@ def inputs(tmp_path_factory):
 BASE = {
     ("demo",): lambda i: ["--policies", str(POLICIES), "--out", "OUT"],
     ("replay",): lambda i: [i["flight"], "--policy", "a1", "--policies", str(POLICIES), "--csv", "OUT"],
+    ("log", "repair"): lambda i: [i["flight"], "--out", "OUT"],
     ("data", "import-bags"): lambda i: [str(i["root"]), "--out", "OUT"],
     ("sim", "acquire"): lambda i: ["--users", "1", "--minutes", "0.01", "--out", "OUT"],
     ("sim", "preview"): lambda i: [i["data"], "--out", "OUT"],
@@ -341,7 +342,7 @@ def test_an_unexpected_failure_is_one_line_not_a_traceback(tmp_path):
     full, err = open("/dev/full", "w", buffering=1), io.StringIO()
     try:
         with redirect_stdout(full), redirect_stderr(err):
-            code = main(["config", "check", str(ROOT / "configs" / "sim.toml")])
+            code = main(["config", "check", "--no-ports", str(ROOT / "configs" / "sim.toml")])  # 5555 may be held
     finally:
         try:
             full.close()

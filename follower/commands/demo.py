@@ -21,6 +21,7 @@ import numpy as np
 
 from follower.commands.args import SEED, InputDir, OutputDir, add_force, seconds
 from follower.core.jsonable import to_json
+from follower.shipped import POLICIES
 
 SEGMENTS = ("a1", "a2", "a3")
 OUTPUTS = ("summary.json", "flight.mcap", "camera.mp4")
@@ -33,7 +34,8 @@ def register(sub) -> None:
                    help="seconds of flight (split among A1, A2, A3)")
     p.add_argument("--out", type=OutputDir(*OUTPUTS), default="runs/demo",
                    help="folder for summary.json, flight.mcap, camera.mp4")
-    p.add_argument("--policies", type=InputDir(), default="policies", help="folder holding a1/, a2/, a3/")
+    p.add_argument("--policies", type=InputDir(), default=str(POLICIES),
+                   help="folder holding a1/, a2/, a3/ (default: the policies installed with the package)")
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of a virtual one")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
@@ -120,6 +122,7 @@ def run(args) -> int:
     from follower.daemon.flightlog import FlightLog
     from follower.daemon.runtime import Daemon
     from follower.policy.base import PolicyError
+    from follower.progress import Heartbeat, say
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
     from follower.sim.devices import simulated_world
@@ -149,7 +152,16 @@ def run(args) -> int:
     recorder = Recorder(flight, video=not args.no_video)
     flight_log = FlightLog(args.out / "flight.mcap", frames=True)
     daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log)
-    daemon.on_tick = lambda record: recorder(record, daemon.last_frame.image if daemon.last_frame else None)
+    heartbeat = Heartbeat("demo", every=5.0)
+    start_time = clock.now()
+
+    def on_tick(record) -> None:
+        recorder(record, daemon.last_frame.image if daemon.last_frame else None)
+        heartbeat.beat(f"{record.time - start_time:.0f} of {args.duration:g} s flown ({record.policy}, {record.state})")
+
+    daemon.on_tick = on_tick
+    say(f"demo: flying {args.duration:g} s of the simulated world on {'the wall' if args.realtime else 'a virtual'} "
+        f"clock: A1, A2, A3 in turn")
     segment = args.duration / len(SEGMENTS)
     script = [(1.0, {"cmd": "engage"})]
     script += [(i * segment, {"cmd": "use", "policy": name}) for i, name in enumerate(SEGMENTS) if i]

@@ -15,10 +15,13 @@ from follower.commands.args import SEED, InputFile, seconds
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run the control daemon (starts passive; engage from the console)")
-    p.add_argument("--config", required=True, type=InputFile(), help="TOML configuration (see configs/)")
+    p.add_argument("--config", type=InputFile(),
+                   help="TOML configuration (examples: follower/shipped/configs); default: "
+                        "$XDG_CONFIG_HOME/follower/follower.toml, else /etc/follower/follower.toml")
     p.add_argument("--duration", type=seconds(0, 1e7), default=None, help="stop after this many seconds (tests)")
     p.add_argument("--seed", type=SEED, default=0, help="simulated world seed (video and link kind 'sim')")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="default INFO (the journal's transitions and warnings); follower -q: ERROR, -vv: DEBUG")
     p.add_argument("--live", action="store_true", help="stream the live view to Foxglove (as [live] enabled = true)")
     p.set_defaults(handler=run)
 
@@ -29,22 +32,32 @@ def fail(message: str) -> int:
 
 
 def run(args) -> int:
-    from follower.config import ConfigError, load_config
+    from follower.config import ConfigError, find_config, load_config, no_config_message
     from follower.daemon.app import run_daemon
     from follower.daemon.clock import MonotonicClock
     from follower.daemon.flightlog import FlightLog, flight_path
     from follower.daemon.notify import Notifier
+    from follower.daemon.provenance import flight_metadata
     from follower.daemon.runtime import Daemon
     from follower.core.plugins import PluginError
     from follower.policy.base import PolicyError
     from follower.policy.onnx import ModelError
     from follower.policy.registry import load_policies
 
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    args.config = find_config(args.config)
+    if args.config is None:
+        return fail(no_config_message())
     try:
         config = load_config(args.config)
     except ConfigError as exc:
         return fail(str(exc))
+    if config.video.kind != "sim":  # FFmpeg and OpenCV decode it: their messages become log lines
+        from follower.video.native_log import route_native_stderr
+
+        route_native_stderr()  # before the handlers below, which then write to the real stderr
+    quiet, verbose = getattr(args, "quiet", False), getattr(args, "verbose", 0)
+    level = args.log_level or ("ERROR" if quiet else "DEBUG" if verbose > 1 else "INFO")
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if (config.video.kind == "sim") != (config.link.kind == "sim"):
         return fail(f"{args.config}: the simulated camera and the simulated link fly one simulated world: "
                     f"video kind {config.video.kind!r} with link kind {config.link.kind!r} cannot be mixed")
@@ -62,6 +75,8 @@ def run(args) -> int:
     try:
         path = flight_path(config.log.dir)
         flight_log = FlightLog(path, frames=config.log.frames)
+        for name, values in flight_metadata(args.config, config, getattr(args, "argv", [])).items():
+            flight_log.add_metadata(name, values)
     except OSError as exc:  # FlightLog removes a file it could not start
         return fail(f"{args.config}: log.dir {config.log.dir}: cannot write flight logs there: {exc.strerror or exc}")
     live = None
