@@ -609,7 +609,7 @@ def load_config(path: str | Path) -> Config:
 
 # The keys that name a file or folder ([video] url too, for kind "sdp").
 PATH_KEYS = (("policies", "dir"), ("log", "dir"), ("console", "curve_secret_key"),
-             ("console", "curve_authorized_keys"), ("link", "sdp_path"))
+             ("console", "curve_authorized_keys"), ("link", "sdp_path"), ("link", "signing_key"))
 
 
 def resolve_paths(data: dict, base: Path) -> dict:
