@@ -94,8 +94,9 @@ def test_mavlink_vehicle_ids_and_signing_key(tmp_path):
     with pytest.raises(ConfigError) as exc:
         parse_config({"link": {"kind": "mavlink", "signing_key": str(key)}}, "c.toml")
     message = str(exc.value)
-    assert message == (f"c.toml: link.signing_key = '{key}': mode 0644 lets others read it; "
-                       f"it must be 0600 (chmod 600 {key})") and "\n" not in message
+    assert message.startswith("c.toml: link.signing_key = '")  # the value itself may be shown cut
+    assert message.endswith(f": mode 0644 lets others read it; it must be 0600 (chmod 600 {key})")
+    assert "\n" not in message
     key.chmod(0o600)
     assert parse_config({"link": {"kind": "mavlink", "signing_key": str(key)}}).link.signing_key == key
     key.write_text("not a key\n")

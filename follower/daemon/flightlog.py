@@ -20,6 +20,7 @@ Cost per tick: a JSON encode (tens of microseconds) and, with frames, a JPEG enc
 from __future__ import annotations
 
 import errno
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -31,8 +32,8 @@ from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata,
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from follower.daemon.topics import (ANNOTATIONS, FRAME, JPEG_QUALITY, SCHEMAS, TICK, TRANSITION, decode, encode_tick_messages,
-                                    encode_transition, schema_bytes, topics)
+from follower.daemon.topics import (ANNOTATIONS, FRAME, JPEG_QUALITY, METADATA, SCHEMAS, TICK, TRANSITION, decode,
+                                    encode_tick_messages, encode_transition, schema_bytes, topics)
 
 __all__ = ["ANNOTATIONS", "FRAME", "TICK", "TRANSITION", "FlightLog", "FlightReader", "flight_path",
            "log_dir_problem", "read_flight", "repair"]
@@ -136,6 +137,8 @@ class FlightLog:
         self.ticks = 0
         self.frames_skipped = 0
 
+    keeps_metadata = True  # (METADATA + name, JSON object) messages become metadata records
+
     def add_metadata(self, name: str, values: dict) -> None:
         """One MCAP metadata record (Foxglove: the file's info): what flew, with what, on what."""
         self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
@@ -151,6 +154,9 @@ class FlightLog:
             return
         log_time_ns = int(log_time_ns)
         for topic, data in messages:
+            if topic.startswith(METADATA):
+                self.add_metadata(topic.removeprefix(METADATA), json.loads(data))
+                continue
             if topic not in self._channels:
                 continue
             self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=data,

@@ -16,7 +16,7 @@ import queue
 import threading
 import time
 
-from follower.daemon.topics import IMAGE_TOPICS
+from follower.daemon.topics import IMAGE_TOPICS, METADATA
 
 log = logging.getLogger("follower.daemon")
 
@@ -38,6 +38,7 @@ class Outlet:
         self.name = name
         self.sink = sink
         self.topics = frozenset(sink.topics)
+        self.metadata = getattr(sink, "keeps_metadata", False)  # takes (METADATA + name, record) too
         self.block = block
         self.written = 0  # messages
         self.dropped = 0  # messages not written because the sink was behind
@@ -58,7 +59,8 @@ class Outlet:
         """Queue one time's messages; never raises, waits only in block mode. False: not (all) queued."""
         if not self.open:
             return False
-        messages = [(topic, data) for topic, data in messages if topic in self.topics]
+        messages = [(topic, data) for topic, data in messages
+                    if topic in self.topics or (self.metadata and topic.startswith(METADATA))]
         # Frames are the bulk of the log: drop them first, while there is room for the ticks.
         if not self.block and self._queue.qsize() >= self._queue.maxsize // 2:
             kept = [m for m in messages if m[0] not in IMAGE_TOPICS]

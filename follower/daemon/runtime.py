@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import json
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -27,7 +28,7 @@ from follower.core.supervisor import Decision, Output, State, Supervisor, TickIn
 from follower.daemon.clock import VirtualClock
 from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
-from follower.daemon.topics import FRAME, encode_tick_messages
+from follower.daemon.topics import FRAME, METADATA, encode_tick_messages
 from follower.policy.base import Outputs, Policy
 
 log = logging.getLogger("follower.daemon")
@@ -139,6 +140,7 @@ class Daemon:
         self._next_watchdog = -math.inf
         self.link_health: LinkHealth | None = None  # as of the last tick
         self._heard_until = -math.inf  # the time of the newest vehicle message logged
+        self._logged_firmware: str | None = None
         if config.controller is not None:
             self._apply_controller(config.controller)
 
@@ -460,6 +462,10 @@ class Daemon:
             wants_frames = frame is not None and any(o.wants(FRAME) for o in outlets)
             messages = encode_tick_messages(record.as_dict(), frame.image if wants_frames else None, t,
                                             transitions=decision.transitions)
+            firmware = (self.link_health.detail.get("firmware") if self.link_health else None)
+            if firmware and firmware != self._logged_firmware:  # known once the vehicle answered
+                self._logged_firmware = firmware
+                messages.append((METADATA + "vehicle_firmware", json.dumps({"firmware": firmware}).encode()))
         except Exception:  # noqa: BLE001 - a record that cannot be encoded is not logged; the tick goes on
             self.encode_errors += 1
             if self.encode_errors <= 5:

@@ -24,6 +24,9 @@ import numpy as np
 from follower.daemon.jsonable import dumps, plain
 
 TICK, TRANSITION, FRAME, ANNOTATIONS = "/tick", "/transition", "/frame", "/annotations"
+# Not a channel: (METADATA + name, JSON object) becomes an MCAP metadata record in the flight log (what is
+# only known once flying, e.g. the vehicle's firmware); the live view has no such record and skips it.
+METADATA = "metadata:"
 FRAME_ID = "camera"
 
 _NUMBERS = {"type": "array", "items": {"type": ["number", "null"]}}

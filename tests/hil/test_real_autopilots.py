@@ -128,3 +128,8 @@ def test_px4_lands_from_the_console_and_takes_off_again(hil):
              for topic, _, m in read_flight(log, decode_frames=False) if topic == "/tick"]
     said = [text for t in ticks for text in t["vehicle_says"]]
     assert "INFO: Disarming: landed" in said and ticks[-1]["battery_pct"] == 95.0, said
+    from mcap.reader import make_reader
+
+    with open(next((daemon.config.parent / "flights").glob("*.mcap")), "rb") as f:
+        records = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert records["vehicle_firmware"] == {"firmware": "PX4 1.16.0"}, records.keys()

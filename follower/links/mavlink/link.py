@@ -104,6 +104,8 @@ class MavlinkLink:
         }
         self._next_timesync = -math.inf
         self._param_requested: dict[str, float] = {}
+        self._firmware: str | None = None  # from AUTOPILOT_VERSION, asked for once connected
+        self._version_requested = -math.inf
         self._seen: dict[int, float] = {}
         self._requested: dict[int, float] = {}
         self._last_ack: dict | None = None
@@ -161,6 +163,7 @@ class MavlinkLink:
                     "deadman": self._deadman_on,
                     "streams": {mavlink.mavlink_map[i].msgname: i in self._seen for i in self._streams},
                     "vehicle_time": self._time.health(),
+                    "firmware": self._firmware,
                     "failsafe_params": {name: v.params.get(name) for name in self._autopilot.PARAMS}
                     if self._autopilot else None,
                     "last_implausible": self._implausible,
@@ -407,6 +410,11 @@ class MavlinkLink:
         if m.command != mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._last_ack = {"command": command_name(m.command), "result": result_name(m.result), "time": now}
 
+    def _on_autopilot_version(self, m, now: float) -> None:
+        v = m.flight_sw_version
+        name = self._autopilot.label if self._autopilot else "autopilot"
+        self._firmware = f"{name} {(v >> 24) & 0xFF}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}"
+
     def _on_param_value(self, m, now: float) -> None:
         value = self._autopilot.param_value(m) if self._autopilot else float(m.param_value)
         if math.isfinite(value):
@@ -419,6 +427,7 @@ class MavlinkLink:
         "EXTENDED_SYS_STATE": _on_extended_sys_state,
         "COMMAND_ACK": _on_command_ack,
         "PARAM_VALUE": _on_param_value,
+        "AUTOPILOT_VERSION": _on_autopilot_version,
         "TIMESYNC": _on_timesync,
         "STATUSTEXT": _on_statustext,
         "SYS_STATUS": _on_sys_status,
@@ -479,6 +488,10 @@ class MavlinkLink:
             if self._heartbeat is not None:
                 self._request_streams(now)
                 self._request_params(now)
+                if self._firmware is None and now - self._version_requested >= REQUEST_RETRY:
+                    self._version_requested = now
+                    self._write(command_long(self._vehicle, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
                 if now >= self._next_timesync:
                     self._next_timesync = now + TIMESYNC_PERIOD
                     self._write(mavlink.MAVLink_timesync_message(0, self._time.round_trips.request(now)))
