@@ -789,6 +789,8 @@ def test_px4_process_sends_to_its_udpout_peer_and_fails_safe_when_setpoints_stop
     (["--protocol", "nope", "--listen", "udpin:127.0.0.1:1"], "--protocol"),
     (["--protocol", "px4", "--listen", "udpin:192.168.1.2:14550"], "loopback"),
     (["--protocol", "ardupilot", "--listen", "udpin:127.0.0.1:14550", "--param", "NOPE=1"], "NOPE"),
+    (["--protocol", "px4", "--listen", "udpin:127.0.0.1:14550", "--mirror", "udpin:127.0.0.1:14551"], "udpout"),
+    (["--protocol", "bebop", "--listen", "127.0.0.1:44444", "--mirror", "udpout:127.0.0.1:14551"], "MAVLink"),
 ])
 def test_the_vehicle_command_refuses_bad_arguments_in_one_line(args, message):
     out = subprocess.run([sys.executable, "-m", "follower.cli", "sim", "vehicle", *args], cwd=ROOT,

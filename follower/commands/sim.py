@@ -59,6 +59,9 @@ def register(sub) -> None:
     v.add_argument("--listen", required=True,
                    help="MAVLink: udpin:127.0.0.1:PORT (answer whoever sends) or udpout:127.0.0.1:PORT (send there); "
                         "bebop: HOST:PORT of its discovery socket")
+    v.add_argument("--mirror", action="append", default=[], metavar="udpout:127.0.0.1:PORT",
+                   help="MAVLink: a second endpoint that gets every datagram the vehicle sends and may send to it "
+                        "(SITL's --out), e.g. for follower sim camera --pose-from (repeatable)")
     v.add_argument("--seed", type=SEED, default=0, help="the simulated user and the drone's disturbances")
     v.add_argument("--user", choices=["scripted", "still"], default="scripted",
                    help="scripted: the demo's 24 s cycle of standing, sidestepping, turning, stepping; "
@@ -211,6 +214,15 @@ def _vehicle(args) -> int:
             if not name.strip() or not math.isfinite(params[name.strip()]):
                 return _fail(f"--param {item!r}: expected NAME=NUMBER with a finite number")
         options["params"] = params
+    if args.mirror and args.protocol == "bebop":
+        return _fail("--mirror: only with a MAVLink vehicle (--protocol ardupilot or px4)")
+    for mirror in args.mirror:
+        from follower.sim.vehicles.mavlink import parse_mirror
+
+        try:
+            parse_mirror(mirror)
+        except ValueError as exc:
+            return _fail(f"--mirror {exc}")
     if args.camera_port is not None and not 0 < args.camera_port < 65536:
         return _fail(f"--camera-port {args.camera_port}: not a port number")
     rtp = args.protocol == "bebop"  # the Bebop streams RTP to the ground station; the others serve RTSP
@@ -269,7 +281,8 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    tasks = {asyncio.create_task(world.run()): "world", asyncio.create_task(protocol.run()): args.protocol}
+    serve = protocol.run(mirrors=tuple(args.mirror)) if args.mirror else protocol.run()
+    tasks = {asyncio.create_task(world.run()): "world", asyncio.create_task(serve): args.protocol}
     if args.truth:
         tasks[asyncio.create_task(serve_truth(args.truth, world, protocol, camera))] = f"--truth {args.truth}"
     if camera is not None:

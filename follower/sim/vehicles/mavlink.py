@@ -887,22 +887,31 @@ class MavlinkVehicle:
 
     # -- asyncio shell -----------------------------------------------------------------------------
 
-    async def run(self) -> None:
-        """Serve the link on its UDP socket until cancelled."""
+    async def run(self, mirrors: tuple[str, ...] = ()) -> None:
+        """Serve the link on its UDP socket until cancelled. Each of `mirrors` (udpout:HOST:PORT) is a
+        second endpoint, as a real autopilot has several (SITL's --out, PX4's 14550 and 14540): it gets
+        every datagram the vehicle sends, and what it sends back is handled like any other datagram."""
         loop = asyncio.get_running_loop()
-        shell = _Datagrams(self)
+        endpoints: list[_Datagrams] = []
+        shell = _Datagrams(self, endpoints, answer_last_sender=self.address.kind == "udpin")
         if self.address.kind == "udpout":
             shell.peer = (self.address.host, self.address.port)
-        transport, _ = await loop.create_datagram_endpoint(lambda: shell, sock=self.socket)
+        transports = [(await loop.create_datagram_endpoint(lambda: shell, sock=self.socket))[0]]
         try:
+            for text in mirrors:
+                mirror = parse_mirror(text)
+                endpoint = _Datagrams(self, endpoints, peer=(mirror.host, mirror.port))
+                transport, _ = await loop.create_datagram_endpoint(lambda e=endpoint: e, local_addr=(mirror.host, 0))
+                transports.append(transport)
             while True:
                 now = self.world.now()
                 self.update(now)
-                shell.send_all(self.outgoing(now))
+                shell.send_everywhere(self.outgoing(now))
                 wake = min(self.next_due(), now + UPDATE_PERIOD)
                 await asyncio.sleep(max(0.0, wake - self.world.now()))
         finally:
-            transport.close()
+            for transport in transports:
+                transport.close()
 
     def close(self) -> None:
         """Release the socket of a vehicle that is not run (run() closes its own when it ends)."""
@@ -910,13 +919,17 @@ class MavlinkVehicle:
 
 
 class _Datagrams(asyncio.DatagramProtocol):
-    """The socket: hands datagrams to the vehicle, sends its replies at once."""
+    """One of the vehicle's sockets: hands datagrams to the vehicle and sends its replies at once, to
+    every endpoint of the vehicle (`endpoints`, shared by the main link and its mirrors)."""
 
-    def __init__(self, vehicle: MavlinkVehicle):
+    def __init__(self, vehicle: MavlinkVehicle, endpoints: list, *, peer: tuple[str, int] | None = None,
+                 answer_last_sender: bool = False):
         self.vehicle = vehicle
-        self.peer: tuple[str, int] | None = None
+        self.endpoints = endpoints
+        endpoints.append(self)
+        self.peer = peer
         self.transport: asyncio.DatagramTransport | None = None
-        self._answer_last_sender = vehicle.address.kind == "udpin"
+        self._answer_last_sender = answer_last_sender
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -926,16 +939,28 @@ class _Datagrams(asyncio.DatagramProtocol):
             self.peer = addr
         now = self.vehicle.world.now()
         self.vehicle.receive(data, now)
-        self.send_all(self.vehicle.outgoing(now))
+        self.send_everywhere(self.vehicle.outgoing(now))
 
     def error_received(self, exc: Exception) -> None:
         log.debug("socket error: %s", exc)  # e.g. nobody listening on the udpout port yet
+
+    def send_everywhere(self, datagrams: list[bytes]) -> None:
+        for endpoint in self.endpoints:
+            endpoint.send_all(datagrams)
 
     def send_all(self, datagrams: list[bytes]) -> None:
         if self.peer is None or self.transport is None:
             return  # udpin before anyone has spoken: nobody to talk to
         for data in datagrams:
             self.transport.sendto(data, self.peer)
+
+
+def parse_mirror(text: str) -> Address:
+    """A mirror endpoint: udpout:HOST:PORT on loopback; ValueError with the reason otherwise."""
+    address = parse_address(text)
+    if address.kind != "udpout":
+        raise ValueError(f"{text!r}: a mirror sends to its peer: udpout:127.0.0.1:PORT")
+    return address
 
 
 def param_int_bytewise(value: float) -> float:
