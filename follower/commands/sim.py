@@ -4,6 +4,7 @@
     follower sim preview data.h5 --out preview.png
     follower sim card data.h5 --out docs/
     follower sim vehicle --protocol ardupilot --listen udpin:127.0.0.1:14550 --truth tcp://127.0.0.1:5601
+    follower sim camera --pose-from udpin:127.0.0.1:14551 --camera-port 8554
 """
 
 from __future__ import annotations
@@ -90,6 +91,27 @@ def register(sub) -> None:
                         "as a simulator in lockstep does)")
     v.set_defaults(handler=_vehicle)
     v.error = _usage_error  # one line on stderr and exit 2, as the handler's own errors
+
+    m = ssub.add_parser("camera", help="a camera for any MAVLink vehicle (ArduPilot SITL, PX4 SIH): the simulated "
+                                       "room and user rendered from the pose the vehicle reports, served on RTSP")
+    m.add_argument("--pose-from", required=True, metavar="ADDRESS",
+                   help="the vehicle's MAVLink: udpin:127.0.0.1:PORT (where SITL's --out or sim vehicle --mirror "
+                        "sends) or udpout:127.0.0.1:PORT (a port the autopilot listens on)")
+    m.add_argument("--camera-port", required=True, type=PORT, help="served on rtsp://127.0.0.1:PORT/front")
+    m.add_argument("--seed", type=SEED, default=0,
+                   help="the simulated user, look and room: the same as follower sim vehicle --seed")
+    m.add_argument("--user", choices=["scripted", "still"], default="scripted",
+                   help="as follower sim vehicle's, on the vehicle's clock (time_boot_ms)")
+    m.add_argument("--room", choices=["origin", "first-pose"], default="origin",
+                   help="origin: the room's frame is the vehicle's local (EKF) origin, as a simulated vehicle's; "
+                        "first-pose: turned and shifted so that the first pose received is where a simulated vehicle "
+                        "starts, on the floor 1.5 m in front of the user, facing them (a SITL's home and heading)")
+    m.add_argument("--truth", metavar="ENDPOINT", type=Endpoint(bind=True),
+                   help="ZMQ endpoint of the side channel: the user's true head pose against the drone pose received")
+    m.add_argument("--timecode", action="store_true",
+                   help="paint each frame's render time below the picture (read it with [video] timecode = true)")
+    m.set_defaults(handler=_camera)
+    m.error = _usage_error
 
 
 CARD_OUTPUTS = ("img/dataset_hist.png", "img/dataset_examples.png", "img/dataset_stats.json")
@@ -277,16 +299,25 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
     except (ValueError, OSError) as exc:
         return _fail(str(exc))
 
+    serve = protocol.run(mirrors=tuple(args.mirror)) if args.mirror else protocol.run()
+    jobs = {world.run(): "world", serve: args.protocol}
+    if args.truth:
+        jobs[serve_truth(args.truth, world, protocol, camera)] = f"--truth {args.truth}"
+    return await _serve(world, jobs, camera, args.camera_port)
+
+
+async def _serve(world, jobs: dict, camera, camera_port) -> int:
+    """Run `jobs` (coroutine -> what it is, for errors) and the camera as tasks; "ready" once all are
+    listening; 0 on a signal, 1 when one ends on its own, 2 when they did not start."""
+    import asyncio
+
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    serve = protocol.run(mirrors=tuple(args.mirror)) if args.mirror else protocol.run()
-    tasks = {asyncio.create_task(world.run()): "world", asyncio.create_task(serve): args.protocol}
-    if args.truth:
-        tasks[asyncio.create_task(serve_truth(args.truth, world, protocol, camera))] = f"--truth {args.truth}"
+    tasks = {asyncio.create_task(job): name for job, name in jobs.items()}
     if camera is not None:
-        tasks[asyncio.create_task(camera.run())] = f"--camera-port {args.camera_port}"
+        tasks[asyncio.create_task(camera.run())] = f"--camera-port {camera_port}"
     stopped = asyncio.create_task(stop.wait())
     await asyncio.sleep(0)  # every task has run to its first wait: the side channel is bound
     if camera is not None:
@@ -308,5 +339,41 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
         reason = "cancelled" if task.cancelled() else task.exception() or "stopped"
         print(f"error: {tasks[task]}: {reason}", file=sys.stderr)
     if camera is not None and not camera.ready.is_set() and not ended:
-        print(f"error: --camera-port {args.camera_port}: the camera did not start", file=sys.stderr)
+        print(f"error: --camera-port {camera_port}: the camera did not start", file=sys.stderr)
     return 1 if ready else 2
+
+
+def _camera(args) -> int:
+    import asyncio
+
+    from follower.sim.vehicles.mavlink import parse_address
+
+    try:
+        parse_address(args.pose_from)
+    except ValueError as exc:
+        return _fail(f"--pose-from {exc}")
+    return asyncio.run(_serve_camera(args))
+
+
+async def _serve_camera(args) -> int:
+    """The pose-driven camera: its MAVLink link, the world it places, the RTSP stream, the side channel."""
+    from follower.sim.vehicles.pose_camera import PoseLink, PoseTelemetry, PoseWorld
+    from follower.sim.vehicles.world import StillUser, serve_truth
+
+    try:
+        from follower.sim.vehicles import camera as camera_module
+
+        renderer = camera_module.renderer()
+    except (ImportError, RuntimeError, OSError) as exc:
+        return _fail(f"cannot render the camera ({exc}); it needs the sim extra (mujoco)")
+    world = PoseWorld(PoseTelemetry(), args.seed, user=StillUser() if args.user == "still" else None,
+                      renderer=renderer, first_pose=args.room == "first-pose")
+    try:
+        link = PoseLink(world, args.pose_from)
+        camera = camera_module.CameraStream(world, args.camera_port, timecode=args.timecode)
+    except (ValueError, OSError) as exc:
+        return _fail(str(exc))
+    jobs = {world.run(): "world", link.run(): f"--pose-from {args.pose_from}"}
+    if args.truth:
+        jobs[serve_truth(args.truth, world, link, camera)] = f"--truth {args.truth}"
+    return await _serve(world, jobs, camera, args.camera_port)

@@ -109,6 +109,22 @@ class SimFlight:
                 self.drone.state.velocity[:] = 0.0
             self._record()
 
+    def place(self, t: float, position, velocity, yaw: float, tilt, wz: float) -> None:
+        """Put the drone where an outside source (a vehicle's telemetry) says it was at the caller's
+        clock time t, instead of stepping the physics, and record what the camera saw then. A time
+        before the last one recorded starts the history afresh (the source restarted its clock)."""
+        s = self.drone.state
+        local = self._local(t)
+        if local < s.t:
+            self._history.clear()
+        s.t = local
+        s.position[:] = position
+        s.velocity[:] = velocity
+        s.yaw = float(yaw)
+        s.tilt[:] = tilt
+        s.wz = float(wz)
+        self._record()
+
     def _record(self) -> None:
         t = self.drone.state.t
         self._history.append((t, self.drone.camera(), self.user.state(t)))

@@ -40,6 +40,7 @@ STALL_S = 0.3
 COMMAND_LOG = 4096  # movement commands whose receive times the side channel keeps (2 min at 30 Hz)
 GROUND_Z = 0.02  # m: at or below this the drone rests on the floor
 FALL_RATE = -3.0  # m/s: motors off in the air (emergency): it drops
+START = (-0.5, 0.0, 0.0, 0.0)  # x, y, z, yaw of the drone at boot: on the floor 1.5 m in front of the user
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,7 @@ class VehicleWorld:
         self,
         seed: int = 0,
         *,
-        start: tuple[float, float, float, float] = (-0.5, 0.0, 0.0, 0.0),
+        start: tuple[float, float, float, float] = START,
         on_ground: bool = True,
         params: DroneParams = DroneParams(),
         user=None,
