@@ -1,7 +1,8 @@
 """Hardware-in-the-loop fixtures: the daemon and a simulated vehicle, each its own process, talking over
 the vehicle's real protocol on loopback; the camera as a real H.264 stream from the vehicle's process
 (RTSP from the MAVLink vehicles; RTP to the daemon's UDP port, described by an SDP file, from the Bebop),
-each frame carrying its render time (`--timecode`, read with [video] timecode = true);
+each frame carrying its render time (`--timecode`, read with [video] timecode = true), or, for a MAVLink
+vehicle, from `follower sim camera` driven by the vehicle's MAVLink pose alone (`pose_camera`);
 the operator over the daemon's ZMQ console; the truth (and the simulated pilot) over the vehicle's
 side channel.
 """
@@ -113,17 +114,22 @@ class Vehicle:
     truth: TruthClient
     link_section: dict  # the daemon config's [link] for this vehicle
     video_section: dict  # the daemon config's [video] for this vehicle's camera
+    camera: Process | None = None  # `follower sim camera`, when the vehicle has none of its own
+    camera_truth: TruthClient | None = None  # its side channel
 
     def state(self) -> dict:
         return self.truth.truth()
 
 
 def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False,
-                  user: str = "scripted", setup=None) -> Vehicle:
+                  user: str = "scripted", setup=None, pose_camera: bool = False) -> Vehicle:
     """A simulated vehicle process. MAVLink: the vehicle listens (udpin) and the daemon sends to it, or
     with `daemon_listens` the other way round, as SITL's --out does. `setup`: its own options (default
-    VEHICLE_SETUP, as a user sets the vehicle up)."""
+    VEHICLE_SETUP, as a user sets the vehicle up). `pose_camera` (MAVLink): the vehicle renders nothing;
+    its video comes from `follower sim camera`, fed by the vehicle's second MAVLink endpoint (--mirror),
+    as a user's SITL would be flown."""
     truth_endpoint = f"tcp://127.0.0.1:{free_port()}"
+    pose_camera_process = camera_truth = None
     if protocol == "bebop":
         discovery, d2c = free_port(), free_port(socket.SOCK_DGRAM)
         listen = f"127.0.0.1:{discovery}"
@@ -131,22 +137,37 @@ def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: b
         link = {"kind": "bebop", "host": "127.0.0.1", "discovery_port": discovery, "d2c_port": d2c,
                 "stream_port": camera_port}
         sdp = log_dir / f"bebop-{camera_port}.sdp"
-        camera = ["--camera-port", str(camera_port), "--sdp", str(sdp)]
+        camera = ["--camera-port", str(camera_port), "--sdp", str(sdp), "--timecode"]
         video = {"kind": "sdp", "url": str(sdp), "timecode": True}
     else:
         camera_port = free_port()
-        camera = ["--camera-port", str(camera_port)]
+        camera = ["--camera-port", str(camera_port), "--timecode"]
         video = {"kind": "rtsp", "url": f"rtsp://127.0.0.1:{camera_port}/front", "timecode": True}
+        if pose_camera:
+            mirror = free_port(socket.SOCK_DGRAM)
+            camera_truth = TruthClient(f"tcp://127.0.0.1:{free_port()}")
+            pose_camera_process = Process(f"camera-{protocol}", FOLLOWER + [
+                "sim", "camera", "--pose-from", f"udpin:127.0.0.1:{mirror}", "--camera-port", str(camera_port),
+                "--seed", str(seed), "--user", user, "--truth", camera_truth.endpoint, "--timecode"], log_dir)
+            camera = ["--mirror", f"udpout:127.0.0.1:{mirror}"]
         port = free_port(socket.SOCK_DGRAM)
         ours, theirs = ("udpin", "udpout") if daemon_listens else ("udpout", "udpin")
         listen = f"{theirs}:127.0.0.1:{port}"
         link = {"kind": "mavlink", "address": f"{ours}:127.0.0.1:{port}", "autopilot": protocol}
     process = Process(f"vehicle-{protocol}", FOLLOWER + [
         "sim", "vehicle", "--protocol", protocol, "--listen", listen, "--seed", str(seed),
-        "--truth", truth_endpoint, *camera, "--timecode", "--user", user,
+        "--truth", truth_endpoint, *camera, "--user", user,
         *(VEHICLE_SETUP.get(protocol, ()) if setup is None else setup)], log_dir)
-    process.wait_line("ready", timeout=60)
-    return Vehicle(protocol, process, TruthClient(truth_endpoint), link, video)
+    try:
+        process.wait_line("ready", timeout=60)
+        if pose_camera_process is not None:
+            pose_camera_process.wait_line("ready", timeout=60)
+    except BaseException:  # pytest.fail: nothing is left running
+        for p in (pose_camera_process, process):
+            if p is not None:
+                p.stop()
+        raise
+    return Vehicle(protocol, process, TruthClient(truth_endpoint), link, video, pose_camera_process, camera_truth)
 
 
 def _toml(value) -> str:
@@ -217,9 +238,9 @@ def hil(tmp_path, request):
 
     class Hil:
         def vehicle(self, protocol: str, seed: int = 0, daemon_listens: bool = False, user: str = "scripted",
-                    setup=None) -> Vehicle:
-            v = start_vehicle(protocol, tmp_path, seed, daemon_listens, user, setup)
-            started.append(v.process)
+                    setup=None, pose_camera: bool = False) -> Vehicle:
+            v = start_vehicle(protocol, tmp_path, seed, daemon_listens, user, setup, pose_camera)
+            started.extend(p for p in (v.camera, v.process) if p is not None)
             return v
 
         def daemon(self, vehicle: Vehicle, policy: str = "a1") -> Daemon:
