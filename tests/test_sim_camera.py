@@ -175,10 +175,17 @@ class Child:
 def read_frame(url: str, timeout: float = 15.0) -> np.ndarray:
     import cv2
 
-    os.environ["OPENCV_FFMPEG_CAPTURE_OPTIONS"] = "rtsp_transport;tcp"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        capture = cv2.VideoCapture(url, cv2.CAP_FFMPEG)
+        previous = os.environ.get("OPENCV_FFMPEG_CAPTURE_OPTIONS")
+        os.environ["OPENCV_FFMPEG_CAPTURE_OPTIONS"] = "rtsp_transport;tcp"  # read when the capture opens
+        try:
+            capture = cv2.VideoCapture(url, cv2.CAP_FFMPEG)
+        finally:
+            if previous is None:
+                del os.environ["OPENCV_FFMPEG_CAPTURE_OPTIONS"]
+            else:
+                os.environ["OPENCV_FFMPEG_CAPTURE_OPTIONS"] = previous
         try:
             for _ in range(10):  # a few frames in: past the first, which may be grey until a key frame
                 ok, frame = capture.read()
