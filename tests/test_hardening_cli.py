@@ -38,7 +38,8 @@ FREE_TEXT = {
     ("export",): {"description"},
     ("experiments", "sweep"): {"ray_address"},  # Ray parses it; a failed connection is a one-line error
     ("data", "import-bags"): {"test_sessions"},  # numbers or names; unknown ones are warned about
-    ("sim", "vehicle"): {"protocol", "listen", "param", "sdp"},  # the protocol parses its own address
+    ("sim", "vehicle"): {"protocol", "listen", "param", "sdp", "mirror"},  # the protocol parses its own address
+    ("sim", "camera"): {"pose_from"},  # parsed as the MAVLink vehicles' addresses, one-line error
 }
 SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
