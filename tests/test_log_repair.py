@@ -4,7 +4,6 @@ was flown (follower.daemon.provenance)."""
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess

@@ -14,12 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
-from follower.links.mavlink.autopilots import PX4
-
 from follower.cli import main as cli
-from follower.links.mavlink.codec import mavlink
+from follower.links.mavlink.autopilots import PX4
 from follower.links.mavlink.link import MavlinkLink
 from follower.links.mavlink.signing import read_key_file, write_key_file
 from follower.sim.vehicles.px4 import SimPX4

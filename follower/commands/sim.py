@@ -271,8 +271,6 @@ def _vehicle(args) -> int:
 
 async def _serve_vehicle(cls, args, options: dict) -> int:
     """World, protocol, side channel and camera as tasks; "ready" once all are listening; 0 on a signal."""
-    import asyncio
-
     from follower.sim.drone import DroneParams
     from follower.sim.vehicles.world import StillUser, VehicleWorld, serve_truth
 
@@ -303,12 +301,14 @@ async def _serve_vehicle(cls, args, options: dict) -> int:
     jobs = {world.run(): "world", serve: args.protocol}
     if args.truth:
         jobs[serve_truth(args.truth, world, protocol, camera)] = f"--truth {args.truth}"
-    return await _serve(world, jobs, camera, args.camera_port)
+    protocol_at = f"{'MAVLink' if args.protocol != 'bebop' else 'ARSDK3 discovery'} {args.listen}"
+    return await _serve(world, jobs, camera, args, f"sim vehicle {args.protocol}: {protocol_at}")
 
 
-async def _serve(world, jobs: dict, camera, camera_port) -> int:
+async def _serve(world, jobs: dict, camera, args, banner: str) -> int:
     """Run `jobs` (coroutine -> what it is, for errors) and the camera as tasks; "ready" once all are
-    listening; 0 on a signal, 1 when one ends on its own, 2 when they did not start."""
+    listening, then `banner` with where the camera and side channel are; 0 on a signal, 1 when one ends
+    on its own, 2 when they did not start."""
     import asyncio
 
     stop = asyncio.Event()
@@ -317,7 +317,7 @@ async def _serve(world, jobs: dict, camera, camera_port) -> int:
         loop.add_signal_handler(sig, stop.set)
     tasks = {asyncio.create_task(job): name for job, name in jobs.items()}
     if camera is not None:
-        tasks[asyncio.create_task(camera.run())] = f"--camera-port {camera_port}"
+        tasks[asyncio.create_task(camera.run())] = f"--camera-port {args.camera_port}"
     stopped = asyncio.create_task(stop.wait())
     await asyncio.sleep(0)  # every task has run to its first wait: the side channel is bound
     if camera is not None:
@@ -329,10 +329,10 @@ async def _serve(world, jobs: dict, camera, camera_port) -> int:
         print("ready", flush=True)
         from follower.progress import say
 
-        camera_at = f", camera {camera.url}" + (f" (SDP {args.sdp})" if args.sdp else "") if camera is not None else ""
+        sdp = getattr(args, "sdp", None)
+        camera_at = f", camera {camera.url}" + (f" (SDP {sdp})" if sdp else "") if camera is not None else ""
         truth_at = f", side channel {args.truth}" if args.truth else ""
-        say(f"sim vehicle {args.protocol}: {'MAVLink' if args.protocol != 'bebop' else 'ARSDK3 discovery'} "
-            f"{args.listen}{camera_at}{truth_at}")
+        say(f"{banner}{camera_at}{truth_at}")
         await asyncio.wait([*tasks, stopped], return_when=asyncio.FIRST_COMPLETED)
     ended = [t for t in tasks if t.done()]  # these stopped on their own: a failure
     world.close()
@@ -345,7 +345,7 @@ async def _serve(world, jobs: dict, camera, camera_port) -> int:
         reason = "cancelled" if task.cancelled() else task.exception() or "stopped"
         print(f"error: {tasks[task]}: {reason}", file=sys.stderr)
     if camera is not None and not camera.ready.is_set() and not ended:
-        print(f"error: --camera-port {camera_port}: the camera did not start", file=sys.stderr)
+        print(f"error: --camera-port {args.camera_port}: the camera did not start", file=sys.stderr)
     return 1 if ready else 2
 
 
@@ -382,4 +382,4 @@ async def _serve_camera(args) -> int:
     jobs = {world.run(): "world", link.run(): f"--pose-from {args.pose_from}"}
     if args.truth:
         jobs[serve_truth(args.truth, world, link, camera)] = f"--truth {args.truth}"
-    return await _serve(world, jobs, camera, args.camera_port)
+    return await _serve(world, jobs, camera, args, f"sim camera: pose from {args.pose_from}")

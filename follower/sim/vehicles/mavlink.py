@@ -117,6 +117,19 @@ def parse_address(text: str) -> Address:
     return Address(kind, host, int(port_text))
 
 
+def bound_socket(address: Address, name: str | None = None) -> socket.socket:
+    """A non-blocking UDP socket bound for `address` (udpin: its port; udpout: any port), or an OSError
+    that names it (`name`, default the address)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setblocking(False)
+        sock.bind((address.host, address.port if address.kind == "udpin" else 0))
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"{name or address}: {exc.strerror or exc}") from exc
+    return sock
+
+
 # -- frames and units -----------------------------------------------------------------------------
 
 
@@ -277,14 +290,7 @@ class MavlinkVehicle:
                 raise ValueError(f"a signing key has 32 bytes, not {len(signing_key)}")
             self.mav.signing.secret_key, self.mav.signing.sign_outgoing = bytes(signing_key), True
             self.mav.signing.timestamp = int((time.time() - SIGNING_EPOCH) * 100_000)  # 10 us since 2015
-        # Bound now, so a bad or busy address fails at construction; run() serves it.
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.socket.setblocking(False)
-            self.socket.bind((self.address.host, self.address.port if self.address.kind == "udpin" else 0))
-        except OSError as exc:
-            self.socket.close()
-            raise OSError(f"{self.address}: {exc.strerror or exc}") from exc
+        self.socket = bound_socket(self.address)  # now, so a bad or busy address fails at construction
 
         self.mode = self.START_MODE
         self.armed = False

@@ -23,14 +23,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import socket
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from follower.sim.vehicles.mavlink import finite, mavlink, ned_to_world, ned_yaw, parse_address
+from follower.sim.vehicles.mavlink import bound_socket, finite, mavlink, ned_to_world, ned_yaw, parse_address
 from follower.core.types import wrap_angle
 from follower.sim.vehicles.world import START, VehicleWorld
 
@@ -334,14 +333,7 @@ class PoseLink:
         self.telemetry = world.telemetry
         self.address = parse_address(address)
         self.peer = (self.address.host, self.address.port) if self.address.kind == "udpout" else None
-        # Bound now, so a bad or busy address fails at start.
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.socket.setblocking(False)
-            self.socket.bind((self.address.host, self.address.port if self.address.kind == "udpin" else 0))
-        except OSError as exc:
-            self.socket.close()
-            raise OSError(f"--pose-from {self.address}: {exc.strerror or exc}") from exc
+        self.socket = bound_socket(self.address, f"--pose-from {self.address}")  # now: a busy address fails at start
         self._shell = _Socket(self)
 
     def received(self, data: bytes, addr) -> None:
