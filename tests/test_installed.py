@@ -120,7 +120,8 @@ def test_from_an_empty_folder_demo_vehicle_and_daemon(station, tmp_path):
     text = (text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{mavlink}")
                 .replace("rtsp://127.0.0.1:8554/front", f"rtsp://127.0.0.1:{camera}/front")
                 .replace("/var/log/follower/flights", str(tmp_path / "flights")))
-    text += f'\n[console]\ncommand = "tcp://127.0.0.1:{command}"\nstatus = "tcp://127.0.0.1:{status}"\n'
+    text += (f'\n[console]\nunauthenticated_loopback = true\ncommand = "tcp://127.0.0.1:{command}"\n'
+             f'status = "tcp://127.0.0.1:{status}"\n')
     config.write_text(text)
     check = _run(station, empty, "config", "check", str(config))
     assert check.returncode == 0 and check.stdout.strip() == f"{config}: ok", check.stderr

@@ -948,7 +948,8 @@ def test_a_vehicle_of_another_autopilot_than_configured_is_never_commanded():
             await asyncio.sleep(0.05)
         truth = vehicle.truth()
         assert not any(kind.startswith("SET_") for kind in truth["received"]), truth["received"]
-        assert truth["commands"].keys() <= {str(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)}  # telemetry only
+        # telemetry and its firmware version only
+        assert truth["commands"].keys() <= {str(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL), str(mavlink.MAV_CMD_REQUEST_MESSAGE)}
         assert link.latest() is not None  # odometry still flows: the operator can see the vehicle
         link.close()
         link.close()  # idempotent

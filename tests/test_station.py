@@ -147,7 +147,8 @@ def test_run_without_any_config_names_where_it_looked(xdg, capsys):
 
 def test_console_reads_the_daemons_endpoints_from_the_same_config(xdg, capsys):
     with Served() as served:
-        (xdg / "follower.toml").write_text(f'[console]\ncommand = "{served.server.command_endpoint}"\n'
+        (xdg / "follower.toml").write_text(f'[console]\nunauthenticated_loopback = true\n'
+                                               f'command = "{served.server.command_endpoint}"\n'
                                            f'status = "{served.server.status_endpoint}"\n')
         assert main(["console", "status", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["state"] == "passive"
@@ -177,7 +178,8 @@ def _bound(kind: int) -> socket.socket:
 
 
 def _console() -> str:
-    return f'[console]\ncommand = "tcp://127.0.0.1:{free_port()}"\nstatus = "tcp://127.0.0.1:{free_port()}"\n'
+    return (f'[console]\nunauthenticated_loopback = true\ncommand = "tcp://127.0.0.1:{free_port()}"\n'
+            f'status = "tcp://127.0.0.1:{free_port()}"\n')
 
 
 def test_check_passes_a_config_the_daemon_can_start_with(tmp_path, capsys):
@@ -222,7 +224,7 @@ def test_check_refuses_each_taken_port_with_one_line_naming_it(tmp_path, capsys)
         udp_port, tcp_port = udp.getsockname()[1], tcp.getsockname()[1]
         path = _write(tmp_path / "f.toml", f'[video]\nkind = "rtsp"\nurl = "rtsp://127.0.0.1:8554/front"\n'
                                            f'[link]\nkind = "mavlink"\naddress = "udpin:127.0.0.1:{udp_port}"\n'
-                                           f'[console]\ncommand = "tcp://127.0.0.1:{tcp_port}"\n'
+                                           f'[console]\nunauthenticated_loopback = true\ncommand = "tcp://127.0.0.1:{tcp_port}"\n'
                                            f'status = "tcp://127.0.0.1:{free_port()}"\n'
                                            f'[live]\nenabled = true\nport = {tcp_port}\n')
         code, lines = _check(capsys, path, ports=True)
@@ -407,7 +409,7 @@ def test_ffmpeg_and_opencv_messages_become_log_lines():
 def test_check_without_ports_while_the_daemon_holds_them(tmp_path, capsys):
     with _bound(socket.SOCK_STREAM) as tcp:
         port = tcp.getsockname()[1]
-        path = _write(tmp_path / "f.toml", f'[console]\ncommand = "tcp://127.0.0.1:{port}"\n'
+        path = _write(tmp_path / "f.toml", f'[console]\nunauthenticated_loopback = true\ncommand = "tcp://127.0.0.1:{port}"\n'
                                            f'[log]\ndir = "{tmp_path / "flights"}"\n')
         assert _check(capsys, path, ports=True)[0] == 2
         assert _check(capsys, path)[0] == 0

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import json
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -28,6 +27,7 @@ from follower.core.supervisor import Decision, Output, State, Supervisor, TickIn
 from follower.daemon.clock import VirtualClock
 from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
+from follower.core.jsonable import to_json
 from follower.daemon.topics import FRAME, METADATA, encode_tick_messages
 from follower.policy.base import Outputs, Policy
 
@@ -465,7 +465,7 @@ class Daemon:
             firmware = (self.link_health.detail.get("firmware") if self.link_health else None)
             if firmware and firmware != self._logged_firmware:  # known once the vehicle answered
                 self._logged_firmware = firmware
-                messages.append((METADATA + "vehicle_firmware", json.dumps({"firmware": firmware}).encode()))
+                messages.append((METADATA + "vehicle_firmware", to_json({"firmware": firmware}).encode()))
         except Exception:  # noqa: BLE001 - a record that cannot be encoded is not logged; the tick goes on
             self.encode_errors += 1
             if self.encode_errors <= 5:
