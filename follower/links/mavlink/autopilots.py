@@ -484,8 +484,8 @@ class PX4(Autopilot):
     NEEDS_A_PILOT = (0, 1, 2)
     # The velocity sent leads the measured one by this many times the reference's lead: what the
     # feed-forward misses (drag, PX4's derivative term) builds up in the reference, and PX4's soft velocity
-    # loop (about half its nominal gain on SIH) closes it within about a second instead of three. Measured
-    # on the simulated PX4: 0.88 of a held 1 m/s^2 over 2 s with SIH's response, 0.96 with a stiff one.
+    # loop (about half its nominal gain on SIH) closes it within about a second instead of three: on the
+    # simulated PX4, about 0.9 of a held 1 m/s^2 over 2 s with SIH's response, and no overshoot on a stiff one.
     REFERENCE_GAIN = 3.0
 
     def __init__(self, config):
