@@ -1,7 +1,7 @@
 """Where A1's error comes from: its R² with each of M1's pose components replaced by the truth, and how
 the error splits between heads in and out of the camera's view.
 
-    nice .venv/bin/python bench/a1_error_budget.py --policy policies/a1 --data data/test-users.h5 [--stride 3]
+    nice .venv/bin/python -m bench.a1_error_budget --policy policies/a1 --data data/test-users.h5 [--stride 3]
 
 Runs the policy's M1 (ONNX Runtime, as the daemon) on every `--stride`-th frame of every session and
 feeds controller C with its pose, or with the pose with one component (x, y, theta; x and theta) taken
@@ -13,18 +13,16 @@ is turned away (|theta| bands; wrapped differences).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.core.controller import control  # noqa: E402
-from follower.core.types import CONTROL_FIELDS, wrap_angle  # noqa: E402
-from follower.learn import metrics as M  # noqa: E402
-from follower.learn.dataset import Dataset  # noqa: E402
-from follower.policy.registry import load_policy  # noqa: E402
-from follower.sim.state import CAMERA_HFOV_DEG  # noqa: E402
+from follower.core.controller import control
+from follower.core.types import CONTROL_FIELDS, wrap_angle
+from follower.learn import metrics as M
+from follower.dataset import Dataset
+from follower.policy.registry import load_policy
+from follower.core.camera import CAMERA_HFOV_DEG
 
 
 def r2_row(labels, pose, odom) -> str:

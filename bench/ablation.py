@@ -1,7 +1,7 @@
 """Ablation of the learning recipe for M1 (A1 = C(M1)): each change of docs/learning.md added in turn,
 at a reduced frame budget, scored on the standard unseen-user test set.
 
-    nice .venv/bin/python bench/ablation.py --data data/synth-60.h5 --test data/test-users.h5 \
+    nice .venv/bin/python -m bench.ablation --data data/synth-60.h5 --test data/test-users.h5 \
         [--size 5000] [--epochs-max 20] [--threads 1] [--out runs/ablation] [--only NAME ...]
 
 Variants (cumulative, in this order):
@@ -23,17 +23,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.core.types import CONTROL_FIELDS, POSE_FIELDS  # noqa: E402
-from follower.experiments.r2 import PAPER_R2, evaluate  # noqa: E402
-from follower.learn.export import export_policy  # noqa: E402
-from follower.learn.train import TrainConfig, train  # noqa: E402
+from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
+from follower.learn.evaluation import PAPER_R2, evaluate
+from follower.learn.export import export_policy
+from follower.learn.train import TrainConfig, train
 
 VARIANTS = {
     "paper": dict(val_mode="frames", augment="none", pose_head="cartesian"),

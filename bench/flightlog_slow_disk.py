@@ -1,7 +1,7 @@
 """The tick rate while the flight log's disk is slow: healthy disk, slow disk through the outlet (what
 the daemon does), and, for contrast, the same slow disk written on the tick (what it did before).
 
-    .venv/bin/python bench/flightlog_slow_disk.py [--seconds 10] [--delay-ms 200] [--policy a1]
+    .venv/bin/python -m bench.flightlog_slow_disk [--seconds 10] [--delay-ms 200] [--policy a1]
 
 The daemon flies the simulated world at 30 Hz on the wall clock, engaged from 0.5 s. A slow disk is a
 real file whose every write sleeps --delay-ms first. Prints per case: ticks, skipped slots (deadline
@@ -11,7 +11,6 @@ misses), the achieved tick rate, how late ticks started (p50, p99, max), and the
 import argparse
 import asyncio
 import functools
-import sys
 import tempfile
 from pathlib import Path
 
@@ -26,8 +25,7 @@ from follower.daemon.runtime import Daemon
 from follower.policy.registry import load_policies
 from follower.sim.devices import simulated_world
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.test_hardening_flightlog import SlowFile  # noqa: E402  (the tests' slow disk, the same one)
+from tests.test_hardening_flightlog import SlowFile  # (the tests' slow disk, the same one)
 
 
 class OnTheTick(Outlet):

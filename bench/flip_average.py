@@ -9,7 +9,7 @@ Prints the pooled R² per variable, plain and averaged, and M1's pose R², on th
 Choose with it on validation users (never on the test set), e.g. the held-out sessions of a
 training run; a policy exported with `--mirror-average` flies the averaged row:
 
-    .venv/bin/python bench/flip_average.py --policy policies/a1 --data data/fresh-240d.h5 --sessions-from runs/m1-ft240
+    .venv/bin/python -m bench.flip_average --policy policies/a1 --data data/fresh-240d.h5 --sessions-from runs/m1-ft240
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 from follower.core.controller import control
 from follower.core.mirror import average_poses, mirror, mirror_images
 from follower.learn import metrics as M
-from follower.learn.dataset import Dataset, split
+from follower.dataset import Dataset, split
 from follower.policy.registry import load_policy
 
 

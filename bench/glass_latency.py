@@ -1,7 +1,7 @@
 """Glass-to-command latency: from the moment a frame is rendered to the moment the command computed from
 it reaches the vehicle, through the network camera and the vehicle protocol, next to the same in-process.
 
-    .venv/bin/python bench/glass_latency.py [--paths rtsp sdp inproc] [--seconds 20] [--policy a1]
+    .venv/bin/python -m bench.glass_latency [--paths rtsp sdp inproc] [--seconds 20] [--policy a1]
 
 Paths, in one run, one after the other, each flown by the same policy from ENGAGED:
 - rtsp:   `follower sim vehicle --protocol ardupilot --camera-port P --timecode` (its own process; camera
@@ -55,9 +55,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from tests.hil.conftest import start_daemon, start_vehicle  # noqa: E402
-from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
+from tests.hil.conftest import start_daemon, start_vehicle
+from tests.hil.test_vehicles import take_off_and_engage
 
 PAIR_WITHIN_S = 0.010  # a receive this long after the daemon's send returned is not that send's
 NETWORK_PATHS = {"rtsp": "ardupilot", "sdp": "bebop"}

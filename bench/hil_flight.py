@@ -1,7 +1,7 @@
 """Hardware-in-the-loop flight figures: the daemon (`follower run`) flies each simulated vehicle over its
 real protocol, with the camera over RTSP, and is then killed with SIGKILL.
 
-    .venv/bin/python bench/hil_flight.py [--protocols ardupilot px4 bebop] [--seconds 20] [--policy a1]
+    .venv/bin/python -m bench.hil_flight [--protocols ardupilot px4 bebop] [--seconds 20] [--policy a1]
 
 Prints, per vehicle: the time from the operator's take-off to the hover, the median and p90 distance
 error and the p90 azimuth of the user (from the vehicle's truth), the daemon's tick figures, and the time
@@ -13,16 +13,14 @@ from __future__ import annotations
 import argparse
 import math
 import signal
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.hil.conftest import start_daemon, start_vehicle, wait_for  # noqa: E402
-from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
+from tests.hil.conftest import start_daemon, start_vehicle, wait_for
+from tests.hil.test_vehicles import take_off_and_engage
 
 
 def hovering(state: dict) -> bool:

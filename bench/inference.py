@@ -1,6 +1,6 @@
 """The whole policy step at batch 1 on one thread: ONNX fp32 vs ONNX int8 vs PyTorch eager, interleaved.
 
-    nice -n 5 .venv/bin/python bench/inference.py --policies policies/a1 policies/a2 policies/a3 \\
+    nice -n 5 .venv/bin/python -m bench.inference --policies policies/a1 policies/a2 policies/a3 \\
         --int8 runs/perf/a1-int8 runs/perf/a2-int8 runs/perf/a3-int8 [--iterations 300]
 
 For each policy, one step is what the daemon does with a camera frame: preprocess a 640x480 BGR frame

@@ -1,6 +1,6 @@
 """The daemon at 30 Hz in process, flying the simulated world on the wall clock, with and without a competing load.
 
-    nice -n 5 .venv/bin/python bench/loop.py --policy policies/a1 [--seconds 20] [--handoff-rounds 200]
+    nice -n 5 .venv/bin/python -m bench.loop --policy policies/a1 [--seconds 20] [--handoff-rounds 200]
 
 For each condition (no added load; one busy process pinned to the last CPU) prints, over the engaged ticks:
 - tick period jitter |actual period - 1/30 s| p50/p99 (absolute deadlines: no drift);

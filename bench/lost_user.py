@@ -1,7 +1,7 @@
 """A user out of view: what M1 says when the head is beside or outside the camera's view, and whether
 each approach turns back to the user from there.
 
-    nice .venv/bin/python bench/lost_user.py --policies policies/a1 policies/a2 policies/a3 [--seconds 15] [--look-seed 0]
+    nice .venv/bin/python -m bench.lost_user --policies policies/a1 policies/a2 policies/a3 [--seconds 15] [--look-seed 0]
 
 A still user (the closed-loop experiments' StillUser, look drawn by `--look-seed`; 0 is the HIL
 vehicles' user) and the drone 1.5 m in front of them at head height, turned away by a yaw offset:
@@ -19,14 +19,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.experiments.closed_loop import approach_start, fly  # noqa: E402
-from follower.sim.vehicles.world import StillUser  # noqa: E402
+from follower.experiments.closed_loop import approach_start, fly
+from follower.sim.vehicles.world import StillUser
 
 FOUND_M, FOUND_DEG = 0.3, 15.0
 

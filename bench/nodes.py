@@ -1,6 +1,6 @@
 """Where an ONNX model's time goes: ONNX Runtime's own profile, per node, at batch 1 on one thread.
 
-    .venv/bin/python bench/nodes.py policies/a1-int8/m1.onnx [policies/a1/m1.onnx ...] [--runs 300] [--top 12]
+    .venv/bin/python -m bench.nodes policies/a1-int8/m1.onnx [policies/a1/m1.onnx ...] [--runs 300] [--top 12]
 
 Runs each model `--runs` times in the project's session (follower.policy.onnx.session) with ORT's profiler
 on, and prints the sum of the nodes' median kernel times and the `--top` nodes by median, with the

@@ -4,7 +4,7 @@ Runs each model file with the session options the daemon uses (follower.policy.o
 uint8 frame, and prints its kernel time per run (mean over the runs) with the nodes that take the
 most, float and int8 nodes told apart by their op (QLinearConv, QGemm: int8; Conv, Gemm: float).
 
-    .venv/bin/python bench/onnx_profile.py policies/a1-int8/m1.onnx policies/a1/m1.onnx --runs 300
+    .venv/bin/python -m bench.onnx_profile policies/a1-int8/m1.onnx policies/a1/m1.onnx --runs 300
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Would a calibration of M1's pose, fitted on people M1 never saw, help A1? (A diagnostic.)
 
-    nice .venv/bin/python bench/pose_calibration.py --policy policies/a1 --data data/fresh-40b.h5
+    nice .venv/bin/python -m bench.pose_calibration --policy policies/a1 --data data/fresh-40b.h5
 
 A3's M3 learns the control from M1's estimates on unseen users and so corrects M1's systematic errors
 on new people; controller C cannot. This fits maps pose_est -> pose on `--data` (users the M1 never
@@ -16,17 +16,15 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.core.controller import control  # noqa: E402
-from follower.core.types import CONTROL_FIELDS  # noqa: E402
-from follower.learn import metrics as M  # noqa: E402
-from follower.learn.dataset import Dataset, split  # noqa: E402
-from follower.policy.registry import load_policy  # noqa: E402
+from follower.core.controller import control
+from follower.core.types import CONTROL_FIELDS
+from follower.learn import metrics as M
+from follower.dataset import Dataset, split
+from follower.policy.registry import load_policy
 
 
 def poses(policy, path: Path, sessions, stride: int, cache: Path) -> dict[str, np.ndarray]:

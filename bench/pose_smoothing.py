@@ -1,6 +1,6 @@
 """Would a low-pass filter on M1's pose help A1? Its R² with a causal exponential average of the pose.
 
-    nice .venv/bin/python bench/pose_smoothing.py --policy policies/a1 --data data/test-users.h5
+    nice .venv/bin/python -m bench.pose_smoothing --policy policies/a1 --data data/test-users.h5
 
 Runs the policy's M1 (ONNX Runtime, as the daemon) on every frame of every session, in order, then
 feeds controller C with p_k = alpha * pose_k + (1 - alpha) * p_(k-1) per session (x, y, z averaged
@@ -12,17 +12,15 @@ theta's mean absolute error (wrapped).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.core.controller import control  # noqa: E402
-from follower.core.types import CONTROL_FIELDS, wrap_angle  # noqa: E402
-from follower.learn import metrics as M  # noqa: E402
-from follower.learn.dataset import Dataset  # noqa: E402
-from follower.policy.registry import load_policy  # noqa: E402
+from follower.core.controller import control
+from follower.core.types import CONTROL_FIELDS, wrap_angle
+from follower.learn import metrics as M
+from follower.dataset import Dataset
+from follower.policy.registry import load_policy
 
 
 def smooth(pose: np.ndarray, alpha: float) -> np.ndarray:

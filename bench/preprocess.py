@@ -1,6 +1,6 @@
 """follower.video.preprocess against OpenCV's direct INTER_AREA resize, interleaved in one process, one thread.
 
-    .venv/bin/python bench/preprocess.py [--rounds 3000] [--sizes 640x480 856x480 1280x720]
+    .venv/bin/python -m bench.preprocess [--rounds 3000] [--sizes 640x480 856x480 1280x720]
 
 For each camera size prints p50/p99 of both (the BGR->RGB swap included in both) and how far apart their
 outputs are (largest difference in levels, share of values that differ) on a natural-looking frame

@@ -1,6 +1,6 @@
 """Frames per second of the simulated front camera (follower.sim.render.Renderer).
 
-Usage: python bench/render_fps.py [--frames N] [--people K] [--supersample S] [--repeat R] [--processes P]
+Usage: python -m bench.render_fps [--frames N] [--people K] [--supersample S] [--repeat R] [--processes P]
 
 Prints the settings and the measured rate. The people walk and turn, the camera moves and the lights
 change so that every frame differs, as in data acquisition. With --repeat it prints every run and

@@ -1,7 +1,7 @@
 """Frames per second of synthetic acquisition (motion, rendering, artifacts, labels, HDF5 writing)
 for 1 and 2 worker processes. Worker start-up (spawn, renderer compile, GL context) is included.
 
-    .venv/bin/python bench/sim_fps.py [--users 4] [--minutes 0.5]
+    .venv/bin/python -m bench.sim_fps [--users 4] [--minutes 0.5]
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
 
-    .venv/bin/python bench/soak.py [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N] [--busy] [--clock-rate R]
+    .venv/bin/python -m bench.soak [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N] [--busy] [--clock-rate R]
 
 The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
 render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
@@ -34,7 +34,6 @@ import json
 import math
 import os
 import shutil
-import sys
 import tempfile
 import threading
 import time
@@ -42,12 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.core.jsonable import to_json  # noqa: E402
-from bench.loop import spin_on_last_cpu  # noqa: E402
-from follower.daemon.flightlog import read_flight  # noqa: E402
-from tests.hil.conftest import VEHICLE_SETUP, start_daemon, start_vehicle  # noqa: E402
-from tests.hil.test_vehicles import take_off_and_engage  # noqa: E402
+from follower.core.jsonable import to_json
+from bench.loop import spin_on_last_cpu
+from follower.daemon.flightlog import read_flight
+from tests.hil.conftest import VEHICLE_SETUP, start_daemon, start_vehicle
+from tests.hil.test_vehicles import take_off_and_engage
 
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU time of a process so far (/proc/PID/stat), s."""

@@ -1,6 +1,6 @@
 """Subnormal weights in ONNX files, and what flushing them to zero does to the run time.
 
-    nice -n 5 .venv/bin/python bench/subnormals.py policies/a1/m1.onnx policies/a2/m2.onnx [--rounds 300]
+    nice -n 5 .venv/bin/python -m bench.subnormals policies/a1/m1.onnx policies/a2/m2.onnx [--rounds 300]
 
 For each file: how many float32 weights are subnormal (0 < |w| < 1.2e-38), then batch 1 on one thread,
 the file as it is and a copy with those weights set to zero (what `follower export` writes since
@@ -12,16 +12,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from follower.learn.export import flush_subnormals  # noqa: E402
-from follower.policy.onnx import session  # noqa: E402
+from follower.learn.export import flush_subnormals
+from follower.policy.onnx import session
 
 
 def float_weights(path: Path) -> int:

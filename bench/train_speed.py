@@ -1,6 +1,6 @@
 """Training throughput of M1 on this CPU: images/s for each precision and memory layout.
 
-    .venv/bin/python bench/train_speed.py [--steps 12] [--threads 2] [--model m1] [--accuracy]
+    .venv/bin/python -m bench.train_speed [--steps 12] [--threads 2] [--model m1] [--accuracy]
 
 Each variant runs full training steps (uint8 NHWC batch of 64 -> flip -> forward -> summed MAE ->
 backward -> Adam) on random data held as uint8, after warm-up steps. Prints one line per variant and the

@@ -1,7 +1,7 @@
 """Glass-to-latest latency of the network camera on loopback: frames carrying a time code go into a real
 sender and come out of follower.video.stream.StreamSource.latest().
 
-    .venv/bin/python bench/video_latency.py [--kind rtsp|sdp] [--seconds 15] [--size 640x480] [--fps 30]
+    .venv/bin/python -m bench.video_latency [--kind rtsp|sdp] [--seconds 15] [--size 640x480] [--fps 30]
 
 rtsp: follower/sim/vehicles/camera_sender.py --stdin (GStreamer RTSP server, x264 zero-latency), read over TCP.
 sdp:  gst-launch-1.0 fdsrc ! x264enc ! rtph264pay ! udpsink, read through an SDP file (the Bebop's way).

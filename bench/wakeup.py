@@ -1,6 +1,6 @@
 """How late the daemon's tick wakes after its deadline: asyncio.sleep alone against MonotonicClock.sleep_until.
 
-    .venv/bin/python bench/wakeup.py [--ticks 300] [--rounds 2]
+    .venv/bin/python -m bench.wakeup [--ticks 300] [--rounds 2]
 
 Each round runs `--ticks` 30 Hz deadlines with each, alternating; prints lateness p50/p99/max.
 """

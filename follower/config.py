@@ -22,9 +22,11 @@ from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
-from follower.core import controller as C
+from follower.core.controller import ControllerParams
 from follower.core.fence import Fence
+from follower.core.motion import RATE_HZ
 from follower.core.types import IMAGE_SHAPE
+from follower.policy import WARMUP_TIMEOUT_S
 from follower.shipped import POLICIES
 from follower.tomlfile import read_toml
 
@@ -58,24 +60,8 @@ class _Model(BaseModel):
 
 class DaemonSection(_Model):
     # At least 1 Hz: a slower tick stalls the daemon (and SIGTERM waits for the next tick).
-    rate_hz: float = Field(30.0, ge=1.0, le=200.0, description="tick rate")
+    rate_hz: float = Field(RATE_HZ, ge=1.0, le=200.0, description="tick rate")
     inference_deadline_ms: float = Field(25.0, ge=1.0, le=1000.0, description="a later policy output gives hover")
-
-
-class ControllerParams(_Model):
-    """Parameters of controller C (follower.core.controller), used by A1 and for labels."""
-
-    distance: float = Field(C.DISTANCE, ge=0.3, le=10.0, description="how far in front of the head to hover",
-                            json_schema_extra={"unit": "m"})
-    tau: float = Field(C.TAU, ge=0.01, le=10.0, description="time constant to reach the desired velocity / heading",
-                       json_schema_extra={"unit": "s"})
-    eta: float = Field(C.ETA, ge=0.01, le=10.0, description="time constant to reach the target point",
-                       json_schema_extra={"unit": "s"})
-    delay: float = Field(C.DELAY, ge=0.0, le=2.0, description="latency compensation", json_schema_extra={"unit": "s"})
-    v_max: float = Field(C.V_MAX, ge=0.01, le=10.0, description="horizontal speed limit", json_schema_extra={"unit": "m/s"})
-    a_max: float = Field(C.A_MAX, ge=0.01, le=10.0, description="per-component horizontal acceleration limit",
-                         json_schema_extra={"unit": "m/s^2"})
-    w_max: float = Field(C.W_MAX, ge=0.01, le=10.0, description="yaw-rate limit", json_schema_extra={"unit": "rad/s"})
 
 
 class SupervisorSection(_Model):
@@ -213,9 +199,6 @@ class BebopLink(_Model):
         if self.pose_feed is not None and self.pose_source is None and self.pose_feed.rsplit(":", 1)[0] in ("0.0.0.0", "*"):
             raise ValueError(f"link.pose_feed = {self.pose_feed!r} hears every address: set link.pose_source, the one sender to hear")
         return self
-
-
-WARMUP_TIMEOUT_S = 10.0  # the shipped policies warm up (5 steps) in 3-10 ms on a 2-core development machine
 
 
 class PoliciesSection(_Model):

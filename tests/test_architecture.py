@@ -1,4 +1,5 @@
-"""The direction of imports (DESIGN.md, rooms): dependencies point inwards.
+"""The shape of the code: which package may import which (dependencies point inwards, towards core),
+that tests import nothing from bench/, and how large a function or class may grow.
 
 Every import statement counts, including the lazy ones inside functions.
 """
@@ -8,15 +9,35 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "follower"
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "follower"
 
-# room -> the rooms of ours it may import (besides itself)
+# Package (or top-level module) of follower/ -> the others of ours it may import (besides itself).
+# "follower" is the package's own __init__ (its version). Read it top down: each row may only name
+# rows above it, except where a comment says why not.
 ALLOWED = {
-    "core": set(),
-    "links": {"core"},
+    "core": set(),  # pure: numbers, types and laws, no I/O
+    "files": set(),  # atomic writes and sha256
+    "tomlfile": set(),
+    "progress": set(),
+    "shipped": set(),  # the files the wheel carries (policies, configs, unit)
+    "dataset": {"core", "files"},  # the dataset schema: sim writes it, learn reads it
     "video": {"core"},
+    "links": {"core"},
+    "policy": {"core", "files", "tomlfile"},
+    "config": {"core", "policy", "shipped", "tomlfile", "links", "video"},  # links and video: their kinds
+    "sim": {"core", "dataset", "policy", "video", "links"},  # policy: the oracle; links: the Bebop codec
+    "learn": {"core", "dataset", "files", "policy", "video"},
+    "daemon": {"follower", "core", "config", "files", "policy"},
+    "testing": {"core", "config", "daemon", "policy"},  # test doubles, for tests and benches
+    "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon"},
+    "commands": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "experiments",
+                 "links", "video", "shipped"},
+    "cli": {"follower", "commands"},
 }
 NEVER_DAEMON = ("sim", "learn", "policy", "core", "links", "video")
+# follower.learn.dataset is follower.dataset's old name, kept for one file another branch is changing.
+OLD_DATASET_USERS = {"follower/commands/sim.py"}
 
 
 def follower_imports(path: Path) -> set[str]:
@@ -41,18 +62,35 @@ def imports_in(source: str, package: str) -> set[str]:
 
 def room(module: str) -> str:
     parts = module.split(".")
-    return parts[1] if len(parts) > 1 else ""
+    return parts[1] if len(parts) > 1 else "follower"
+
+
+def room_of(path: Path) -> str:
+    """The row of ALLOWED a file of follower/ belongs to: its package, or the module itself at the top."""
+    rel = path.relative_to(PACKAGE)
+    return rel.parts[0] if len(rel.parts) > 1 else ("follower" if rel.stem == "__init__" else rel.stem)
 
 
 def files(room_name: str):
     return sorted((PACKAGE / room_name).rglob("*.py"))
 
 
+def all_files():
+    return sorted(PACKAGE.rglob("*.py"))
+
+
+def test_every_package_has_a_row():
+    rooms = {room_of(p) for p in all_files()} - {"follower"}
+    assert rooms == set(ALLOWED), f"add a row to ALLOWED for {sorted(rooms - set(ALLOWED))}; " \
+                                  f"remove the rows of {sorted(set(ALLOWED) - rooms)}"
+
+
 @pytest.mark.parametrize("room_name", sorted(ALLOWED))
 def test_inner_rooms_import_only_inwards(room_name):
     allowed = ALLOWED[room_name] | {room_name}
     bad = [f"{path.relative_to(PACKAGE.parent)} imports {module}"
-           for path in files(room_name) for module in sorted(follower_imports(path)) if room(module) not in allowed]
+           for path in all_files() if room_of(path) == room_name
+           for module in sorted(follower_imports(path)) if room(module) not in allowed]
     assert not bad, "\n".join(bad)
 
 
@@ -63,6 +101,106 @@ def test_nothing_outside_the_daemon_imports_it(room_name):
     assert not bad, "\n".join(bad)
 
 
+def test_the_table_has_no_cycles():
+    def reaches(start, goal, seen=()):
+        return any(n == goal or (n not in seen and reaches(n, goal, (*seen, n))) for n in ALLOWED.get(start, ()))
+
+    cycles = [name for name in ALLOWED if reaches(name, name)]
+    assert not cycles, f"rooms that import themselves back through others: {cycles}"
+
+
+def test_the_old_dataset_name_is_used_only_where_it_must_be():
+    users = {str(p.relative_to(ROOT)) for p in all_files() if "follower.learn.dataset" in follower_imports(p)}
+    assert users <= OLD_DATASET_USERS, f"import follower.dataset instead in {sorted(users - OLD_DATASET_USERS)}"
+
+
+def test_tests_import_nothing_from_bench():
+    bad = []
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        text = path.read_text()
+        tree = ast.parse(text)
+        for node in ast.walk(tree):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{path.relative_to(ROOT)} imports {n}" for n in names if n == "bench" or n.startswith("bench.")]
+            loads = (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None))
+                     in ("spec_from_file_location", "run_path", "SourceFileLoader"))
+            if loads and any(isinstance(n, ast.Constant) and isinstance(n.value, str) and n.value.startswith("bench")
+                             for n in ast.walk(node)):
+                bad.append(f"{path.relative_to(ROOT)} loads a file of bench/ by its path")
+    assert not bad, "\n".join(bad)
+
+
 def test_the_checker_sees_lazy_and_relative_imports():
     source = "import os\ndef f():\n    from follower.daemon import runtime\n    from ..links import open_link\n"
     assert imports_in(source, "follower.core") == {"follower.daemon", "follower.links"}
+
+
+def test_the_checker_places_top_level_modules_in_their_own_row():
+    assert room_of(PACKAGE / "config.py") == "config" and room_of(PACKAGE / "sim" / "vehicles" / "bebop.py") == "sim"
+    assert room("follower.files") == "files" and room("follower") == "follower"
+
+
+MAX_FUNCTION_LINES = 100
+MAX_CLASS_METHODS = 40
+# Known offenders in files another branch is changing now, each named so that it can be cleared.
+KNOWN_LARGE = {
+    "follower/sim/vehicles/mavlink.py: class MavlinkVehicle",
+}
+
+
+def large_units(path: Path, source: str | None = None) -> list[str]:
+    """Every function over MAX_FUNCTION_LINES lines (nested ones too) and class over MAX_CLASS_METHODS
+    methods in a file, as "path: function name (n lines)" / "path: class Name (n methods)"."""
+    rel = path.relative_to(ROOT).as_posix() if path.is_absolute() else path.as_posix()
+    found = []
+    for node in ast.walk(ast.parse(source if source is not None else path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            lines = node.end_lineno - node.lineno + 1
+            if lines > MAX_FUNCTION_LINES:
+                found.append((f"{rel}: function {node.name}", f"{lines} lines"))
+        elif isinstance(node, ast.ClassDef):
+            methods = sum(isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) for n in node.body)
+            if methods > MAX_CLASS_METHODS:
+                found.append((f"{rel}: class {node.name}", f"{methods} methods"))
+    return found
+
+
+def test_no_function_over_100_lines_nor_class_over_40_methods():
+    found = [unit for path in all_files() for unit in large_units(path)]
+    new = [f"{name} ({size})" for name, size in found if name not in KNOWN_LARGE]
+    assert not new, "split these:\n" + "\n".join(new)
+    cleared = KNOWN_LARGE - {name for name, _ in found}
+    assert not cleared, f"no longer large, remove from KNOWN_LARGE: {sorted(cleared)}"
+
+
+def test_the_size_check_counts_lines_and_methods():
+    long_function = "def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES
+    many_methods = "class C:\n" + "".join(f"    def m{i}(self): pass\n" for i in range(MAX_CLASS_METHODS + 1))
+    assert large_units(Path("a.py"), long_function) == [("a.py: function f", f"{MAX_FUNCTION_LINES + 1} lines")]
+    assert large_units(Path("b.py"), many_methods) == [("b.py: class C", f"{MAX_CLASS_METHODS + 1} methods")]
+    assert large_units(Path("c.py"), "def g():\n" + "    x = 1\n" * (MAX_FUNCTION_LINES - 1)) == []
+
+
+MISSING_DOCUMENTS = ("DESIGN.md", "MEASURED.md")  # not in the repository: a citation of them leads nowhere
+# Files another branch is changing now, which still cite them (each to be rephrased there).
+KNOWN_CITATIONS = {"follower/sim/vehicles/ardupilot.py", "follower/sim/vehicles/px4.py", "follower/video/stream.py"}
+
+
+def test_nothing_cites_a_document_the_repository_lacks():
+    texts = [p for top in ("follower", "tests", "bench", "docs", "scripts") for p in (ROOT / top).rglob("*")
+             if p.suffix in (".py", ".md", ".toml", ".txt") and p.is_file()]
+    texts += [p for p in ROOT.glob("*.md")] + [ROOT / "Makefile", ROOT / "pyproject.toml"]
+    citing = {p.relative_to(ROOT).as_posix() for p in texts if p.exists()
+              and any(name in p.read_text(errors="replace") for name in MISSING_DOCUMENTS)} - {"tests/test_architecture.py"}
+    assert citing <= KNOWN_CITATIONS, f"rephrase to stand alone: {sorted(citing - KNOWN_CITATIONS)}"
+    assert not {p for p in KNOWN_CITATIONS if not any(n in (ROOT / p).read_text() for n in MISSING_DOCUMENTS)}, \
+        "no longer cites them: remove from KNOWN_CITATIONS"
+
+
+def test_bench_files_import_this_checkout_without_touching_sys_path():
+    """Run as `python -m bench NAME` from the repository's root, they import this checkout's follower
+    (and tests) as it is: no bench file edits sys.path."""
+    bad = [p.name for p in sorted((ROOT / "bench").glob("*.py")) if "sys.path.insert" in p.read_text()
+           or "sys.path.append" in p.read_text()]
+    assert not bad, f"these edit sys.path: {bad}"

@@ -28,7 +28,7 @@ from follower.learn.bags import (  # noqa: E402
     read_bag,
     session_number,
 )
-from follower.learn.dataset import Dataset  # noqa: E402
+from follower.dataset import Dataset  # noqa: E402
 from follower.video.preprocess import preprocess  # noqa: E402
 
 TS = get_typestore(Stores.ROS1_NOETIC)

@@ -45,7 +45,7 @@ def test_a_wrong_heading_gets_a_gradient_towards_the_right_one():
 
 def test_the_control_loss_adds_its_weighted_error_to_the_pose_loss(tmp_path):
     data = write_toy_dataset(tmp_path / "toy.h5", sessions=2, frames=8, test=0)
-    from follower.learn.dataset import Dataset
+    from follower.dataset import Dataset
 
     with Dataset(data) as ds:
         s = ds.sessions[0]

@@ -110,7 +110,7 @@ def test_r2_experiment_through_the_policy_runtime(tmp_path):
     # R² of A1 recomputed by hand from the same runtime.
     import numpy as np
 
-    from follower.learn.dataset import Dataset
+    from follower.dataset import Dataset
     from follower.policy.registry import load_policy
 
     policy = load_policy(POLICIES / "a1")

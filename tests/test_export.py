@@ -16,10 +16,11 @@ ort = pytest.importorskip("onnxruntime")
 from follower.cli import main  # noqa: E402
 from follower.learn import export as E  # noqa: E402
 from follower.learn import train as T  # noqa: E402
-from follower.learn.dataset import Dataset  # noqa: E402
+from follower.dataset import Dataset  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
 from follower.policy.base import PolicyError  # noqa: E402
-from follower.policy.manifest import check_onnx, load_manifest, parse_manifest, sha256_file, to_toml  # noqa: E402
+from follower.files import sha256_file  # noqa: E402
+from follower.policy.manifest import check_onnx, load_manifest, parse_manifest, to_toml  # noqa: E402
 
 
 @pytest.fixture(scope="module")

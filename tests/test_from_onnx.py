@@ -14,7 +14,7 @@ pytest.importorskip("onnxruntime")
 from follower.cli import main  # noqa: E402
 from follower.learn import export as E  # noqa: E402
 from follower.learn import train as T  # noqa: E402
-from follower.learn.dataset import Dataset  # noqa: E402
+from follower.dataset import Dataset  # noqa: E402
 from follower.learn.from_onnx import load_from_policy, onnx_pose_predictions, unfold_batchnorms  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
 from follower.policy.manifest import load_manifest  # noqa: E402

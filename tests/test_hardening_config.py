@@ -5,7 +5,6 @@ sentence. The fields are found by walking the pydantic models, so a new unbounde
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import typing
 from pathlib import Path
@@ -25,12 +24,10 @@ from follower.config import (
     ranges_markdown,
     section_models,
 )
+from follower import testing
 from follower.core.fence import Fence
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("fuzz_console", ROOT / "bench" / "fuzz_console.py")
-fuzz = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(fuzz)
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -222,7 +219,7 @@ def test_the_docs_table_is_generated_from_the_models():
 
 @pytest.fixture(scope="module")
 def daemon():
-    return fuzz.build_daemon(30.0)[0]
+    return testing.build_daemon(30.0)[0]
 
 
 CONTROLLER = [f for f in FIELDS if f[1] is ControllerParams]
@@ -269,7 +266,7 @@ def test_follower_console_prints_the_set_refusal_as_one_sentence(capsys):
     from follower.daemon.app import Services, run_daemon
     from follower.daemon.console import ConsoleServer
 
-    d, config, _, _ = fuzz.build_daemon(30.0)
+    d, config, _, _ = testing.build_daemon(30.0)
     services = Services(d, None)
     ready = threading.Event()
     box = {}

@@ -1,33 +1,28 @@
 """Issue 10, "the loop must never die of something outside it": nothing the console receives, and no
 failure inside the console, status publishing or sd_notify, escapes into the tick. Bad inputs are
 generated (Hypothesis); the daemon is the real Daemon on the wall clock with the minimal camera, link
-and policy of bench/fuzz_console.py (real implementations of follower.core.io, not mocks)."""
+and policy of follower.testing (real implementations of follower.core.io, not mocks)."""
 
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import json
 import math
 import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from follower import testing
 from follower.daemon.app import STOP_SIGNALS, Services, run_daemon
 from follower.daemon.console import COMMANDS, MAX_DEPTH, MAX_REQUEST, ConsoleServer, RequestError, parse_request
 from follower.daemon.notify import Notifier
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("fuzz_console", ROOT / "bench" / "fuzz_console.py")
-fuzz = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(fuzz)
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -128,7 +123,7 @@ class LiveDaemon:
     a background thread; requests are sent from the test's thread."""
 
     def __init__(self, camera_cls=None, link_cls=None, notifier=None, rate_hz=30.0):
-        self.daemon, self.config, self.camera, self.link = fuzz.build_daemon(rate_hz)
+        self.daemon, self.config, self.camera, self.link = testing.build_daemon(rate_hz)
         if camera_cls is not None:
             self.daemon.camera = self.camera = camera_cls(self.daemon.clock)
         if link_cls is not None:
@@ -220,7 +215,7 @@ def test_live_daemon_holds_its_rate_under_the_generated_mix(live):
     deadline = time.monotonic() + 6.0
     for _ in range(3):  # 3 rounds of 32 outstanding requests: 96 generated inputs
         for s in socks:
-            s.send_multipart(fuzz.generate(rng)[1])
+            s.send_multipart(testing.generate(rng)[1])
         for s in socks:
             assert s.poll(5000, zmq.POLLIN), "a request hung"
             reply = json.loads(s.recv())
@@ -237,7 +232,7 @@ def test_live_daemon_holds_its_rate_under_the_generated_mix(live):
 # -- failures inside the console, status publishing and sd_notify ------------------------------
 
 
-class BrokenHealthCamera(fuzz.StillCamera):
+class BrokenHealthCamera(testing.StillCamera):
     """A camera whose health() raises: the daemon's status cannot be made."""
 
     def health(self, now):
@@ -270,7 +265,7 @@ def test_a_notifier_that_cannot_send_is_counted_and_never_raises():
     assert n.status("lone surrogate \ud800 in a reason") is False and n.errors == 5
 
 
-class GarbledLink(fuzz.HoveringLink):
+class GarbledLink(testing.HoveringLink):
     """A vehicle that, once `garbled`, stops accepting commands and gives its reason with lone
     surrogates, as an undecodable mode name from the wire would."""
 
@@ -326,7 +321,7 @@ def test_daemon_with_garbled_status_text_keeps_ticking_and_notifying(tmp_path):
 @pytest.mark.parametrize("sig", STOP_SIGNALS, ids=lambda s: signal.Signals(s).name)
 def test_every_stop_signal_hovers_and_returns(sig):
     assert {signal.SIGHUP, signal.SIGQUIT, signal.SIGTERM} <= set(STOP_SIGNALS)
-    daemon, config, camera, link = fuzz.build_daemon(30.0)
+    daemon, config, camera, link = testing.build_daemon(30.0)
     console_config = config.console
 
     async def main():
@@ -350,7 +345,7 @@ def test_every_stop_signal_hovers_and_returns(sig):
 def test_the_startup_heap_is_frozen_out_of_the_collector_before_the_flight():
     import gc
 
-    daemon, config, camera, link = fuzz.build_daemon(30.0)
+    daemon, config, camera, link = testing.build_daemon(30.0)
     frozen = []
     daemon.on_tick = lambda r: frozen.append(gc.get_freeze_count())
 

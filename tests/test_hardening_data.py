@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 h5py = pytest.importorskip("h5py")
 
 from follower.cli import main  # noqa: E402
-from follower.learn.dataset import FIELDS, Dataset, DatasetError, write_dataset  # noqa: E402
+from follower.dataset import FIELDS, Dataset, DatasetError, write_dataset  # noqa: E402
 from follower.learn.toydata import toy_session, write_toy_dataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -232,6 +232,7 @@ REVIEWED = {
     "follower/learn/bags.py": "the list of test session names",
     "follower/learn/toydata.py": "the list of test session names",
     "follower/links/bebop/discovery.py": "the Bebop's discovery handshake: strings and integers",
+    "follower/testing.py": "the console fuzzer's requests, malformed on purpose (moved from bench/)",
 }
 
 
@@ -250,7 +251,7 @@ def test_every_json_writer_is_strict():
 
 
 def test_r2_files_are_strict_json_when_an_r2_does_not_exist(tmp_path):
-    from follower.experiments.r2 import Evaluation, write
+    from follower.learn.evaluation import Evaluation, write
 
     # R² is NaN for a label without variance; an RMSE is infinite for a policy that diverged.
     nan = {"ax": math.nan, "ay": 0.5, "vz": math.nan, "wz": -0.25}

@@ -213,7 +213,7 @@ def spinning_policies(tmp_path):
     """A policies folder whose a2 is the shipped manifest over a spinning M2 (its sha256 updated)."""
     import re
 
-    from follower.policy.manifest import sha256_file
+    from follower.files import sha256_file
 
     folder = tmp_path / "policies" / "a2"
     shutil.copytree(POLICIES / "a2", folder)

@@ -16,11 +16,12 @@ from follower.cli import main  # noqa: E402
 from follower.config import parse_config  # noqa: E402
 from follower.learn import export as E  # noqa: E402
 from follower.learn import train as T  # noqa: E402
-from follower.learn.dataset import Dataset  # noqa: E402
+from follower.dataset import Dataset  # noqa: E402
 from follower.learn.quantize import QuantizeError, quantize_policy  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
 from follower.policy.base import PolicyError  # noqa: E402
-from follower.policy.manifest import graph_precision, load_manifest, sha256_file  # noqa: E402
+from follower.files import sha256_file  # noqa: E402
+from follower.policy.manifest import graph_precision, load_manifest  # noqa: E402
 from follower.policy.registry import load_policies, load_policy  # noqa: E402
 
 

@@ -18,11 +18,10 @@ from follower.sim.state import (  # noqa: E402
     PersonLook,
     PersonState,
     Snapshot,
-    focal_length_px,
     head_centre,
-    project,
     relative_pose,
 )
+from follower.core.camera import focal_length_px, project  # noqa: E402
 
 LOOK = PersonLook(height=1.78, width=0.45, skin=(0.8, 0.6, 0.48), hair=(0.15, 0.1, 0.05),
                   shirt=(0.2, 0.4, 0.75), trousers=(0.2, 0.2, 0.25))

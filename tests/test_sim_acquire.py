@@ -20,10 +20,11 @@ render = pytest.importorskip("follower.sim.render")
 
 from follower.cli import main  # noqa: E402
 from follower.core.controller import control  # noqa: E402
-from follower.learn.dataset import FIELDS, Dataset, split  # noqa: E402
+from follower.dataset import FIELDS, Dataset, split  # noqa: E402
 from follower.sim.acquire import AcquireConfig, acquire, default_renderer, record_session, default_test_sessions  # noqa: E402
 from follower.sim.person import sample_look  # noqa: E402
-from follower.sim.state import CameraState, Lighting, PersonState, Snapshot, head_centre, project  # noqa: E402
+from follower.core.camera import project  # noqa: E402
+from follower.sim.state import CameraState, Lighting, PersonState, Snapshot, head_centre  # noqa: E402
 
 TINY = AcquireConfig(users=3, minutes=0.06, seed=11, test_sessions=1)  # 108 frames per session
 

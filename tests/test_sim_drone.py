@@ -7,7 +7,8 @@ import math
 import numpy as np
 
 from follower.core.types import Control
-from follower.sim.drone import G, Drone, DroneParams
+from follower.core.motion import GRAVITY as G
+from follower.sim.drone import Drone, DroneParams
 
 DT = 1.0 / 30.0
 QUIET = DroneParams(gust_std=0.0, yaw_noise=0.0, z_noise=0.0)

@@ -1,4 +1,4 @@
-"""The simulated ArduCopter and PX4 against what the real autopilots did (docs: MEASURED.md).
+"""The simulated ArduCopter and PX4 against what the real autopilots did (as their SITL builds behaved).
 
 The client side is raw pymavlink, independent of our adapter (follower.links.mavlink): its bytes go to
 the vehicle either in-process on a virtual clock (`Bench`: the autopilot's semantics, in seconds of

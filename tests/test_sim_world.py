@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from follower.sim.acquire import session_seed
-from follower.sim.state import head_centre, project
+from follower.core.camera import project
+from follower.sim.state import head_centre
 from follower.sim.world import ACQ_FENCE, LightingSchedule, World
 
 DT = 1.0 / 30.0

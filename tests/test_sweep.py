@@ -20,7 +20,7 @@ pytest.importorskip("torch")
 
 from follower.cli import main  # noqa: E402
 from follower.experiments import sweep as S  # noqa: E402
-from follower.learn.dataset import Dataset, split  # noqa: E402
+from follower.dataset import Dataset, split  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,7 +179,7 @@ def test_sweep_plot_draws_every_figure_from_the_results(reference, tmp_path):
 
 def test_the_aggressive_segment_is_where_the_file_marks_aggressive_activity(tmp_path):
     from follower.experiments.figures import aggressive_segment
-    from follower.learn.dataset import write_dataset
+    from follower.dataset import write_dataset
     from follower.learn.toydata import toy_session
     from follower.sim.person import AGGRESSIVE
 

@@ -11,8 +11,9 @@ torch = pytest.importorskip("torch")
 
 from follower.cli import main  # noqa: E402
 from follower.learn import train as T  # noqa: E402
-from follower.learn.dataset import Dataset, split  # noqa: E402
+from follower.dataset import Dataset, split  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
+from follower.files import sha256_file  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,7 @@ def test_photometric_changes_colours_not_geometry_and_repeats_with_the_seed():
 
 
 def test_the_standard_test_set_is_never_trained_on(tmp_path):
-    from follower.learn.dataset import TEST_SEED, write_dataset
+    from follower.dataset import TEST_SEED, write_dataset
     from follower.learn.toydata import toy_session
 
     def made_with(seed):
@@ -255,7 +256,7 @@ def test_a_checkpoint_from_before_a_config_key_existed_resumes(data, tmp_path):
 def test_several_files_train_as_one_on_the_first_ones_split(tmp_path):
     """The first file's split (its test session, the same held-out user as when it is trained on alone);
     the other file's non-test users added to training under "<stem>/<session>"; the run records each file."""
-    from follower.learn.dataset import CombinedDataset
+    from follower.dataset import CombinedDataset
     from follower.learn.export import export_policy
 
     a = write_toy_dataset(tmp_path / "primary.h5", sessions=4, frames=12, test=1, seed=0)
@@ -279,7 +280,7 @@ def test_several_files_train_as_one_on_the_first_ones_split(tmp_path):
     assert T.train(cfg, progress=False, echo=None).epochs == 1
     provenance = json.loads((tmp_path / "r" / "run.json").read_text())["provenance"]
     assert provenance["train_size"] == 2 * 12 + 2 * 10 and provenance["dataset"] == f"{a} + {b}"
-    assert provenance["dataset_files"] == {str(a): T.file_sha256(a), str(b): T.file_sha256(b)}
+    assert provenance["dataset_files"] == {str(a): sha256_file(a), str(b): sha256_file(b)}
     cfg.epochs_max = 2
     assert T.train(cfg, progress=False, echo=None).epochs == 2  # resumes
     manifest = export_policy("A1", {"m1": tmp_path / "r"}, tmp_path / "a1", metrics=False, echo=lambda line: None)
@@ -294,7 +295,7 @@ def test_several_files_train_as_one_on_the_first_ones_split(tmp_path):
 
 
 def test_several_files_refuse_the_same_people_twice_and_the_test_set(tmp_path):
-    from follower.learn.dataset import TEST_SEED, CombinedDataset, DatasetError, write_dataset
+    from follower.dataset import TEST_SEED, CombinedDataset, DatasetError, write_dataset
     from follower.learn.toydata import toy_session
 
     def made_with(seed, name):

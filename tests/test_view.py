@@ -18,7 +18,7 @@ from follower.core.mirror import mirror_averaged, mirror_images  # noqa: E402
 from follower.core.view import VIEW_FIELDS, LastSeenSide, mirror_view, toward_unseen_head  # noqa: E402
 from follower.learn import export as E  # noqa: E402
 from follower.learn import train as T  # noqa: E402
-from follower.learn.dataset import Dataset, DatasetError  # noqa: E402
+from follower.dataset import Dataset, DatasetError  # noqa: E402
 from follower.learn.from_onnx import load_from_policy  # noqa: E402
 from follower.learn.toydata import write_toy_dataset  # noqa: E402
 from follower.learn.view import ViewError, fit_view_head, mirror_labels, view_labels  # noqa: E402
@@ -213,7 +213,7 @@ def test_the_command_refuses_what_it_cannot_fit_on(policies, tmp_path, capsys):
     root, wide, a1, a1_view, _ = policies
     assert main(["view-head", str(a1_view), "--data", str(wide), "--out", str(tmp_path / "x")]) == 2
     assert "has a view head already" in capsys.readouterr().err
-    from follower.learn.dataset import write_dataset
+    from follower.dataset import write_dataset
     from follower.learn.toydata import toy_session
 
     test_set = write_dataset(tmp_path / "t.h5", [toy_session(f"s{i}", 8, i, wide=True) for i in range(2)],
@@ -243,7 +243,7 @@ def test_quantizing_keeps_both_final_dense_layers_float_and_the_head_working(pol
 
 
 def test_offline_evaluation_starts_each_user_with_a_fresh_memory(policies):
-    from follower.experiments.r2 import evaluate
+    from follower.learn.evaluation import evaluate
     from follower.learn import metrics as M
 
     root, wide, a1, a1_view, _ = policies

@@ -52,7 +52,7 @@ def _parse_test(value: str | None):
 
 def _import_bags(args) -> int:
     from follower.learn.bags import BagError, ImportOptions, import_bags
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
 
     try:
         options = ImportOptions(

@@ -110,8 +110,8 @@ def register(sub) -> None:
 
 
 def _r2(args) -> int:
-    from follower.experiments.r2 import evaluate, table, write
-    from follower.learn.dataset import DatasetError
+    from follower.learn.evaluation import evaluate, table, write
+    from follower.dataset import DatasetError
     from follower.policy.base import PolicyError
     from follower.policy.onnx import ModelError
 
@@ -149,7 +149,7 @@ def _closed_loop(args) -> int:
 
 def _sweep(args) -> int:
     from follower.experiments.sweep import PRESETS, SIZES, SweepConfig, SweepError, sweep, table_md
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.learn.export import ExportError
     from follower.learn.train import TrainError
 

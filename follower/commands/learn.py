@@ -114,7 +114,7 @@ def register(sub) -> None:
 
 def warn_unchecked(path) -> None:
     """A dataset written before checksums reads, but says once that corruption would go unseen."""
-    from follower.learn.dataset import Dataset
+    from follower.dataset import Dataset
 
     with Dataset(path) as ds:
         note = ds.integrity_note()
@@ -123,7 +123,7 @@ def warn_unchecked(path) -> None:
 
 
 def _train(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.learn.train import TrainConfig, TrainError, train
 
     try:
@@ -152,7 +152,7 @@ def _train(args) -> int:
 
 
 def _export(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.learn.export import ExportError, export_policy, runs_from_args
 
     try:
@@ -170,7 +170,7 @@ def _export(args) -> int:
 
 
 def _view_head(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.learn.view import ViewError, fit_view_head
 
     try:
@@ -186,7 +186,7 @@ def _view_head(args) -> int:
 
 
 def _remeasure(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.learn.export import ExportError, remeasure
 
     for folder in args.policy:
@@ -201,7 +201,7 @@ def _remeasure(args) -> int:
 def _quantize(args) -> int:
     import logging
 
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.learn.quantize import QuantizeError, quantize_policy
 
     logging.getLogger().setLevel(logging.ERROR)  # the quantizer warns per tensor about BatchNorm axes

@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from follower.commands.args import InputDir
+from follower.files import replacing
 
 VEHICLES = ("ardupilot", "px4", "bebop", "sim")
 USER = "follower"
@@ -103,12 +104,11 @@ def _install(args) -> int:
                 print(f"kept    {path} (already there; --force replaces it)")
                 continue
             path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_name(path.name + ".partial")
-            partial.write_text(text)
-            if real and path.suffix != ".service":  # the config may hold addresses: not for every user
-                shutil.chown(partial, "root", USER)
-                partial.chmod(0o640)
-            os.replace(partial, path)  # never half a config
+            with replacing(path) as partial:  # never half a config
+                partial.write_text(text)
+                if real and path.suffix != ".service":  # the config may hold addresses: not for every user
+                    shutil.chown(partial, "root", USER)
+                    partial.chmod(0o640)
             print(f"wrote   {path}")
     except (OSError, subprocess.CalledProcessError, LookupError) as exc:
         return _fail(f"station install: {exc}")

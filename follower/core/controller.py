@@ -20,8 +20,9 @@ Differences from the paper's text (section III), kept deliberately because the l
 from __future__ import annotations
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-# Defaults of the authors' code (DESIGN.md section 3).
+# Defaults of the authors' published code.
 DISTANCE = 1.5  # m, how far in front of the head to hover
 TAU = 0.5  # s, time constant to reach the desired velocity / heading
 ETA = 1.0  # s, time constant to reach the target point
@@ -29,6 +30,25 @@ DELAY = 0.0  # s, latency compensation (0 for labels)
 V_MAX = 1.5  # m/s, horizontal speed limit
 A_MAX = 1.0  # m/s^2, per-component horizontal acceleration limit
 W_MAX = 2.0  # rad/s, yaw-rate limit
+
+
+class ControllerParams(BaseModel):
+    """Parameters of controller C, used by A1 and for labels: a policy's manifest and the config file's
+    [controller] section both read them (strict, as the config: no numbers from strings, nothing infinite)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+    distance: float = Field(DISTANCE, ge=0.3, le=10.0, description="how far in front of the head to hover",
+                            json_schema_extra={"unit": "m"})
+    tau: float = Field(TAU, ge=0.01, le=10.0, description="time constant to reach the desired velocity / heading",
+                       json_schema_extra={"unit": "s"})
+    eta: float = Field(ETA, ge=0.01, le=10.0, description="time constant to reach the target point",
+                       json_schema_extra={"unit": "s"})
+    delay: float = Field(DELAY, ge=0.0, le=2.0, description="latency compensation", json_schema_extra={"unit": "s"})
+    v_max: float = Field(V_MAX, ge=0.01, le=10.0, description="horizontal speed limit", json_schema_extra={"unit": "m/s"})
+    a_max: float = Field(A_MAX, ge=0.01, le=10.0, description="per-component horizontal acceleration limit",
+                         json_schema_extra={"unit": "m/s^2"})
+    w_max: float = Field(W_MAX, ge=0.01, le=10.0, description="yaw-rate limit", json_schema_extra={"unit": "rad/s"})
 
 
 def control(

@@ -36,7 +36,8 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
-from follower.core.types import world_to_yaw, yaw_to_world
+from follower.core.motion import CONTROL_PERIOD
+from follower.core.types import HOVER, world_to_yaw, yaw_to_world
 
 # Box walls in metres: a few hundred metres either way, the floor and ceiling within 0..150 m (about
 # the legal ceiling of a small drone). Strict(False) on the pair only: TOML gives [lo, hi] as a list;
@@ -66,7 +67,7 @@ class Fence(BaseModel):
     a_max: float = Field(1.0, ge=0.05, le=10.0, description="per-component horizontal limit", json_schema_extra={"unit": "m/s^2"})
     a_brake: float = Field(0.8, ge=0.05, le=10.0, description="braking the stopping bound counts on (<= a_max)",
                            json_schema_extra={"unit": "m/s^2"})
-    dt: float = Field(1.0 / 30.0, ge=0.005, le=1.0, description="control period (one command is held this long)",
+    dt: float = Field(CONTROL_PERIOD, ge=0.005, le=1.0, description="control period (one command is held this long)",
                       json_schema_extra={"unit": "s"})
     eta_z: float = Field(1.0, ge=0.05, le=10.0, description="time constant to reach ceiling or floor",
                          json_schema_extra={"unit": "s"})
@@ -83,8 +84,6 @@ class Fence(BaseModel):
             raise ValueError(f"fence.a_brake ({self.a_brake}) must not exceed fence.a_max ({self.a_max})")
         return self
 
-
-HOVER = np.zeros(4)
 
 
 def _all_finite(*arrays) -> bool:
@@ -146,11 +145,11 @@ def clamp(u, position, velocity, yaw, fence: Fence | None = None) -> np.ndarray:
     fence = fence or Fence()
     u = np.asarray(u, dtype=np.float64).reshape(4)
     if not _all_finite(u, position, velocity, yaw):
-        return HOVER.copy()
+        return HOVER.as_array()
     position = np.asarray(position, dtype=np.float64).reshape(3)
     velocity = np.asarray(velocity, dtype=np.float64).reshape(-1)
     if outside_margin(position, fence):
-        return HOVER.copy()
+        return HOVER.as_array()
 
     a_world = yaw_to_world(u[:2], yaw)
     for i, (lo, hi) in enumerate((fence.x, fence.y)):

@@ -31,6 +31,7 @@ from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata,
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from follower.files import replacing
 from follower.daemon.topics import (ANNOTATIONS, FRAME, JPEG_QUALITY, SCHEMAS, TICK, TRANSITION, decode, encode_tick_messages,
                                     encode_transition, schema_bytes, topics)
 
@@ -292,45 +293,38 @@ def repair(path: str | Path, out: str | Path) -> Repaired:
     readers (mcap's make_reader, Foxglove's indexed loading) need the summary and footer this writes.
     `out` is written beside itself and renamed into place, so it is never half a file."""
     path, out = Path(path), Path(out)
-    partial = out.with_name(out.name + ".partial")
     complete, stopped, count, started = False, None, 0, False
-    with open(path, "rb") as f, open(partial, "wb") as g:
+    with replacing(out) as partial, open(path, "rb") as f, open(partial, "wb") as g:
         writer = Writer(g, compression=CompressionType.ZSTD)
         writer.start(profile="", library="follower (log repair)")
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
         records = StreamReader(f, validate_crcs=True, record_size_limit=256 * 2**20).records
-        try:
-            while True:
-                try:
-                    record = next(records)
-                except StopIteration:
-                    break
-                except Exception as exc:  # a torn last record, as FlightReader meets it
-                    if not started:  # not a log at all: never "repaired" into an empty one
-                        raise ValueError(f"not an MCAP file ({type(exc).__name__}: {exc})") from None
-                    stopped = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-                    break
-                started = True
-                if isinstance(record, Schema) and record.id not in schemas:
-                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                elif isinstance(record, Channel) and record.id not in channels:
-                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
-                                                                  schemas.get(record.schema_id, 0), dict(record.metadata))
-                elif isinstance(record, Message) and record.channel_id in channels:
-                    writer.add_message(channels[record.channel_id], log_time=record.log_time, data=record.data,
-                                       publish_time=record.publish_time, sequence=record.sequence)
-                    count += 1
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
-                elif isinstance(record, Footer):
-                    complete = True
-            writer.finish()
-        except BaseException:
-            g.close()
-            partial.unlink(missing_ok=True)
-            raise
-    os.replace(partial, out)
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            except Exception as exc:  # a torn last record, as FlightReader meets it
+                if not started:  # not a log at all: never "repaired" into an empty one
+                    raise ValueError(f"not an MCAP file ({type(exc).__name__}: {exc})") from None
+                stopped = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                break
+            started = True
+            if isinstance(record, Schema) and record.id not in schemas:
+                schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel) and record.id not in channels:
+                channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                              schemas.get(record.schema_id, 0), dict(record.metadata))
+            elif isinstance(record, Message) and record.channel_id in channels:
+                writer.add_message(channels[record.channel_id], log_time=record.log_time, data=record.data,
+                                   publish_time=record.publish_time, sequence=record.sequence)
+                count += 1
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, dict(record.metadata))
+            elif isinstance(record, Attachment):
+                writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+            elif isinstance(record, Footer):
+                complete = True
+        writer.finish()
     return Repaired(count, complete, stopped)

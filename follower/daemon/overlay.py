@@ -12,6 +12,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from follower.core.camera import project
+
 # RGB, 0..1
 GREEN, ORANGE, CYAN, YELLOW, WHITE = (0.31, 0.86, 0.31), (1.0, 0.63, 0.24), (0.0, 1.0, 1.0), (1.0, 1.0, 0.0), (1.0, 1.0, 1.0)
 ARROW_PX_PER_MS2 = 10.0  # arrow length per m/s^2 of commanded acceleration, in frame pixels
@@ -34,8 +36,6 @@ def _field(record: Any, name: str):
 
 def shapes(record: Any, frame_shape=(60, 108)) -> Shapes:
     """The overlay of a TickRecord (or its dict, as logged) over a frame of frame_shape (rows, columns)."""
-    from follower.sim.state import project
-
     height, width = frame_shape[:2]
     state, policy = str(_field(record, "state")), str(_field(record, "policy"))
     pose, command = _field(record, "pose"), _field(record, "command")

@@ -28,7 +28,8 @@ def git_commit(folder: Path) -> str | None:
 def flight_metadata(config_path: Path, config, argv: list[str]) -> dict[str, dict[str, str]]:
     """name -> record for FlightLog.add_metadata."""
     import follower
-    from follower.policy.manifest import MANIFEST, sha256_file
+    from follower.files import sha256_file
+    from follower.policy.manifest import MANIFEST
 
     package = {"version": follower.__version__, "python": platform.python_version(),
                "command": " ".join(["follower", *argv]), "executable": sys.executable}

@@ -16,6 +16,7 @@ import numpy as np
 
 from follower.config import parse_config
 from follower.core.jsonable import to_json
+from follower.core.motion import CONTROL_PERIOD
 from follower.daemon.clock import VirtualClock
 from follower.daemon.runtime import Daemon
 from follower.sim.devices import simulated_world
@@ -107,9 +108,9 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
                 bar.update()
                 if not progress:
                     heartbeat.beat(f"{bar.n} of {bar.total} flights ({name}, seed {seed})")
-            results[name] = summarise(tracks, 1.0 / 30.0)
+            results[name] = summarise(tracks, CONTROL_PERIOD)
             # Each seed draws another person: the spread over people, and who is hardest to follow.
-            per_seed = {str(seed): error_summary(tr.errors, 1.0 / 30.0) for seed, tr in zip(seeds, tracks)}
+            per_seed = {str(seed): error_summary(tr.errors, CONTROL_PERIOD) for seed, tr in zip(seeds, tracks)}
             results[name]["per_seed"] = per_seed
             flown = {k: v for k, v in per_seed.items() if v.get("seconds")}
             if flown:

@@ -197,7 +197,7 @@ def sweep_figures(results_dir, out, *, policies=None, test_data=None, seed: int 
                   n_frames: int = 4) -> list[Path]:
     """Every figure of the sweep in `results_dir` (see the module docstring), into `out`."""
     from follower.experiments.sweep import table_md
-    from follower.learn.dataset import Dataset, DatasetError
+    from follower.dataset import Dataset, DatasetError
     from follower.policy.base import PolicyError
     from follower.policy.registry import load_policy
 

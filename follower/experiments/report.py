@@ -15,7 +15,8 @@ import shutil
 from pathlib import Path
 
 from follower.experiments import COMMAND_FILE
-from follower.experiments.r2 import PAPER_R2
+from follower.files import write_text_atomic
+from follower.learn.evaluation import PAPER_R2
 
 # (section title, the folder's tables, its figures, what the paper reports for it)
 SECTIONS = {
@@ -97,7 +98,4 @@ def report(folders: dict[str, str | Path], out: str | Path, notes: str | Path | 
         parts += [Path(notes).read_text().strip(), ""]
     parts += [section(kind, folders[kind], images, out) for kind in SECTIONS if kind in folders]
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    tmp.write_text("\n".join(parts).rstrip() + "\n")
-    tmp.replace(out)
-    return out
+    return write_text_atomic(out, "\n".join(parts).rstrip() + "\n")

@@ -4,7 +4,7 @@ For each size T and replica r the three models train on the same T frames: the s
 follower.learn.train.subsample from the training split with the run's seed, and the seed is a function
 of (sweep seed, T, r) only, so it is the same for M1, M2 and M3 and differs across replicas. The
 replica's three models are then exported (follower.learn.export) and evaluated with
-follower.experiments.r2.evaluate, i.e. through ONNX Runtime exactly as the daemon runs them: export
+follower.learn.evaluation.evaluate, i.e. through ONNX Runtime exactly as the daemon runs them: export
 costs about a second a model, the evaluation passes over the test frames dominate and cost the same
 in PyTorch float32 (docs/experiments.md, "Sweep: timings").
 
@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from follower.core.jsonable import to_json
+from follower.files import write_text_atomic
 
 MODELS = ("m1", "m2", "m3")
 APPROACHES = {"A1": ("m1",), "A2": ("m2",), "A3": ("m1", "m3")}
@@ -119,7 +120,7 @@ def train_config(cfg: SweepConfig, size: int, replica: int, model: str):
 
 def training_subset(tc) -> list[tuple[str, np.ndarray]]:
     """The training frames `follower.learn.train.train` uses for config `tc` (the same two calls)."""
-    from follower.learn.dataset import Dataset, split
+    from follower.dataset import Dataset, split
     from follower.learn.train import subsample
 
     with Dataset(tc.data) as ds:
@@ -139,9 +140,7 @@ def runs(cfg: SweepConfig) -> list[tuple[int, int]]:
 
 
 def _write_json(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(to_json(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, to_json(obj, indent=2) + "\n")
 
 
 # --- the two task functions (a Ray task each, or plain calls) --------------------------------------
@@ -168,7 +167,7 @@ def train_task(tc) -> dict:
 
 def eval_task(cfg: SweepConfig, size: int, replica: int, *trained: dict) -> dict:
     """Export the replica's A1, A2, A3 and evaluate them on the test file; writes result.json."""
-    from follower.experiments.r2 import evaluate
+    from follower.learn.evaluation import evaluate
     from follower.learn.export import export_policy
 
     folder = replica_dir(cfg, size, replica)
@@ -233,7 +232,7 @@ def _check(cfg: SweepConfig) -> None:
     for p in (cfg.data, cfg.test_data):
         if not Path(p).is_file():
             raise SweepError(f"{p}: no such file")
-    from follower.learn.dataset import TEST_SEED, Dataset, is_standard_test_set, split
+    from follower.dataset import TEST_SEED, Dataset, is_standard_test_set, split
 
     with Dataset(cfg.data) as ds:  # refuse what training would refuse now, not hours into the sweep
         if is_standard_test_set(ds.attrs):

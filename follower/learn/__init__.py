@@ -1,5 +1,5 @@
 """Datasets, models, training and ONNX export.
 
-Only `dataset` and `bags` are importable without the training extras; the modules that need torch
-import it themselves.
+The dataset schema is follower.dataset (sim writes it too). Only `bags` is importable without the
+training extras; the modules that need torch import it themselves.
 """

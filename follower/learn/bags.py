@@ -1,4 +1,4 @@
-"""Import the authors' ROS 1 bags into the project's dataset schema (follower.learn.dataset).
+"""Import the authors' ROS 1 bags into the project's dataset schema (follower.dataset).
 
 One bag is one recording session (one user). Every camera frame is one sample; each other topic is
 matched to it by the nearest *record* time (the time the bag recorder received the message, as the
@@ -12,7 +12,7 @@ Topics (see docs/import-bags.md for the assumptions behind each):
     /bebop/mocap_odom            nav_msgs/Odometry             drone velocity from motion capture
     /bebop/odom                  nav_msgs/Odometry             optical-flow odometry, about 5 Hz, yaw frame
 
-Conventions (DESIGN.md section 3): the head pose is expressed in the drone's yaw-only frame,
+Conventions (those of follower.sim.state and the labels): the head pose is expressed in the drone's yaw-only frame,
 x forward, y left, z up:
 
     (x, y)  = R(-yaw_drone) (p_head - p_drone)_xy
@@ -37,7 +37,7 @@ import numpy as np
 
 from follower.core.controller import control
 from follower.core.types import IMAGE_SHAPE, world_to_yaw, wrap_angle
-from follower.learn.dataset import DatasetError, Session, write_dataset
+from follower.dataset import DatasetError, Session, write_dataset
 from follower.video.preprocess import RESIZE, preprocess
 
 IMPORTER_VERSION = "1"
@@ -346,26 +346,16 @@ def session_number(name: str) -> int | None:
     return int(runs[0]) if len(runs) == 1 else None
 
 
-def read_bag(path: str | Path, options: ImportOptions = ImportOptions(), *, progress: bool = False,
-             name: str | None = None) -> tuple[Session, BagSummary]:
-    """Convert one bag into one Session (in memory) and a summary of what was dropped."""
-    path = Path(path)
-    name = name or session_name(path)
-    streams = _read(path, options, progress)
-
-    t_img = np.asarray(streams["image"].t, dtype=np.int64)
-    images = streams["image"].rows
-    corrupt = streams["image"].corrupt
-    order = np.argsort(t_img, kind="stable")
-    t_img = t_img[order]
-    n = len(t_img)
-    t0 = int(t_img[0])
-
-    keep = np.ones(n, dtype=bool)
+def _match_to_images(streams: dict, t_img: np.ndarray, order: np.ndarray, options: ImportOptions):
+    """Each other stream's row for every image, by time: (keep, dropped, max_gap, matched). An image is
+    kept while it decoded and every stream has a row within its allowed gap; dropped counts each
+    reason once per image (the first that applies), max_gap is per topic in seconds."""
+    keep = np.ones(len(t_img), dtype=bool)
     dropped: dict[str, int] = {}
-    max_gap: dict[str, float] = {}
+    max_gap: dict[str, np.ndarray] = {}
     matched: dict[str, np.ndarray] = {}
 
+    corrupt = streams["image"].corrupt
     bad_image = np.array([int(i) in corrupt for i in order], dtype=bool)
     dropped["corrupt_image"] = int(bad_image.sum())
     keep &= ~bad_image
@@ -384,7 +374,24 @@ def read_bag(path: str | Path, options: ImportOptions = ImportOptions(), *, prog
         keep &= ~far
         matched[role] = rows[index]
         max_gap[topic] = gap
+    return keep, dropped, max_gap, matched
 
+
+def read_bag(path: str | Path, options: ImportOptions = ImportOptions(), *, progress: bool = False,
+             name: str | None = None) -> tuple[Session, BagSummary]:
+    """Convert one bag into one Session (in memory) and a summary of what was dropped."""
+    path = Path(path)
+    name = name or session_name(path)
+    streams = _read(path, options, progress)
+
+    t_img = np.asarray(streams["image"].t, dtype=np.int64)
+    images = streams["image"].rows
+    order = np.argsort(t_img, kind="stable")
+    t_img = t_img[order]
+    n = len(t_img)
+    t0 = int(t_img[0])
+
+    keep, dropped, max_gap, matched = _match_to_images(streams, t_img, order, options)
     head, drone, mocap, odom = (matched[r] for r in ("head", "drone", "mocap", "odom"))
     yaw_drone = quaternion_yaw(drone[:, 3:7])
     yaw_head = quaternion_yaw(head[:, 3:7]) + options.head_yaw_offset

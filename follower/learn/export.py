@@ -1,6 +1,6 @@
 """Trained runs -> a policy folder: ONNX files, policy.toml, and a model card (README.md).
 
-    A1 = C(M1(image), odometry)   folder: m1.onnx, [controller] = follower.config.ControllerParams()
+    A1 = C(M1(image), odometry)   folder: m1.onnx, [controller] = follower.core.controller.ControllerParams()
     A2 = M2(image, odometry)      folder: m2.onnx
     A3 = M3(M1(image), odometry)  folder: m1.onnx, m3.onnx
 
@@ -9,7 +9,7 @@ follower.learn.models), opset 18, a dynamic batch dimension "N", and its weights
 TorchScript exporter, falling back to the dynamo exporter with external_data=False). Export
 then checks ONNX Runtime against PyTorch (float32, eval mode) on real frames of the dataset, prints the
 largest absolute difference and fails above 1e-4; and, unless told not to, evaluates the exported folder
-on the dataset's test sessions exactly as the daemon would run it (follower.experiments.r2: R² and RMSE
+on the dataset's test sessions exactly as the daemon would run it (follower.learn.evaluation: R² and RMSE
 per control variable, M1's pose R², and the mean predictor) for the manifest's [metrics] and the card. The folder is written atomically
 (built beside it, then renamed into place) and read back with follower.policy.manifest.load_manifest.
 """
@@ -26,11 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from follower.config import ControllerParams
+from follower.core.controller import ControllerParams
 from follower.core.types import CONTROL_FIELDS
 from follower.learn import models
-from follower.learn.dataset import Dataset
-from follower.learn.train import INPUTS, TARGET, file_sha256, git_commit, load_arrays, load_trained
+from follower.dataset import Dataset
+from follower.files import sha256_file
+from follower.learn.train import INPUTS, TARGET, git_commit, load_arrays, load_trained
 from follower.policy.manifest import (
     ROLE_IO,
     ROLES,
@@ -43,11 +44,10 @@ from follower.policy.manifest import (
     TrainingProvenance,
     load_manifest,
     parse_manifest,
-    sha256_file,
     write_manifest,
 )
 from follower.policy.base import PolicyError
-from follower.experiments.r2 import PAPER_R2
+from follower.learn.evaluation import PAPER_R2
 from follower.video.preprocess import RESIZE
 
 OPSET = 18
@@ -219,7 +219,7 @@ def _sample_frames(ds: Dataset, n: int) -> dict[str, torch.Tensor]:
 def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None, split_name: str = "test") -> Metrics:
     """Test metrics of the policy in `folder`, loaded and run as the daemon runs it (follower
     experiments r2 does the same evaluation), with the spread over the sessions (users)."""
-    from follower.experiments.r2 import evaluate
+    from follower.learn.evaluation import evaluate
 
     ev = evaluate(data, [folder], split_name=split_name, max_frames=eval_max, progress=False)
 
@@ -300,7 +300,7 @@ def export_policy(
     if data is None and not datasets:
         raise ExportError("no dataset known for the parity check: give --data")
     data = Path(data) if data is not None else datasets[0]
-    data_sha = file_sha256(data)
+    data_sha = sha256_file(data)
     for role, (_, record) in trained.items():
         if data_sha not in files(record).values():
             echo(f"note: {role} was trained on {record['provenance']['dataset']} "
@@ -433,6 +433,14 @@ def model_card(m: Manifest) -> str:
                   "one batch; the control is the mean of the two (the mirrored control's ay and wz negated). Not the "
                   "paper's: one more M2 run a tick, for commands that err less on unseen people. The metrics below "
                   "include it.", ""]
+    for section in (_card_view, _card_metrics, _card_quantization_and_provenance, _card_training):
+        lines += section(m)
+    return "\n".join(lines)
+
+
+def _card_view(m: Manifest) -> list[str]:
+    """The view head, if the M1 has one."""
+    lines: list[str] = []
     if m.view is not None:
         v = m.view
         val = (f" On {v.val_users} held-out users ({v.val_frames} frames, {v.val_out_of_view:.1%} of them out of view) "
@@ -451,6 +459,12 @@ def model_card(m: Manifest) -> str:
                   f"clearly (in-view probability at least {v.seen_confidence:g}, |bearing| at least "
                   f"{v.seen_bearing_deg:g} degrees), and C's forward acceleration with {v.ax_scale:g} times itself "
                   "(follower.core.view; not the paper's)." + val, ""]
+    return lines
+
+
+def _card_metrics(m: Manifest) -> list[str]:
+    """Controller C's parameters (A1) and the test metrics."""
+    lines: list[str] = []
     if m.controller is not None:
         c = m.controller
         lines += ["## Controller C", "", ", ".join(f"{k} = {v}" for k, v in c.model_dump().items()), ""]
@@ -471,6 +485,12 @@ def model_card(m: Manifest) -> str:
             if mt.pose_r2_worst:
                 lines += ["", "worst user: " + ", ".join(f"{k} {_fmt(v)}" for k, v in mt.pose_r2_worst.items())]
         lines.append("")
+    return lines
+
+
+def _card_quantization_and_provenance(m: Manifest) -> list[str]:
+    """How an int8 policy was made, and where the policy came from."""
+    lines: list[str] = []
     if m.quantization is not None:  # an int8 policy (follower.learn.quantize)
         q, c = m.quantization, m.quantization.calibration
         lines += ["## Quantization", "",
@@ -493,6 +513,12 @@ def model_card(m: Manifest) -> str:
                 f"(best {t.best_epoch}, restored; stopped by {t.stop_reason}), {t.training_seconds:.0f} s of training "
                 f"({t.precision}), commit `{t.commit}`, {t.date}")
         lines.append("")
+    return lines
+
+
+def _card_training(m: Manifest) -> list[str]:
+    """How the models were trained: the paper's recipe and what differs from it."""
+    lines: list[str] = []
     training = m.provenance.training.values() if m.provenance is not None else []
     extra = ""
     if any(t.augment == "photometric" for t in training):
@@ -520,4 +546,4 @@ def model_card(m: Manifest) -> str:
               "Summed per-output MAE, Adam 1e-3, batch 64, LR x0.316 after 5 epochs without improvement, early "
               "stopping after 10, at most 200 epochs, horizontal flip p=0.5 (negating y, theta, vy, ay, wz), L2 1e-4 "
               "on convolution kernels; the best validation epoch is restored." + extra + " See docs/learning.md.", ""]
-    return "\n".join(lines)
+    return lines

@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from follower.core.types import wrap_angle
-from follower.learn.dataset import Dataset
-from follower.learn.train import INPUTS, TARGET, file_sha256
+from follower.dataset import Dataset
+from follower.files import sha256_file
+from follower.learn.train import INPUTS, TARGET
 from follower.policy.base import PolicyError
-from follower.policy.manifest import Calibration, Quantization, load_manifest, parse_manifest, sha256_file, write_manifest
+from follower.policy.manifest import Calibration, Quantization, load_manifest, parse_manifest, write_manifest
 from follower.policy.onnx import session
 
 QUANTIZED_ROLES = ("m1", "m2")  # the CNNs; M3 stays fp32
@@ -194,7 +195,7 @@ def quantize_policy(src: str | Path, out: str | Path, *, calibration: str | Path
         now = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
         quant = Quantization(
             source=str(src), source_sha256={r: manifest.models[r].sha256 for r in roles}, date=now,
-            calibration=Calibration(dataset=str(calibration), dataset_sha256=file_sha256(calibration),
+            calibration=Calibration(dataset=str(calibration), dataset_sha256=sha256_file(calibration),
                                     frames=len(arrays["image"]), sessions=sessions, method=chosen,
                                     percentile=PERCENTILE if chosen == "percentile" else None,
                                     check_frames=len(check["image"]), rms_difference=round(tried[chosen][0], 4)),

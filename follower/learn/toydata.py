@@ -4,7 +4,7 @@ Each frame shows one disc on a plain background: its column follows the head's b
 height z, its radius 1/x, and a bar beside it the head's yaw theta; so a network can learn the pose from
 the image in a few epochs, and the flip augmentation stays consistent (mirroring the image mirrors y and
 theta). Odometry is the true velocity plus noise; labels come from controller C, as in the real generator.
-Written with the real schema (follower.learn.dataset.write_dataset).
+Written with the real schema (follower.dataset.write_dataset).
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ import numpy as np
 
 from follower.core import controller
 from follower.core.types import IMAGE_SHAPE
-from follower.learn.dataset import Session, write_dataset
+from follower.core.motion import RATE_HZ
+from follower.dataset import Session, write_dataset
 
 
 def toy_session(name: str, n: int, seed: int, *, wide: bool = False) -> Session:
@@ -49,7 +50,7 @@ def toy_session(name: str, n: int, seed: int, *, wide: bool = False) -> Session:
         cv2.line(frame, (cx, cy + r + 2), (cx - dx, cy + r + 2), (40, 200, 40), 2)
         image[i] = frame
     image = np.clip(image.astype(np.int16) + rng.integers(-6, 7, image.shape), 0, 255).astype(np.uint8)
-    t = np.arange(n, dtype=np.float64) / 30.0
+    t = np.arange(n, dtype=np.float64) / RATE_HZ
     return Session(name, image, pose, odom, velocity, control, t, attrs={"generator": "toydata", "seed": seed})
 
 

@@ -38,7 +38,6 @@ import dataclasses
 import datetime as _dt
 import hashlib
 import math
-import os
 import subprocess
 import time
 from dataclasses import dataclass
@@ -48,11 +47,12 @@ import numpy as np
 import torch
 
 from follower.core.jsonable import to_json
+from follower.files import replacing, sha256_file, write_text_atomic
 from follower.core.mirror import FLIPPED_COLUMNS
 from follower.learn import models
 from follower.learn.control_loss import ERRORS as CONTROL_ERRORS
 from follower.learn.control_loss import ControlLoss, make_control_loss
-from follower.learn.dataset import (FIELDS, TEST_SEED, CombinedDataset, Dataset, DatasetError, Index,
+from follower.dataset import (FIELDS, TEST_SEED, CombinedDataset, Dataset, DatasetError, Index,
                                     is_standard_test_set, split)
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
@@ -366,25 +366,17 @@ def predict(model, kind: str, arrays: dict[str, torch.Tensor], precision: str = 
 
 
 def open_data(data: str | list[str]) -> Dataset | CombinedDataset:
-    """The training data: one file, or several read as one (follower.learn.dataset.CombinedDataset)."""
+    """The training data: one file, or several read as one (follower.dataset.CombinedDataset)."""
     return Dataset(data) if isinstance(data, str) else CombinedDataset(data)
 
 
 def data_digests(files: list[str]) -> tuple[str, dict[str, str]]:
     """The data's sha256 (a file's own; for several files, the sha256 of theirs, one a line, in order)
     and each file's."""
-    each = {f: file_sha256(f) for f in files}
+    each = {f: sha256_file(f) for f in files}
     if len(files) == 1:
         return each[files[0]], each
     return hashlib.sha256("\n".join(each.values()).encode()).hexdigest(), each
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def git_commit() -> str:
@@ -402,15 +394,12 @@ def _now() -> str:
 
 
 def _save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with replacing(path) as partial:
+        torch.save(obj, partial)
 
 
 def _write_json(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(to_json(obj, indent=2) + "\n")  # strict: a NaN loss is null
-    os.replace(tmp, path)
+    write_text_atomic(path, to_json(obj, indent=2) + "\n")  # strict: a NaN loss is null
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam:
@@ -451,10 +440,44 @@ class _Log:
             self.echo(msg)
 
 
+@dataclass
+class TrainState:
+    """A run's progress: checkpoint.pt holds it (as a dict of these fields) after every epoch, so that
+    a stopped run resumes where it was. Older checkpoints may lack the fields that came later."""
+
+    identity: dict  # TrainConfig.identity(): a resumed run must be the same run
+    config: dict
+    dataset_sha256: str
+    dataset_files: dict | None = None  # file -> sha256
+    pose_from_sha256: str | None = None
+    init_sha256: str | None = None
+    started: str = ""
+    epoch: int = 0  # epochs completed
+    best_val: float = math.inf
+    best_epoch: int = 0
+    since_best: int = 0
+    best_state: dict | None = None  # the best epoch's weights
+    history: list = dataclasses.field(default_factory=list)  # one dict per epoch
+    train_seconds: float = 0.0
+    stopped_early: bool = False
+    # What the next epoch continues from (None before the first one ends).
+    model: dict | None = None
+    optimizer: dict | None = None
+    scheduler: dict | None = None
+    numpy_rng: dict | None = None
+    torch_rng: torch.Tensor | None = None
+
+    def to_checkpoint(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # no deep copy of the weights
+
+    @classmethod
+    def from_checkpoint(cls, data: dict) -> "TrainState":
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
 def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult:
     """Train (or resume) the run in `cfg.out`; returns when it stops. See the module docstring."""
-    from tqdm import tqdm
-
     kind = cfg.model
     if kind not in models.MODELS:
         raise TrainError(f"unknown model {kind!r}: expected m1, m2 or m3")
@@ -467,20 +490,98 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         torch.set_num_threads(cfg.threads)
 
     ckpt_path = out / CHECKPOINT
-    state = None
-    if ckpt_path.exists():
-        try:
-            state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # a torn or foreign file
-            raise TrainError(f"{ckpt_path}: cannot read the checkpoint ({exc}); remove it to start over") from None
-        # A key added to the config since the checkpoint was written had its default then.
-        defaults = TrainConfig(model=kind, data=cfg.data, out=cfg.out).identity()
-        stored = {**{k: v for k, v in defaults.items() if k not in state["identity"]}, **state["identity"]}
-        if stored != cfg.identity():
-            diff = {k: (stored.get(k), v) for k, v in cfg.identity().items() if stored.get(k) != v}
-            raise TrainError(f"{out} holds a different run (checkpoint vs now: {diff}); use another --out")
+    state = _read_checkpoint(cfg, ckpt_path)
+    train_arrays, val_arrays, load_s = _load_run_data(cfg)
+    pose_source = None
+    if cfg.pose_from:
+        pose_source = estimated_poses(cfg.pose_from, [train_arrays, val_arrays], log)
+    n_train, n_val = len(train_arrays[TARGET[kind]]), len(val_arrays[TARGET[kind]])
+    control = make_control_loss(cfg.control_loss, cfg.control_error, train_arrays["control"]) if cfg.control_loss else None
 
-    # Data: the paper's split, then the training subsample; everything in memory.
+    model, init_sha256 = _build_model(cfg, train_arrays, fresh=state is None)
+    opt = make_optimizer(model, cfg)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience)
+
+    if state is None:
+        rng = np.random.default_rng([cfg.seed, 2])
+        digest, files = data_digests(cfg.data_files)
+        state = TrainState(identity=cfg.identity(), config=dataclasses.asdict(cfg), dataset_sha256=digest,
+                           dataset_files=files, pose_from_sha256=pose_source["sha256"] if pose_source else None,
+                           init_sha256=init_sha256, started=_now())
+        log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {' + '.join(cfg.data_files)}, "
+            f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s"
+            + (f", pose head {cfg.pose_head}" if kind == "m1" else "")
+            + (f", control loss x{cfg.control_loss:g} ({cfg.control_error})" if cfg.control_loss else "") + (f", weights from {cfg.init}" if cfg.init else ""))
+    else:
+        rng = _resume(cfg, state, pose_source, model, opt, sched)
+        log(f"resume {kind} after epoch {state.epoch} (best {state.best_val:.4f} at epoch {state.best_epoch}, "
+            f"{state.train_seconds:.0f} s trained)")
+
+    budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
+    last_epoch_s = state.history[-1]["seconds"] if state.history else 0.0
+    stop_reason = "early_stopping" if state.stopped_early else None
+
+    while stop_reason is None:
+        if state.epoch >= cfg.epochs_max:
+            stop_reason = "epochs_max"
+            break
+        if budget_s is not None and state.train_seconds + last_epoch_s > budget_s:
+            stop_reason = "time_budget"
+            break
+        epoch = state.epoch + 1
+        e0 = time.perf_counter()
+        lr = opt.param_groups[0]["lr"]
+        train_loss, ips = _epoch(cfg, model, opt, train_arrays, control, rng, state, progress)
+        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch, control)
+        sched.step(val_loss)
+        seconds = time.perf_counter() - e0
+        improved = val_loss < state.best_val
+        if improved:
+            state.best_val, state.best_epoch, state.since_best = val_loss, epoch, 0
+            state.best_state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+        else:
+            state.since_best += 1
+        state.history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
+                              "images_per_s": ips, "seconds": seconds})
+        state.epoch = epoch
+        state.train_seconds += seconds
+        last_epoch_s = seconds
+        if state.since_best >= cfg.stop_patience:
+            state.stopped_early = True
+            stop_reason = "early_stopping"
+        state.model, state.optimizer, state.scheduler = model.state_dict(), opt.state_dict(), sched.state_dict()
+        state.numpy_rng, state.torch_rng = rng.bit_generator.state, torch.get_rng_state()
+        _save_atomic(state.to_checkpoint(), ckpt_path)
+        _write_json(state.history, out / "history.json")
+        log(f"epoch {epoch:3d}  train {train_loss:.4f}  val {val_loss:.4f}{' *' if improved else '  '}  lr {lr:.2e}  "
+            f"{ips:.0f} images/s  {seconds:.1f} s")
+
+    if state.best_state is None:
+        raise TrainError(f"{out}: no epoch completed (time budget too small?)")
+    return _finish(cfg, state, stop_reason, n_train, n_val, log)
+
+
+def _read_checkpoint(cfg: TrainConfig, ckpt_path: Path) -> TrainState | None:
+    """The run's state to resume, None to start; a TrainError if the folder holds another run."""
+    if not ckpt_path.exists():
+        return None
+    try:
+        data = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a torn or foreign file
+        raise TrainError(f"{ckpt_path}: cannot read the checkpoint ({exc}); remove it to start over") from None
+    # A key added to the config since the checkpoint was written had its default then.
+    defaults = TrainConfig(model=cfg.model, data=cfg.data, out=cfg.out).identity()
+    stored = {**{k: v for k, v in defaults.items() if k not in data["identity"]}, **data["identity"]}
+    if stored != cfg.identity():
+        diff = {k: (stored.get(k), v) for k, v in cfg.identity().items() if stored.get(k) != v}
+        raise TrainError(f"{Path(cfg.out)} holds a different run (checkpoint vs now: {diff}); use another --out")
+    return TrainState.from_checkpoint(data)
+
+
+def _load_run_data(cfg: TrainConfig):
+    """(training arrays, validation arrays, seconds to load): the paper's split, then the training
+    subsample; everything in memory."""
+    kind = cfg.model
     with open_data(cfg.data) as ds:
         if is_standard_test_set(ds.attrs):
             raise TrainError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
@@ -492,18 +593,18 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         keys = tuple(dict.fromkeys(keys))
         t0 = time.perf_counter()
         train_arrays, val_arrays = load_many(ds, [train_index, sp.val], keys)
-        load_s = time.perf_counter() - t0
-    pose_source = None
-    if cfg.pose_from:
-        pose_source = estimated_poses(cfg.pose_from, [train_arrays, val_arrays], log)
-    n_train, n_val = len(train_arrays[TARGET[kind]]), len(val_arrays[TARGET[kind]])
-    control = make_control_loss(cfg.control_loss, cfg.control_error, train_arrays["control"]) if cfg.control_loss else None
+        return train_arrays, val_arrays, time.perf_counter() - t0
 
-    if state is None:
+
+def _build_model(cfg: TrainConfig, train_arrays: dict, *, fresh: bool):
+    """(model, sha256 of the warm start's ONNX file or None). A fresh run seeds the initial weights
+    and takes --init's; a resumed one gets its weights from the checkpoint."""
+    kind = cfg.model
+    if fresh:
         torch.manual_seed(cfg.seed)  # the initial weights follow the seed
     model = models.build(kind, cfg.pose_head)
     init_sha256 = None  # of the policy's ONNX file, when the warm start is a policy folder (it may be replaced)
-    if state is None and cfg.init:
+    if fresh and cfg.init:
         warm, record = load_trained(cfg.init, role=kind)
         init_sha256 = record.get("sha256")
         if record["kind"] != kind:
@@ -516,128 +617,73 @@ def train(cfg: TrainConfig, *, progress: bool = True, echo=print) -> TrainResult
         model.load_state_dict(warm.state_dict())
     if cfg.channels_last and kind != "m3":
         model = model.to(memory_format=torch.channels_last)
-    opt = make_optimizer(model, cfg)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience)
-
-    if state is None:
-        rng = np.random.default_rng([cfg.seed, 2])
-        digest, files = data_digests(cfg.data_files)
-        state = {
-            "identity": cfg.identity(),
-            "config": dataclasses.asdict(cfg),
-            "epoch": 0,
-            "best_val": math.inf,
-            "best_epoch": 0,
-            "since_best": 0,
-            "best_state": None,
-            "history": [],
-            "train_seconds": 0.0,
-            "stopped_early": False,
-            "dataset_sha256": digest,
-            "dataset_files": files,
-            "pose_from_sha256": pose_source["sha256"] if pose_source else None,
-            "init_sha256": init_sha256,
-            "started": _now(),
-        }
-        log(f"start {kind}: {n_train} training frames, {n_val} validation ({cfg.val_mode}), data {' + '.join(cfg.data_files)}, "
-            f"seed {cfg.seed}, {cfg.precision}{' channels-last' if cfg.channels_last else ''}, loaded in {load_s:.1f} s"
-            + (f", pose head {cfg.pose_head}" if kind == "m1" else "")
-            + (f", control loss x{cfg.control_loss:g} ({cfg.control_error})" if cfg.control_loss else "") + (f", weights from {cfg.init}" if cfg.init else ""))
-    else:
-        digest, _ = data_digests(cfg.data_files)
-        if digest != state["dataset_sha256"]:
-            raise TrainError(f"{' + '.join(cfg.data_files)} changed since the run in {out} started (sha256 {digest[:12]}, was "
-                             f"{state['dataset_sha256'][:12]}); use another --out")
-        if pose_source and state.get("pose_from_sha256") != pose_source["sha256"]:
-            raise TrainError(f"{cfg.pose_from}'s M1 changed since the run in {out} started (sha256 "
-                             f"{pose_source['sha256'][:12]}); use another --out")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        rng = np.random.default_rng()
-        rng.bit_generator.state = state["numpy_rng"]
-        torch.set_rng_state(state["torch_rng"])
-        log(f"resume {kind} after epoch {state['epoch']} (best {state['best_val']:.4f} at epoch {state['best_epoch']}, "
-            f"{state['train_seconds']:.0f} s trained)")
-
-    budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
-    last_epoch_s = state["history"][-1]["seconds"] if state["history"] else 0.0
-    stop_reason = "early_stopping" if state["stopped_early"] else None
-
-    while stop_reason is None:
-        if state["epoch"] >= cfg.epochs_max:
-            stop_reason = "epochs_max"
-            break
-        if budget_s is not None and state["train_seconds"] + last_epoch_s > budget_s:
-            stop_reason = "time_budget"
-            break
-        epoch = state["epoch"] + 1
-        e0 = time.perf_counter()
-        model.train()
-        perm = torch.from_numpy(rng.permutation(n_train))
-        steps = math.ceil(n_train / cfg.batch_size)
-        lr = opt.param_groups[0]["lr"]
-        prev_val = state["history"][-1]["val_loss"] if state["history"] else float("nan")
-        bar = tqdm(total=steps, desc=f"{kind} epoch {epoch}", unit="batch", disable=not progress, leave=False,
-                   dynamic_ncols=True)
-        loss_sum, seen, step_time = 0.0, 0, 0.0
-        for b in range(steps):
-            idx = perm[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-            s0 = time.perf_counter()
-            batch = {k: v[idx] for k, v in train_arrays.items()}
-            mask = torch.from_numpy(rng.random(len(idx)) < cfg.flip_p)
-            batch = flip(batch, mask)
-            if cfg.augment == "photometric" and "image" in batch:
-                batch["image"] = photometric(batch["image"], rng)
-            with autocast(cfg.precision):
-                loss = sample_losses(model, kind, batch, control).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step_time += time.perf_counter() - s0
-            loss_sum += float(loss.detach()) * len(idx)
-            seen += len(idx)
-            bar.update(1)
-            bar.set_postfix(train=f"{loss_sum / seen:.4f}", val=f"{prev_val:.4f}", lr=f"{lr:.2e}",
-                            ips=f"{seen / max(step_time, 1e-9):.0f}", refresh=False)
-        bar.close()
-        train_loss = loss_sum / max(seen, 1)
-        val_loss = evaluate(model, kind, val_arrays, cfg.precision, cfg.eval_batch, control)
-        sched.step(val_loss)
-        seconds = time.perf_counter() - e0
-        improved = val_loss < state["best_val"]
-        if improved:
-            state["best_val"], state["best_epoch"], state["since_best"] = val_loss, epoch, 0
-            state["best_state"] = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
-        else:
-            state["since_best"] += 1
-        ips = seen / max(step_time, 1e-9)
-        state["history"].append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
-                                 "images_per_s": ips, "seconds": seconds})
-        state["epoch"] = epoch
-        state["train_seconds"] += seconds
-        last_epoch_s = seconds
-        if state["since_best"] >= cfg.stop_patience:
-            state["stopped_early"] = True
-            stop_reason = "early_stopping"
-        state.update(model=model.state_dict(), optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                     numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state())
-        _save_atomic(state, ckpt_path)
-        _write_json(state["history"], out / "history.json")
-        log(f"epoch {epoch:3d}  train {train_loss:.4f}  val {val_loss:.4f}{' *' if improved else '  '}  lr {lr:.2e}  "
-            f"{ips:.0f} images/s  {seconds:.1f} s")
-
-    if state["best_state"] is None:
-        raise TrainError(f"{out}: no epoch completed (time budget too small?)")
-    return _finish(cfg, state, stop_reason, n_train, n_val, log)
+    return model, init_sha256
 
 
-def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val: int, log) -> TrainResult:
+def _resume(cfg: TrainConfig, state: TrainState, pose_source, model, opt, sched) -> np.random.Generator:
+    """Restore the weights, optimiser, scheduler and random states; the data and the M1 the poses come
+    from must be those the run started with. Returns the run's numpy generator."""
+    out = Path(cfg.out)
+    digest, _ = data_digests(cfg.data_files)
+    if digest != state.dataset_sha256:
+        raise TrainError(f"{' + '.join(cfg.data_files)} changed since the run in {out} started (sha256 {digest[:12]}, was "
+                         f"{state.dataset_sha256[:12]}); use another --out")
+    if pose_source and state.pose_from_sha256 != pose_source["sha256"]:
+        raise TrainError(f"{cfg.pose_from}'s M1 changed since the run in {out} started (sha256 "
+                         f"{pose_source['sha256'][:12]}); use another --out")
+    model.load_state_dict(state.model)
+    opt.load_state_dict(state.optimizer)
+    sched.load_state_dict(state.scheduler)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state.numpy_rng
+    torch.set_rng_state(state.torch_rng)
+    return rng
+
+
+def _epoch(cfg: TrainConfig, model, opt, train_arrays: dict, control, rng, state: TrainState, progress: bool):
+    """One pass over the training frames in a random order, flipped and augmented; returns (mean
+    training loss, images per second of the steps)."""
+    from tqdm import tqdm
+
+    kind = cfg.model
+    n_train = len(train_arrays[TARGET[kind]])
+    model.train()
+    perm = torch.from_numpy(rng.permutation(n_train))
+    steps = math.ceil(n_train / cfg.batch_size)
+    lr = opt.param_groups[0]["lr"]
+    prev_val = state.history[-1]["val_loss"] if state.history else float("nan")
+    bar = tqdm(total=steps, desc=f"{kind} epoch {state.epoch + 1}", unit="batch", disable=not progress, leave=False,
+               dynamic_ncols=True)
+    loss_sum, seen, step_time = 0.0, 0, 0.0
+    for b in range(steps):
+        idx = perm[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+        s0 = time.perf_counter()
+        batch = {k: v[idx] for k, v in train_arrays.items()}
+        mask = torch.from_numpy(rng.random(len(idx)) < cfg.flip_p)
+        batch = flip(batch, mask)
+        if cfg.augment == "photometric" and "image" in batch:
+            batch["image"] = photometric(batch["image"], rng)
+        with autocast(cfg.precision):
+            loss = sample_losses(model, kind, batch, control).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step_time += time.perf_counter() - s0
+        loss_sum += float(loss.detach()) * len(idx)
+        seen += len(idx)
+        bar.update(1)
+        bar.set_postfix(train=f"{loss_sum / seen:.4f}", val=f"{prev_val:.4f}", lr=f"{lr:.2e}",
+                        ips=f"{seen / max(step_time, 1e-9):.0f}", refresh=False)
+    bar.close()
+    return loss_sum / max(seen, 1), seen / max(step_time, 1e-9)
+
+
+def _finish(cfg: TrainConfig, state: TrainState, stop_reason: str, n_train: int, n_val: int, log) -> TrainResult:
     out = Path(cfg.out)
     provenance = {
         "dataset": " + ".join(cfg.data_files),
-        "dataset_sha256": state["dataset_sha256"],
-        "dataset_files": state.get("dataset_files") or {cfg.data_files[0]: state["dataset_sha256"]},
+        "dataset_sha256": state.dataset_sha256,
+        "dataset_files": state.dataset_files or {cfg.data_files[0]: state.dataset_sha256},
         "seed": cfg.seed,
         "train_size": n_train,
         "val_size": n_val,
@@ -647,26 +693,26 @@ def _finish(cfg: TrainConfig, state: dict, stop_reason: str, n_train: int, n_val
         "control_loss": cfg.control_loss,
         "control_error": cfg.control_error if cfg.control_loss else None,
         "init": cfg.init,
-        "init_sha256": state.get("init_sha256"),
+        "init_sha256": state.init_sha256,
         "lr": cfg.lr,
         "pose_from": cfg.pose_from,
-        "pose_from_sha256": state.get("pose_from_sha256"),
-        "epochs": state["epoch"],
-        "best_epoch": state["best_epoch"],
-        "best_val_loss": state["best_val"],
+        "pose_from_sha256": state.pose_from_sha256,
+        "epochs": state.epoch,
+        "best_epoch": state.best_epoch,
+        "best_val_loss": state.best_val,
         "stop_reason": stop_reason,
-        "training_seconds": round(state["train_seconds"], 1),
+        "training_seconds": round(state.train_seconds, 1),
         "precision": cfg.precision,
         "commit": git_commit(),
         "date": _now(),
     }
-    _save_atomic({"kind": cfg.model, "state_dict": state["best_state"], "config": dataclasses.asdict(cfg),
+    _save_atomic({"kind": cfg.model, "state_dict": state.best_state, "config": dataclasses.asdict(cfg),
                   "provenance": provenance}, out / MODEL_FILE)
     _write_json({"model": cfg.model, "config": dataclasses.asdict(cfg), "provenance": provenance}, out / "run.json")
-    log(f"done ({stop_reason}): {state['epoch']} epochs, best val {state['best_val']:.4f} at epoch "
-        f"{state['best_epoch']} restored, {state['train_seconds']:.0f} s -> {out / MODEL_FILE}")
-    return TrainResult(out, state["epoch"], state["best_epoch"], state["best_val"], stop_reason,
-                       state["train_seconds"], state["history"])
+    log(f"done ({stop_reason}): {state.epoch} epochs, best val {state.best_val:.4f} at epoch "
+        f"{state.best_epoch} restored, {state.train_seconds:.0f} s -> {out / MODEL_FILE}")
+    return TrainResult(out, state.epoch, state.best_epoch, state.best_val, stop_reason,
+                       state.train_seconds, state.history)
 
 
 def load_trained(run_dir: str | Path, role: str | None = None) -> tuple[torch.nn.Module, dict]:

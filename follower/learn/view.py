@@ -31,18 +31,19 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.core.camera import CAMERA_HFOV_DEG
 from follower.core.controller import control as controller_c
 from follower.core.mirror import average_mirrored, mirror_images
 from follower.core.types import CONTROL_FIELDS
 from follower.core.view import VIEW_FIELDS, LastSeenSide, toward_unseen_head
-from follower.learn.dataset import CombinedDataset, split
+from follower.dataset import CombinedDataset, split
 from follower.learn.from_onnx import VIEW_SCOPE
 from follower.learn.metrics import r2
 from follower.learn.train import data_digests, git_commit
 from follower.policy.base import PolicyError
-from follower.policy.manifest import TensorSpec, ViewHead, load_manifest, parse_manifest, sha256_file, write_manifest
+from follower.files import sha256_file
+from follower.policy.manifest import TensorSpec, ViewHead, load_manifest, parse_manifest, write_manifest
 from follower.policy.onnx import session, session_options
-from follower.sim.state import CAMERA_HFOV_DEG
 
 BEARING_LIMIT_DEG = CAMERA_HFOV_DEG / 2  # beyond it the head is out of the image
 NEAR_EDGE_DEG = 30.0  # every frame with the head beyond this bearing is fitted on, in view or not
@@ -219,16 +220,8 @@ def _r2(label: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     return {f: round(float(v), 4) for f, v in zip(CONTROL_FIELDS, r2(label, pred))}
 
 
-def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Path | None = None,
-                  val_users: int = VAL_USERS, features: str = "pooled", seed: int = 0, threads: int | None = None,
-                  name: str | None = None, echo=print):
-    """Write policy `src` (an A1 or A3 with an fp32 M1) with a view head on its M1 to `out`; returns its
-    manifest. `data`: a dataset file, or several (the first one's held-out users, every file's others
-    fitted on: follower.learn.dataset.CombinedDataset)."""
-    import os
-
-    src, out = Path(src), Path(out)
-    files = [str(f) for f in ([data] if isinstance(data, (str, Path)) else data)]
+def _source(src: Path, out: Path):
+    """(manifest, M1 entry) of the policy a view head is added to; a ViewError where it cannot be."""
     try:
         manifest = load_manifest(src)
     except PolicyError as exc:
@@ -242,10 +235,13 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
         raise ViewError(f"{src}: its M1 has a view head already")
     if out.resolve() == src.resolve():
         raise ViewError(f"--out {out} is the source policy itself; write to another folder")
-    threads = threads or os.cpu_count() or 1
-    params = manifest.controller.model_dump() if manifest.controller is not None else {}
-    started = time.monotonic()
-    extract = _Features(src / m1.file, threads, features)
+    return manifest, m1
+
+
+def _read_features(files: list[str], extract: "_Features", val_users: int, seed: int, echo):
+    """(f, y, w, turn_rate, val, users): M1's features, view labels and weights of the sampled training
+    frames and their mirrors; the mean |wz| of C out of view; per held-out user, what validation needs;
+    how many users were fitted on."""
     rng = np.random.default_rng(seed)
     with CombinedDataset(files) as ds:  # refuses the standard test set
         sp = split(ds, val_mode="sessions", val_sessions=val_users, seed=seed)
@@ -267,10 +263,50 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
             pose, fv, pose_m, fv_m = extract(ds.read(s, "image", index))
             val.append({"pose": pose, "f": fv, "pose_m": pose_m, "f_m": fv_m, "true": ds.read(s, "pose", index),
                         "odom": ds.read(s, "odom", index), "control": ds.read(s, "control", index)})
-        data_sha = data_digests(files)[0]
+    return f, y, w, turn_rate, val, len(chosen)
+
+
+def _candidates(f, y, w, seed: int, evaluate, echo) -> dict:
+    """(hidden, confidence, bearing) -> (head, validation figures) for each head size and sighting rule;
+    with nothing to validate on (evaluate None), the first head size and the default sighting."""
+    candidates = {}
+    for hidden in HIDDEN:
+        head = _fit(f, y, w, hidden, seed)
+        if evaluate is None:
+            candidates[(hidden, *SEEN)] = (head, None)
+            break
+        grid = {(c, b): evaluate(head, c, b) for c in SEEN_CONFIDENCE for b in SEEN_BEARING_DEG}
+        candidates.update({(hidden, c, b): (head, r) for (c, b), r in grid.items()})
+        r = next(iter(grid.values()))
+        echo(f"hidden {hidden}: validation accuracy {r['accuracy']:.3f}, side right by the view head on "
+             f"{r['side']:.1%} of the out-of-view frames; A1's wz R² by the last clear sighting (rows: in-view "
+             f"probability at least, columns: |bearing| at least {list(SEEN_BEARING_DEG)} degrees)")
+        for c in SEEN_CONFIDENCE:
+            echo(f"  {c:.2f}: " + "  ".join(f"{grid[(c, b)]['r2']['wz']:.3f} ({grid[(c, b)]['seen_side']:.0%})"
+                                            for b in SEEN_BEARING_DEG))
+    return candidates
+
+
+def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Path | None = None,
+                  val_users: int = VAL_USERS, features: str = "pooled", seed: int = 0, threads: int | None = None,
+                  name: str | None = None, echo=print):
+    """Write policy `src` (an A1 or A3 with an fp32 M1) with a view head on its M1 to `out`; returns its
+    manifest. `data`: a dataset file, or several (the first one's held-out users, every file's others
+    fitted on: follower.dataset.CombinedDataset)."""
+    import os
+
+    src, out = Path(src), Path(out)
+    files = [str(f) for f in ([data] if isinstance(data, (str, Path)) else data)]
+    manifest, m1 = _source(src, out)
+    threads = threads or os.cpu_count() or 1
+    params = manifest.controller.model_dump() if manifest.controller is not None else {}
+    started = time.monotonic()
+    extract = _Features(src / m1.file, threads, features)
+    f, y, w, turn_rate, val, n_users = _read_features(files, extract, val_users, seed, echo)
+    data_sha = data_digests(files)[0]
     if not (y > 0).any():
         raise ViewError(f"{' + '.join(files)}: no training frame has the head out of view")
-    echo(f"{len(f)} training rows (frames and mirrors) of {len(chosen)} users, {np.mean(y > 0):.1%} out of view "
+    echo(f"{len(f)} training rows (frames and mirrors) of {n_users} users, {np.mean(y > 0):.1%} out of view "
          f"(before weighting); turn rate {turn_rate} rad/s (mean |wz| of C out of view)")
 
     v = {k: np.concatenate([b[k] for b in val]) for k in val[0]} if val else None
@@ -296,21 +332,7 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
                 "side": float(np.mean(np.sign(p[out_frames, 1] - p[out_frames, 2]) == truth[out_frames])),
                 "seen_side": float(np.mean(side[out_frames] == truth[out_frames]))}
 
-    candidates = {}  # (hidden, confidence, bearing) -> (head, validation figures)
-    for hidden in HIDDEN:
-        head = _fit(f, y, w, hidden, seed)
-        if v is None or not out_frames.any():
-            candidates[(hidden, *SEEN)] = (head, None)
-            break
-        grid = {(c, b): evaluate(head, c, b) for c in SEEN_CONFIDENCE for b in SEEN_BEARING_DEG}
-        candidates.update({(hidden, c, b): (head, r) for (c, b), r in grid.items()})
-        r = next(iter(grid.values()))
-        echo(f"hidden {hidden}: validation accuracy {r['accuracy']:.3f}, side right by the view head on "
-             f"{r['side']:.1%} of the out-of-view frames; A1's wz R² by the last clear sighting (rows: in-view "
-             f"probability at least, columns: |bearing| at least {list(SEEN_BEARING_DEG)} degrees)")
-        for c in SEEN_CONFIDENCE:
-            echo(f"  {c:.2f}: " + "  ".join(f"{grid[(c, b)]['r2']['wz']:.3f} ({grid[(c, b)]['seen_side']:.0%})"
-                                            for b in SEEN_BEARING_DEG))
+    candidates = _candidates(f, y, w, seed, evaluate if v is not None and out_frames.any() else None, echo)
     # The best yaw rate on the held-out users (to three decimals); where they tie, the first: the
     # simpler head, the looser sighting.
     key = max(candidates, key=lambda k: round(candidates[k][1]["r2"]["wz"], 3) if candidates[k][1] else 0)
@@ -335,7 +357,7 @@ def fit_view_head(src: str | Path, out: str | Path, *, data, test_data: str | Pa
         view = ViewHead(
             turn_rate=turn_rate, ax_scale=ax_scale, seen_confidence=confidence, seen_bearing_deg=bearing_deg,
             bearing_limit_deg=BEARING_LIMIT_DEG, features=features, hidden=hidden, source_sha256=m1.sha256,
-            dataset=" + ".join(files), dataset_sha256=data_sha, train_users=len(chosen), train_frames=len(f) // 2,
+            dataset=" + ".join(files), dataset_sha256=data_sha, train_users=n_users, train_frames=len(f) // 2,
             val_users=len(val), val_frames=0 if v is None else len(v["pose"]),
             val_out_of_view=None if v is None else round(float(np.mean(labels > 0)), 4),
             val_accuracy=None if result is None else round(result["accuracy"], 4),

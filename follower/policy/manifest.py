@@ -31,7 +31,7 @@ Example (A1; the others have no [controller], A3 has [models.m1] and [models.m3]
     dtype = "float32"
     fields = ["x", "y", "z", "theta"]
 
-    [controller]                    # A1 only: follower.config.ControllerParams
+    [controller]                    # A1 only: follower.core.controller.ControllerParams
     distance = 1.5
     ...
 
@@ -73,7 +73,6 @@ Any mismatch raises PolicyError naming the file and the mismatch.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
@@ -83,10 +82,11 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
-from follower.config import ControllerParams
+from follower.core.controller import ControllerParams
 from follower.core.types import CONTROL_FIELDS, IMAGE_SHAPE, POSE_FIELDS
 from follower.core.view import VIEW_FIELDS
 from follower.policy.base import PolicyError
+from follower.files import sha256_file, write_text_atomic
 from follower.tomlfile import read_toml
 
 MANIFEST = "policy.toml"
@@ -327,14 +327,6 @@ class Manifest(_Model):
 # --- loading and checking ---------------------------------------------------------------------------
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _describe(error: dict) -> str:
     key = ".".join(str(p) for p in error["loc"])
     msg = error["msg"].removeprefix("Value error, ")
@@ -536,7 +528,4 @@ def write_manifest(manifest: Manifest, folder: str | Path) -> Path:
     if parse_manifest(tomllib.loads(text)) != manifest:  # pragma: no cover - a bug in the writer
         raise PolicyError(f"{folder}: the manifest writer lost information")
     path = Path(folder) / MANIFEST
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    return write_text_atomic(path, text)

@@ -15,7 +15,7 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 from pathlib import Path
 
-from follower.config import WARMUP_TIMEOUT_S
+from follower.policy import WARMUP_TIMEOUT_S
 from follower.policy.approaches import A1, A2, A3
 from follower.policy.base import Policy, PolicyError
 

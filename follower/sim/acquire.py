@@ -26,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.core.camera import project
 from follower.core.controller import control
 from follower.core.types import IMAGE_SHAPE
-from follower.learn.dataset import Session, write_dataset
+from follower.dataset import SIM_GENERATOR, Session, write_dataset
 from follower.sim.artifacts import KINDS, Artifacts
 from follower.sim.person import HEADWEAR, TARGET
-from follower.sim.state import project, projected_radius_px, relative_pose
+from follower.sim.state import projected_radius_px, relative_pose
 from follower.sim.world import AcqParams, World
 
 # Standoff distances acquisition may be asked for, m: nearer than the controller's back-off distance or
@@ -39,7 +40,7 @@ from follower.sim.world import AcqParams, World
 STANDOFF_LIMITS = (AcqParams.min_distance, 3.5)
 MAX_LOOK_AWAY = 30.0  # look-away spells per minute (each lasts 1.5-4 s)
 
-GENERATOR = "follower.sim.acquire"
+GENERATOR = SIM_GENERATOR
 # 2: richer people (head and build, hair styles, patterns, accessories, head tilt); 3: the drone is flown
 # around the user, never through their head (follower.sim.world.go_around)
 GENERATOR_VERSION = 3
@@ -329,7 +330,7 @@ def acquire(
         "look_away": float(config.look_away),
         "code_sha256": code_digest(),
         "test_sessions": json.dumps(default_test_sessions(config)),
-        "split": "test: whole sessions in test_sessions; validation: follower.learn.dataset.split "
+        "split": "test: whole sessions in test_sessions; validation: follower.dataset.split "
         "(val_mode='frames' draws 13k random training frames as the paper did; 'sessions' holds out users)",
     }
     try:

@@ -1,7 +1,7 @@
 """Pictures and numbers that describe a dataset: the preview contact sheet and the dataset card's figures.
 
 `contact_sheet` draws frames enlarged, each with the head's projected position (circle of the
-head's apparent size, from `state.project`) and the control labels as arrows: a top-down arrow for
+head's apparent size, from `core.camera.project`) and the control labels as arrows: a top-down arrow for
 (ax, ay) from the frame's centre (forward = up, left = left), a vertical arrow at the right edge for
 vz, a horizontal one at the top for wz (counter-clockwise = left). `make_card` writes histograms,
 an examples sheet and a JSON of statistics for docs/dataset.md. Errors reading the file are
@@ -16,10 +16,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from follower.core.camera import project
 from follower.core.jsonable import to_json
 from follower.core.types import CONTROL_FIELDS
-from follower.learn.dataset import Dataset, DatasetError
-from follower.sim.state import project, projected_radius_px
+from follower.dataset import Dataset, DatasetError
+from follower.sim.state import projected_radius_px
 
 SCALE = 3
 

@@ -18,7 +18,7 @@ import asyncio
 import numpy as np
 
 from follower.core.io import Connection, Frame, LinkHealth, OdometrySample, VideoHealth
-from follower.core.types import Odometry
+from follower.core.types import HOVER, Odometry
 from follower.sim.flight import SimFlight
 
 
@@ -71,7 +71,7 @@ class SimLink:
         self.sent += 1
 
     def hover(self, now: float) -> None:
-        self.send(np.zeros(4), now)
+        self.send(HOVER.as_array(), now)
 
     def land(self, now: float) -> None:
         self.flight.advance_to(now)

@@ -25,17 +25,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from follower.core.types import Control, world_to_yaw, wrap_angle, yaw_to_world
+from follower.core.motion import GRAVITY, acceleration_for, tilt_for
+from follower.core.types import HOVER, Control, world_to_yaw, wrap_angle, yaw_to_world
 from follower.sim.state import CameraState
 
-G = 9.81
+G = GRAVITY  # the name follower/sim/vehicles imports (another branch is changing it); new code: core.motion
 
 
 @dataclass(frozen=True)
 class DroneParams:
     """Defaults chosen to resemble a Bebop 2 indoors (no wind); all SI."""
 
-    max_tilt: float = math.atan(2.83 / G)  # rad; the authors' code maps 2.83 m/s^2 to full tilt
+    max_tilt: float = float(tilt_for(2.83))  # rad; the authors' code maps 2.83 m/s^2 to full tilt
     tau_tilt: float = 0.18  # s
     drag: float = 0.35  # 1/s, linear drag on the horizontal velocity
     latency: float = 0.10  # s from command to autopilot
@@ -121,14 +122,14 @@ class Drone:
         p, s, rng = self.p, self.state, self.rng
         u = control.as_array() if isinstance(control, Control) else np.asarray(control, dtype=np.float64).reshape(4)
         if not np.all(np.isfinite(u)):
-            u = np.zeros(4)  # the autopilot ignores garbage and hovers
+            u = HOVER.as_array()  # the autopilot ignores garbage and hovers
         self._pending.append((s.t + p.latency, u.copy()))
         while self._pending and self._pending[0][0] <= s.t + 1e-9:
             self._active = self._pending.popleft()[1]
         ax, ay, vz_cmd, wz_cmd = self._active
 
         # Attitude: commanded tilt per yaw-frame axis, limited, first-order response.
-        tilt_cmd = np.clip(np.arctan(np.array([ax, ay]) / G), -p.max_tilt, p.max_tilt)
+        tilt_cmd = np.clip(tilt_for([ax, ay]), -p.max_tilt, p.max_tilt)
         s.tilt += (tilt_cmd - s.tilt) * (1.0 - math.exp(-dt / p.tau_tilt))
 
         # Gust: exact discretisation of an Ornstein-Uhlenbeck process.
@@ -136,7 +137,7 @@ class Drone:
         self._gust = phi * self._gust + p.gust_std * math.sqrt(1.0 - phi * phi) * rng.standard_normal(2)
 
         v_yaw = world_to_yaw(s.velocity[:2], s.yaw)
-        a_yaw = G * np.tan(s.tilt) - p.drag * v_yaw + self._gust
+        a_yaw = acceleration_for(s.tilt) - p.drag * v_yaw + self._gust
         a_world = yaw_to_world(a_yaw, s.yaw)
         v_xy_old = s.velocity[:2].copy()
         s.velocity[:2] = v_xy_old + a_world * dt

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from follower.core.types import HOVER
 from follower.sim.drone import Drone, DroneParams
 from follower.sim.state import CameraState, Lighting, PersonLook, PersonState, Snapshot, head_centre, relative_pose
 
@@ -81,7 +82,7 @@ class SimFlight:
         self.physics_dt = physics_dt
         rng = np.random.default_rng(seed)
         self.drone = Drone(rng, drone_params, position=start[:3], yaw=start[3])
-        self.command = np.zeros(4)
+        self.command = HOVER.as_array()
         self.landing = False
         self.t0: float | None = None  # the caller's clock time of the flight's time 0
         self._history: deque[tuple[float, CameraState, PersonState]] = deque(maxlen=256)

@@ -2,13 +2,12 @@
 
 One MJCF model is compiled once per `Renderer`; everything that varies afterwards (appearance per
 session, poses and lights per frame) is written into the model's arrays, because a recompile costs
-about 25 ms and would change the number of bodies (shared/notes/MEASURED.md, "MuJoCo 4 as a headless
-renderer"). The classic OpenGL renderer runs on Mesa llvmpipe through EGL; the settings that make it
+about 25 ms and would change the number of bodies. The classic OpenGL renderer runs on Mesa llvmpipe through EGL; the settings that make it
 fast (no shadows, coarse tessellation, no MSAA, planes for large surfaces, spot lights) are fixed here.
 The room and the people's geometry are described in `follower.sim.scene`.
 
 Each person is two mocap bodies: the body (torso, arms, legs, neck; yaw = body_yaw) and the head
-(centred exactly at `state.head_centre`, yaw = head_yaw), so `state.project` of the relative head
+(centred exactly at `state.head_centre`, yaw = head_yaw), so `core.camera.project` of the relative head
 position is where the head lands in the image.
 """
 
@@ -56,13 +55,12 @@ from follower.sim.scene import (  # noqa: E402
     wall_frame,
     wall_texture,
 )
+from follower.core.camera import CAMERA_HFOV_DEG, vertical_fov_deg  # noqa: E402
 from follower.sim.state import (  # noqa: E402
-    CAMERA_HFOV_DEG,
     CROUCH_DROP,
     PersonLook,
     Snapshot,
     head_centre,
-    vertical_fov_deg,
 )
 from follower.video.preprocess import preprocess  # noqa: E402
 

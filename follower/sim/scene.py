@@ -13,7 +13,8 @@ import math
 import cv2
 import numpy as np
 
-from follower.sim.state import HEAD_RADIUS, PersonLook, PersonState, head_centre, vertical_fov_deg
+from follower.core.camera import vertical_fov_deg
+from follower.sim.state import HEAD_RADIUS, PersonLook, PersonState, head_centre
 
 _STANDING = PersonState(x=0.0, y=0.0, body_yaw=0.0, head_yaw=0.0, crouch=0.0)
 ROOM_HALF = 5.0  # m: the room spans [-5, 5] x [-5, 5]
@@ -145,15 +146,13 @@ def bar(p0, p1, half_thickness):
 
 def scene_xml(max_people: int, width: int, height: int) -> str:
     """The MJCF text of the room; sizes and colours here are placeholders that sessions overwrite."""
-    h = ROOM_HALF
     fovy = vertical_fov_deg(width, height)
-    mats = []
     textures = []
     for name in ("floor", "wall0", "wall1", "ceiling"):
         textures.append(
             f'<texture name="tex_{name}" type="2d" builtin="flat" width="{TEX_SIZE}" height="{TEX_SIZE}" rgb1="0.6 0.6 0.6"/>'
         )
-    mats += [
+    mats = [
         '<material name="floor" texture="tex_floor" texrepeat="4 4" texuniform="false" specular="0.15" shininess="0.2"/>',
         '<material name="wall0" texture="tex_wall0" texrepeat="3 1" texuniform="false" specular="0.05" shininess="0.1"/>',
         '<material name="wall1" texture="tex_wall1" texrepeat="3 1" texuniform="false" specular="0.05" shininess="0.1"/>',
@@ -162,6 +161,41 @@ def scene_xml(max_people: int, width: int, height: int) -> str:
         '<material name="skin" specular="0.15" shininess="0.3"/>',
         '<material name="glow" emission="1" specular="0"/>',
     ]
+    body = _room_geoms(ROOM_HALF) + _furniture()
+    people_textures, people_mats, people_bodies = _people(max_people)
+    textures += people_textures
+    mats += people_mats
+    body += people_bodies
+    # The drone's front camera: local -z looks along the body's +x, local +y is up (level, no roll).
+    body.append(
+        f'<body name="drone" mocap="true" pos="0 0 1.5">'
+        f'<camera name="front" pos="0 0 0" xyaxes="0 -1 0 0 0 1" fovy="{fovy:.9g}"/></body>'
+    )
+    # Two overhead lamps pointing down; two movable spots. Wide cutoffs make spots behave as lamps.
+    lights = [
+        '<light name="overhead0" type="spot" pos="-2 0 2.95" dir="0 0 -1" cutoff="85" exponent="2" castshadow="false" diffuse="0.5 0.5 0.5" ambient="0.1 0.1 0.1" specular="0.1 0.1 0.1"/>',
+        '<light name="overhead1" type="spot" pos="2 0 2.95" dir="0 0 -1" cutoff="85" exponent="2" castshadow="false" diffuse="0.5 0.5 0.5" ambient="0.1 0.1 0.1" specular="0.1 0.1 0.1"/>',
+        '<light name="spot0" type="spot" pos="-3 -3 2.5" dir="1 1 -0.5" cutoff="70" exponent="3" castshadow="false" diffuse="0.4 0.4 0.4" ambient="0.03 0.03 0.03" specular="0.1 0.1 0.1"/>',
+        '<light name="spot1" type="spot" pos="3 3 2.5" dir="-1 -1 -0.5" cutoff="70" exponent="3" castshadow="false" diffuse="0.4 0.4 0.4" ambient="0.03 0.03 0.03" specular="0.1 0.1 0.1"/>',
+    ]
+    return f"""<mujoco model="follower_room">
+  <statistic extent="10" center="0 0 1.5"/>
+  <visual>
+    <global offwidth="{width}" offheight="{height}" fovy="{fovy:.9g}"/>
+    <!-- Coarser than 16/8/4 slices/stacks/quads: the frame is vertex-bound, and at 108x60 no facet shows. -->
+    <quality shadowsize="0" numslices="12" numstacks="6" numquads="1" offsamples="0"/>
+    <headlight active="1" ambient="0.3 0.3 0.3" diffuse="0 0 0" specular="0 0 0"/>
+    <map znear="0.004" zfar="3"/>
+  </visual>
+  <asset>{"".join(textures)}{"".join(mats)}</asset>
+  <worldbody>{"".join(lights)}{"".join(body)}</worldbody>
+</mujoco>"""
+
+
+
+
+def _room_geoms(h: float) -> list[str]:
+    """Floor, ceiling, walls and baseboards of a room of half-width h."""
     body = []
     # Floor, ceiling and walls as planes (box faces light wrongly with per-vertex lighting).
     body.append(f'<geom name="floor" type="plane" size="{h} {h} 0.5" material="floor"/>')
@@ -184,6 +218,12 @@ def scene_xml(max_people: int, width: int, height: int) -> str:
             f'<geom name="base{i}" type="plane" pos="{_fmt(pos)}" size="{h} 0.05 0.5" xyaxes="{_fmt(xaxis)} 0 0 1" '
             f'material="matte" rgba="0.25 0.22 0.2 1"/>'
         )
+    return body
+
+
+def _furniture() -> list[str]:
+    """The mocap bodies that sessions place (or hide): wall things, lamps, a door, desks, shelves, boxes, a plant."""
+    body = []
     # Wall-mounted things (windows, posters, a door): mocap bodies whose local +z faces into the room.
     for i in range(N_WINDOWS):
         body.append(
@@ -250,7 +290,12 @@ def scene_xml(max_people: int, width: int, height: int) -> str:
         '<geom name="plant_leaves" type="ellipsoid" size="0.35 0.35 0.5" pos="0 0 0.85" material="matte" rgba="0.2 0.45 0.2 1"/>'
         "</body>"
     )
-    # The pool of people.
+    return body
+
+
+def _people(max_people: int) -> tuple[list[str], list[str], list[str]]:
+    """(textures, materials, bodies) of the pool of people, each a body and a head of mocap geoms."""
+    textures, mats, body = [], [], []
     for p in range(max_people):
         for part in ("top", "bottom"):
             textures.append(
@@ -275,30 +320,7 @@ def scene_xml(max_people: int, width: int, height: int) -> str:
         )
         body.append(f'<body name="p{p}_body" mocap="true" pos="0 0 {HIDDEN_Z}">{parts}</body>')
         body.append(f'<body name="p{p}_head" mocap="true" pos="0 0 {HIDDEN_Z}">{head}</body>')
-    # The drone's front camera: local -z looks along the body's +x, local +y is up (level, no roll).
-    body.append(
-        f'<body name="drone" mocap="true" pos="0 0 1.5">'
-        f'<camera name="front" pos="0 0 0" xyaxes="0 -1 0 0 0 1" fovy="{fovy:.9g}"/></body>'
-    )
-    # Two overhead lamps pointing down; two movable spots. Wide cutoffs make spots behave as lamps.
-    lights = [
-        '<light name="overhead0" type="spot" pos="-2 0 2.95" dir="0 0 -1" cutoff="85" exponent="2" castshadow="false" diffuse="0.5 0.5 0.5" ambient="0.1 0.1 0.1" specular="0.1 0.1 0.1"/>',
-        '<light name="overhead1" type="spot" pos="2 0 2.95" dir="0 0 -1" cutoff="85" exponent="2" castshadow="false" diffuse="0.5 0.5 0.5" ambient="0.1 0.1 0.1" specular="0.1 0.1 0.1"/>',
-        '<light name="spot0" type="spot" pos="-3 -3 2.5" dir="1 1 -0.5" cutoff="70" exponent="3" castshadow="false" diffuse="0.4 0.4 0.4" ambient="0.03 0.03 0.03" specular="0.1 0.1 0.1"/>',
-        '<light name="spot1" type="spot" pos="3 3 2.5" dir="-1 -1 -0.5" cutoff="70" exponent="3" castshadow="false" diffuse="0.4 0.4 0.4" ambient="0.03 0.03 0.03" specular="0.1 0.1 0.1"/>',
-    ]
-    return f"""<mujoco model="follower_room">
-  <statistic extent="10" center="0 0 1.5"/>
-  <visual>
-    <global offwidth="{width}" offheight="{height}" fovy="{fovy:.9g}"/>
-    <!-- Coarser than MEASURED.md (16/8/4): the frame is vertex-bound, and at 108x60 no facet shows. -->
-    <quality shadowsize="0" numslices="12" numstacks="6" numquads="1" offsamples="0"/>
-    <headlight active="1" ambient="0.3 0.3 0.3" diffuse="0 0 0" specular="0 0 0"/>
-    <map znear="0.004" zfar="3"/>
-  </visual>
-  <asset>{"".join(textures)}{"".join(mats)}</asset>
-  <worldbody>{"".join(lights)}{"".join(body)}</worldbody>
-</mujoco>"""
+    return textures, mats, body
 
 
 def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
@@ -310,11 +332,16 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     """
     if look.headwear not in HEADWEAR:
         raise ValueError(f"headwear must be one of {HEADWEAR}, got {look.headwear!r}")
+    return _body_layout(look, style), _head_layout(look, style)
+
+
+def _body_layout(look: PersonLook, style: dict) -> dict:
+    """The body geoms of person_layout, in the body frame."""
     H = look.height
     half_w = look.width / 2.0
     depth = style["depth"]
     hc = float(head_centre(look, _STANDING)[2])
-    a, b, c = style.get("head", HEAD_SEMI)
+    c = style.get("head", HEAD_SEMI)[2]  # the head's vertical semi-axis: where the neck ends
     shoulder_z = style.get("shoulder", 0.818) * H
     hip_z = style.get("hip", 0.52) * H
     arm_r = 0.042 * style["girth"]
@@ -357,7 +384,14 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
     # A soft dark patch on the floor stands in for the shadow (shadow maps cost 5-20x); render()
     # keeps it on the floor when the body drops in a crouch.
     body["shadow"] = ((0.02, 0, SHADOW_Z), unit, (half_w + 0.08, 0.001, 0))
+    return body
 
+
+def _head_layout(look: PersonLook, style: dict) -> dict:
+    """The head geoms of person_layout, in the head frame."""
+    a, b, c = style.get("head", HEAD_SEMI)
+    unit = np.array([1.0, 0.0, 0.0, 0.0])
+    hidden = ((0, 0, HIDDEN_Z), unit, (0.01, 0.01, 0.01))
     head = {}
     head["head"] = ((0, 0, 0), unit, (a, b, c))
     # Hair covers the back and the top; the face is the front part of the head left uncovered.
@@ -421,7 +455,7 @@ def person_layout(look: PersonLook, style: dict) -> tuple[dict, dict]:
         head["cup_r"] = ((-0.005, -(b + 0.012), 0.0), unit, (0.035, 0.018, 0.042))
     else:
         head["phones"] = head["cup_l"] = head["cup_r"] = hidden
-    return body, head
+    return head
 
 
 def _hair_top(style: dict) -> float:

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from follower.core.camera import CAMERA_HFOV_DEG, focal_length_px
 from follower.core.types import IMAGE_SHAPE, world_to_yaw, wrap_angle
 
 RGB = tuple[float, float, float]  # each in [0, 1]
 
-CAMERA_HFOV_DEG = 80.0  # horizontal field of view of the stabilised front camera
 HEAD_RADIUS = 0.11  # m, the head is drawn as an ellipsoid of about this radius
 HEAD_BELOW_TOP = 0.12  # m from the top of the head (the person's height) to the head's centre
 CROUCH_DROP = 0.55  # m the head drops in a full crouch
@@ -88,37 +88,12 @@ class Snapshot:
 
 
 def relative_pose(look: PersonLook, person: PersonState, camera: CameraState) -> np.ndarray:
-    """Head pose label (x, y, z, theta) in the drone's yaw frame (DESIGN.md section 3)."""
+    """Head pose label (x, y, z, theta) in the drone's yaw frame: x forward, y left, z up; theta the
+    face's yaw in that frame less pi (0 when the face looks straight at the camera)."""
     d = head_centre(look, person) - np.array([camera.x, camera.y, camera.z])
     theta = float(wrap_angle(person.head_yaw - camera.yaw - math.pi))
     x, y = world_to_yaw(d[:2], camera.yaw)
     return np.array([x, y, d[2], theta])
-
-
-def focal_length_px(width: int = IMAGE_SHAPE[1], hfov_deg: float = CAMERA_HFOV_DEG) -> float:
-    return (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-
-
-def vertical_fov_deg(width: int = IMAGE_SHAPE[1], height: int = IMAGE_SHAPE[0], hfov_deg: float = CAMERA_HFOV_DEG) -> float:
-    """The vertical field of view (what MuJoCo's `fovy` wants) for square pixels."""
-    return math.degrees(2.0 * math.atan((height / 2.0) / focal_length_px(width, hfov_deg)))
-
-
-def project(point_rel, width: int = IMAGE_SHAPE[1], height: int = IMAGE_SHAPE[0], hfov_deg: float = CAMERA_HFOV_DEG):
-    """Pixel (u, v) of a point given in the drone's yaw frame (x forward, y left, z up).
-
-    u grows to the right, v downwards, (0, 0) is the top-left corner of the top-left pixel. Returns
-    None for points behind the camera. Works on (..., 3) arrays too (NaN where behind).
-    """
-    p = np.asarray(point_rel, dtype=np.float64)
-    f = focal_length_px(width, hfov_deg)
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(x > 1e-6, width / 2.0 - f * y / x, np.nan)
-        v = np.where(x > 1e-6, height / 2.0 - f * z / x, np.nan)
-    if p.ndim == 1:
-        return None if not np.isfinite(u) else (float(u), float(v))
-    return np.stack([u, v], axis=-1)
 
 
 def projected_radius_px(distance: float, width: int = IMAGE_SHAPE[1], hfov_deg: float = CAMERA_HFOV_DEG) -> float:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from follower.core.fence import Fence, clamp
+from follower.core.motion import CONTROL_PERIOD
 from follower.core.types import world_to_yaw, wrap_angle
 from follower.sim.drone import Drone, DroneParams, DroneState
 from follower.sim.person import BYSTANDER, TARGET, PersonMotion, nearest_first, place_bystanders, sample_look
@@ -34,7 +35,7 @@ ACQ_FENCE = Fence(
     delay=0.1,
     a_max=2.8,
     a_brake=2.0,
-    dt=1.0 / 30.0,
+    dt=CONTROL_PERIOD,
     vz_max=1.0,
     wz_max=1.75,
 )

@@ -19,7 +19,7 @@ import numpy as np
 from follower.core.jsonable import to_json
 from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
 from follower.learn import metrics as M
-from follower.learn.dataset import Dataset, split
+from follower.dataset import Dataset, split
 
 # R² on the authors' real test set with 50k training frames (the paper, Table/Fig. of R² vs size).
 PAPER_R2 = {"ax": 0.59, "ay": 0.57, "vz": 0.82, "wz": 0.88}
