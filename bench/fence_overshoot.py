@@ -3,7 +3,7 @@
 Compares the authors' braking law alone with the fence as built (braking law + stopping-distance
 bound). Prints the worst excursion beyond the walls over random starts at rest.
 
-    .venv/bin/python bench/fence_overshoot.py [--starts 1000]
+    .venv/bin/python -m bench.fence_overshoot [--starts 1000]
 """
 
 import argparse
@@ -50,12 +50,15 @@ def main():
     args = parser.parse_args()
     fence = Fence()
     print(f"fence {fence.x} x {fence.y}, eta {fence.eta}, tau {fence.tau}, delay {fence.delay}, a_max {fence.a_max}")
+    results = {}
     for name, fn in (("braking law only", law_only), ("fence (law + stopping bound)", clamp)):
         t0 = time.perf_counter()
         w = worst_excursion(fn, args.starts, fence)
         dt = time.perf_counter() - t0
         calls = args.starts * 300
         print(f"{name:30s} worst excursion {max(w, 0.0):.3f} m   ({1e6 * dt / calls:.1f} us per call)")
+        results[name] = {"worst_excursion_m": max(w, 0.0), "us_per_call": 1e6 * dt / calls}
+    return results  # the figures, for `python -m bench fence_overshoot --json PATH`
 
 
 if __name__ == "__main__":
