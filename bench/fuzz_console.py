@@ -21,105 +21,20 @@ a throwaway socket and counted apart). It prints:
 - the tick rate during the fuzz: mean, and the worst period and p99 against the nominal 1/rate.
 
 The console serves at most MAX_PER_POLL requests per tick, so 100,000 requests at 30 Hz take about
-4 minutes. Exit status 1 if any crash, hang or malformed reply was seen.
+4 minutes. Exit status 1 if any crash, hang or malformed reply was seen. The fuzzer is
+follower.testing.fuzz_console (tests/test_fuzz.py runs it briefly); this prints its figures.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import logging
-import multiprocessing as mp
-import random
 import sys
-import time
 
 import numpy as np
 
-from follower.daemon.console import MAX_WIRE
-from follower.testing import build_daemon, generate
-
-
-# -- the fuzzing client (a separate process) --------------------------------------------------------
-
-
-def fuzz_client(endpoint: str, n: int, clients: int, seed: int, hang_s: float, out) -> None:
-    import zmq
-
-    rng = random.Random(seed)
-    ctx = zmq.Context()
-    socks = []
-    for _ in range(clients):
-        s = ctx.socket(zmq.REQ)
-        s.setsockopt(zmq.LINGER, 0)
-        s.connect(endpoint)
-        socks.append(s)
-    poller = zmq.Poller()
-    for s in socks:
-        poller.register(s, zmq.POLLIN)
-    sent_at: dict = {}
-    result = {"tried": 0, "answered": 0, "hangs": 0, "malformed": 0, "dropped_by_design": 0, "categories": {}}
-
-    def send(sock) -> None:
-        category, frames = generate(rng)
-        result["tried"] += 1
-        result["categories"][category] = result["categories"].get(category, 0) + 1
-        sock.send_multipart(frames)
-        sent_at[sock] = (time.monotonic(), frames)
-
-    for s in socks:
-        if result["tried"] < n:
-            send(s)
-    # Every 1,000 inputs, one over the wire limit on a throwaway socket: libzmq drops it and the
-    # connection (ZMQ_MAXMSGSIZE), by design, so no reply is expected; the server must live on.
-    next_oversize = 1000
-    while sent_at:
-        ready = dict(poller.poll(200))
-        now = time.monotonic()
-        for s in list(sent_at):
-            if s in ready:
-                raw = s.recv()
-                result["answered"] += 1
-                try:
-                    reply = json.loads(raw)
-                    if not (isinstance(reply, dict) and isinstance(reply.get("ok"), bool)):
-                        raise ValueError(reply)
-                except ValueError:
-                    result["malformed"] += 1
-                    if result["malformed"] <= 5:
-                        print(f"malformed reply {raw[:200]!r} to {sent_at[s][1]!r:.200}", file=sys.stderr)
-                del sent_at[s]
-                if result["tried"] < n:
-                    send(s)
-            elif now - sent_at[s][0] > hang_s:
-                result["hangs"] += 1
-                print(f"no reply within {hang_s} s to {sent_at[s][1]!r:.200}", file=sys.stderr)
-                poller.unregister(s)
-                s.close(linger=0)
-                del sent_at[s]
-                fresh = ctx.socket(zmq.REQ)
-                fresh.setsockopt(zmq.LINGER, 0)
-                fresh.connect(endpoint)
-                poller.register(fresh, zmq.POLLIN)
-                if result["tried"] < n:
-                    send(fresh)
-        if result["tried"] >= next_oversize and result["tried"] < n:
-            next_oversize += 1000
-            big = ctx.socket(zmq.REQ)
-            big.setsockopt(zmq.LINGER, 0)
-            big.connect(endpoint)
-            big.send(b"[" * (MAX_WIRE + 1))
-            big.close(linger=0)
-            result["tried"] += 1
-            result["dropped_by_design"] += 1
-    for s in list(poller.sockets):
-        s[0].close(linger=0)
-    ctx.term()
-    out.put(result)
-
-
-# -- the run --------------------------------------------------------------------------------------
+from follower.testing import fuzz_console
 
 
 def main(argv=None) -> int:
@@ -132,49 +47,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.CRITICAL)  # the boundary logs what it catches; the counts are printed
 
-    from follower.daemon.app import Services, run_daemon
-    from follower.daemon.console import ConsoleServer
-
-    times: list[float] = []
-    daemon, config, camera, link = build_daemon(args.rate_hz, on_tick=lambda r: times.append(r.time))
-    services = Services(daemon, None)
-    crashes = 0
-    result: dict = {}
-
-    async def fly():
-        nonlocal result
-        console = ConsoleServer(config.console, services.handle)
-        spawn = mp.get_context("spawn")
-        queue = spawn.Queue()
-        proc = spawn.Process(target=fuzz_client,
-                             args=(console.command_endpoint, args.requests, args.clients, args.seed, args.hang_s, queue))
-        run = asyncio.ensure_future(run_daemon(daemon, config, console=console, services=services, handle_signals=False))
-        await asyncio.sleep(0.5)
-        daemon.request("engage")  # fly while fuzzed: the policy runs, the fence clamps, the link sends
-        t0 = time.monotonic()
-        proc.start()
-        try:
-            while proc.is_alive() and queue.empty() and not run.done():
-                await asyncio.sleep(0.25)
-            if run.done():
-                raise RuntimeError(f"the daemon's run() ended while the fuzzer was still running: {run.result()!r}")
-            result = await asyncio.get_running_loop().run_in_executor(None, queue.get, True, 30)
-            result["t0"], result["t1"] = t0, time.monotonic()
-            result["seconds"] = result["t1"] - t0
-            daemon.stop()
-            await run
-        finally:
-            proc.join(5)
-            if proc.is_alive():
-                proc.terminate()
-            console.close()
-
-    try:
-        asyncio.run(fly())
-    except Exception as exc:  # noqa: BLE001 - a crash is what we are counting
-        crashes += 1
-        print(f"CRASH: {type(exc).__name__}: {exc}", file=sys.stderr)
-
+    run = fuzz_console(args.requests, args.clients, args.rate_hz, args.seed, args.hang_s)
+    result, crashes, times, daemon, services, link = run.result, run.crashes, run.times, run.daemon, run.services, run.link
     if not result:
         print(f"inputs tried: ?, crashes: {crashes}")
         return 1

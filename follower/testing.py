@@ -7,15 +7,22 @@ that are cheap, for the tests and the benches, and the console's request generat
 - `build_daemon`: a Daemon on the wall clock with these (the tick rate measured is the daemon's, not a
   renderer's);
 - `generate`: one generated console request (random bytes and JSON, mutated commands, bracket bombs,
-  bad encodings, several frames), as (category, frames).
+  bad encodings, several frames), as (category, frames);
+- `fuzz_console`: those requests from another process against a live daemon's console
+  (bench/fuzz_console.py runs it long, tests/test_hardening_console.py briefly).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import multiprocessing as mp
 import random
+import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -207,3 +214,144 @@ def generate(rng: random.Random) -> tuple[str, list[bytes]]:
     if r < 0.97:
         return "frames", [_dump(_command(rng)) for _ in range(rng.randint(2, 4))]
     return "valid", [_dump({"cmd": rng.choice(["status", "policies", "engage", "hold", "release"])})]
+
+
+# -- the console fuzzer: a client process, and a run against a live daemon ------------------------
+
+
+def fuzz_client(endpoint: str, n: int, clients: int, seed: int, hang_s: float, out) -> None:
+    import zmq
+
+    rng = random.Random(seed)
+    ctx = zmq.Context()
+    socks = []
+    for _ in range(clients):
+        s = ctx.socket(zmq.REQ)
+        s.setsockopt(zmq.LINGER, 0)
+        s.connect(endpoint)
+        socks.append(s)
+    poller = zmq.Poller()
+    for s in socks:
+        poller.register(s, zmq.POLLIN)
+    sent_at: dict = {}
+    result = {"tried": 0, "answered": 0, "hangs": 0, "malformed": 0, "dropped_by_design": 0, "categories": {}}
+
+    def send(sock) -> None:
+        category, frames = generate(rng)
+        result["tried"] += 1
+        result["categories"][category] = result["categories"].get(category, 0) + 1
+        sock.send_multipart(frames)
+        sent_at[sock] = (time.monotonic(), frames)
+
+    for s in socks:
+        if result["tried"] < n:
+            send(s)
+    # Every 1,000 inputs, one over the wire limit on a throwaway socket: libzmq drops it and the
+    # connection (ZMQ_MAXMSGSIZE), by design, so no reply is expected; the server must live on.
+    next_oversize = 1000
+    while sent_at:
+        ready = dict(poller.poll(200))
+        now = time.monotonic()
+        for s in list(sent_at):
+            if s in ready:
+                raw = s.recv()
+                result["answered"] += 1
+                try:
+                    reply = json.loads(raw)
+                    if not (isinstance(reply, dict) and isinstance(reply.get("ok"), bool)):
+                        raise ValueError(reply)
+                except ValueError:
+                    result["malformed"] += 1
+                    if result["malformed"] <= 5:
+                        print(f"malformed reply {raw[:200]!r} to {sent_at[s][1]!r:.200}", file=sys.stderr)
+                del sent_at[s]
+                if result["tried"] < n:
+                    send(s)
+            elif now - sent_at[s][0] > hang_s:
+                result["hangs"] += 1
+                print(f"no reply within {hang_s} s to {sent_at[s][1]!r:.200}", file=sys.stderr)
+                poller.unregister(s)
+                s.close(linger=0)
+                del sent_at[s]
+                fresh = ctx.socket(zmq.REQ)
+                fresh.setsockopt(zmq.LINGER, 0)
+                fresh.connect(endpoint)
+                poller.register(fresh, zmq.POLLIN)
+                if result["tried"] < n:
+                    send(fresh)
+        if result["tried"] >= next_oversize and result["tried"] < n:
+            next_oversize += 1000
+            big = ctx.socket(zmq.REQ)
+            big.setsockopt(zmq.LINGER, 0)
+            big.connect(endpoint)
+            big.send(b"[" * (MAX_WIRE + 1))
+            big.close(linger=0)
+            result["tried"] += 1
+            result["dropped_by_design"] += 1
+    for s in list(poller.sockets):
+        s[0].close(linger=0)
+    ctx.term()
+    out.put(result)
+
+
+@dataclass
+class ConsoleFuzz:
+    """What a console fuzz run saw: the client's counts (`result`: tried, answered, hangs, malformed,
+    dropped_by_design, categories, t0, t1, seconds; empty if the run crashed before it reported), the
+    daemon's crashes, every tick's time, and the daemon, services and link that were fuzzed."""
+
+    result: dict
+    crashes: int
+    times: list
+    daemon: Any
+    services: Any
+    link: Any
+
+
+def fuzz_console(requests: int, clients: int, rate_hz: float = 30.0, seed: int = 0, hang_s: float = 5.0) -> ConsoleFuzz:
+    """Fuzz the console of a live daemon (build_daemon, on the wall clock, engaged) with `requests`
+    generated requests from a separate process over `clients` REQ sockets at once."""
+    from follower.daemon.app import Services, run_daemon
+    from follower.daemon.console import ConsoleServer
+
+    times: list[float] = []
+    daemon, config, camera, link = build_daemon(rate_hz, on_tick=lambda r: times.append(r.time))
+    services = Services(daemon, None)
+    crashes = 0
+    result: dict = {}
+
+    async def fly():
+        nonlocal result
+        console = ConsoleServer(config.console, services.handle)
+        spawn = mp.get_context("spawn")
+        queue = spawn.Queue()
+        proc = spawn.Process(target=fuzz_client,
+                             args=(console.command_endpoint, requests, clients, seed, hang_s, queue))
+        run = asyncio.ensure_future(run_daemon(daemon, config, console=console, services=services, handle_signals=False))
+        await asyncio.sleep(0.5)
+        daemon.request("engage")  # fly while fuzzed: the policy runs, the fence clamps, the link sends
+        t0 = time.monotonic()
+        proc.start()
+        try:
+            while proc.is_alive() and queue.empty() and not run.done():
+                await asyncio.sleep(0.25)
+            if run.done():
+                raise RuntimeError(f"the daemon's run() ended while the fuzzer was still running: {run.result()!r}")
+            result = await asyncio.get_running_loop().run_in_executor(None, queue.get, True, 30)
+            result["t0"], result["t1"] = t0, time.monotonic()
+            result["seconds"] = result["t1"] - t0
+            daemon.stop()
+            await run
+        finally:
+            proc.join(5)
+            if proc.is_alive():
+                proc.terminate()
+            console.close()
+
+    try:
+        asyncio.run(fly())
+    except Exception as exc:  # noqa: BLE001 - a crash is what we are counting
+        crashes += 1
+        print(f"CRASH: {type(exc).__name__}: {exc}", file=sys.stderr)
+    return ConsoleFuzz(result, crashes, times, daemon, services, link)
+

@@ -1,5 +1,6 @@
-"""The fuzzers as tests: a run of each must find nothing. A short run always; a longer one under the
-slow marker (the longest runs are `python -m bench fuzz_config` and `python -m bench fuzz_console`)."""
+"""The fuzzers as tests: a run of each must find nothing. The config fuzzer's short run always, the
+longer runs under the slow marker (the longest: `python -m bench fuzz_config`, `python -m bench
+fuzz_console`)."""
 
 import pytest
 
@@ -21,3 +22,18 @@ def test_generated_configs_neither_crash_nor_bypass_a_limit_nor_hang():
 @pytest.mark.slow
 def test_many_more_generated_configs_find_nothing_either():
     _finds_nothing(60_000, seed=12)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_fuzzed_console_answers_everything_while_the_daemon_flies():
+    from follower.testing import fuzz_console
+
+    run = fuzz_console(1500, clients=16, rate_hz=30.0, seed=3, hang_s=5.0)
+    r = run.result
+    assert run.crashes == 0 and r, "the daemon's run() raised or ended before the fuzzer was done"
+    assert r["hangs"] == 0 and r["malformed"] == 0, r
+    assert r["answered"] + r["dropped_by_design"] == r["tried"] == 1500
+    assert len(r["categories"]) >= 8  # every kind of input was generated
+    ticks = [t for t in run.times if r["t0"] <= t <= r["t1"]]
+    assert len(ticks) > 0.8 * 30.0 * r["seconds"], f"{len(ticks)} ticks in {r['seconds']:.1f} s"  # a loaded machine: 80 %
