@@ -30,7 +30,7 @@ from follower.core.controller import ControllerParams
 from follower.core.types import CONTROL_FIELDS
 from follower.learn import models
 from follower.dataset import Dataset
-from follower.files import sha256_file
+from follower.files import partial_path, sha256_file
 from follower.learn.train import INPUTS, TARGET, git_commit, load_arrays, load_trained
 from follower.policy.manifest import (
     ROLE_IO,
@@ -372,7 +372,7 @@ def remeasure(folder: str | Path, test_data: str | Path, *, echo=print) -> Manif
 def staging(out: Path, source: Path | None = None):
     """A fresh folder `<out>.partial` to build a policy in (a copy of the policy folder `source`, or
     empty); `publish` then moves it into place. If the build fails, the folder is removed."""
-    tmp = out.with_name(out.name + ".partial")
+    tmp = partial_path(out)  # a folder here: written whole, then renamed by publish()
     shutil.rmtree(tmp, ignore_errors=True)
     if source is None:
         tmp.mkdir(parents=True)
