@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from follower.core.fence import Fence, braking_bounds, clamp
+from follower.core.motion import CONTROL_PERIOD
 
 
 def law_only(u, p, v, yaw, fence):
@@ -26,7 +27,7 @@ def law_only(u, p, v, yaw, fence):
     return np.array([c * a[0] + s * a[1], -s * a[0] + c * a[1], 0.0, 0.0])
 
 
-def worst_excursion(fn, starts, fence, seed=0, steps=300, dt=1 / 30):
+def worst_excursion(fn, starts, fence, seed=0, steps=300, dt=CONTROL_PERIOD):
     rng = np.random.default_rng(seed)
     worst = 0.0
     for _ in range(starts):

@@ -20,6 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from follower.core.motion import RATE_HZ  # noqa: E402
 from follower.sim.state import CameraState, Lighting, PersonLook, PersonState, Snapshot  # noqa: E402
 
 
@@ -35,7 +36,7 @@ def make_looks(n: int) -> list[PersonLook]:
 
 
 def snapshot(looks, i: int) -> Snapshot:
-    t = i / 30.0
+    t = i / RATE_HZ
     people = tuple(
         (look, PersonState(x=1.5 * math.cos(0.3 * t + k) + k, y=1.5 * math.sin(0.3 * t + k) - k,
                            body_yaw=math.pi + 0.5 * math.sin(t + k), head_yaw=math.pi + 0.8 * math.sin(1.3 * t + k)))

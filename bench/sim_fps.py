@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.core.motion import CONTROL_PERIOD
 from follower.sim.acquire import AcquireConfig, acquire, default_renderer, session_seed
 from follower.sim.artifacts import Artifacts
 from follower.sim.world import World
@@ -35,7 +36,7 @@ def stages(frames: int = 600) -> str:
             t2 = time.perf_counter()
             art.apply(img)
             t3 = time.perf_counter()
-            w.step(w.acq_control(1 / 30), 1 / 30)
+            w.step(w.acq_control(CONTROL_PERIOD), CONTROL_PERIOD)
             t4 = time.perf_counter()
             t_world += (t1 - t0) + (t4 - t3)
             t_render += t2 - t1

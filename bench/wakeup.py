@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from follower.core.motion import CONTROL_PERIOD
 from follower.daemon.clock import MonotonicClock
 
 
@@ -21,7 +22,7 @@ async def lateness(ticks: int, sleep) -> np.ndarray:
     late = []
     t = time.monotonic() + 0.05
     for _ in range(ticks):
-        t += 1 / 30
+        t += CONTROL_PERIOD
         await sleep(t)
         late.append(1000.0 * (time.monotonic() - t))
     return np.array(late)
