@@ -101,6 +101,17 @@ def test_nothing_outside_the_daemon_imports_it(room_name):
     assert not bad, "\n".join(bad)
 
 
+def test_the_table_allows_only_what_is_used():
+    """Pinned both ways: an edge no file needs any more is taken out of the table, so it cannot come
+    back unnoticed."""
+    used = {name: set() for name in ALLOWED}
+    for path in all_files():
+        if room_of(path) in used:
+            used[room_of(path)] |= {room(m) for m in follower_imports(path)} - {room_of(path)}
+    unused = {name: sorted(ALLOWED[name] - used[name]) for name in ALLOWED if ALLOWED[name] - used[name]}
+    assert not unused, f"remove from ALLOWED: {unused}"
+
+
 def test_the_table_has_no_cycles():
     def reaches(start, goal, seen=()):
         return any(n == goal or (n not in seen and reaches(n, goal, (*seen, n))) for n in ALLOWED.get(start, ()))
