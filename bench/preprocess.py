@@ -30,7 +30,7 @@ def frames(width: int, height: int, rng) -> dict[str, np.ndarray]:
     return {"natural": natural, "noise": rng.integers(0, 256, (height, width, 3), dtype=np.uint8)}
 
 
-def main() -> None:
+def main() -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=3000)
     ap.add_argument("--sizes", nargs="+", default=["640x480", "856x480", "1280x720"])
@@ -39,6 +39,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     print("| camera | frame | direct INTER_AREA p50 / p99 | preprocess p50 / p99 | speed-up (p50) | max diff | values differing |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
+    results = {}
     for size in args.sizes:
         width, height = map(int, size.split("x"))
         for name, frame in frames(width, height, rng).items():
@@ -52,6 +53,10 @@ def main() -> None:
             (d50, d99), (p50, p99) = (np.percentile(times[k], [50, 99]) for k in ("direct", "preprocess"))
             print(f"| {size} | {name} | {d50:.3f} / {d99:.3f} ms | {p50:.3f} / {p99:.3f} ms | {d50 / p50:.2f}x "
                   f"| {diff.max()} | {100 * (diff > 0).mean():.3f} % |")
+            results[f"{size} {name}"] = {"direct_ms_p50": d50, "direct_ms_p99": d99, "preprocess_ms_p50": p50,
+                                         "preprocess_ms_p99": p99, "max_diff": int(diff.max()),
+                                         "differing_fraction": float((diff > 0).mean())}
+    return results  # the figures, for `python -m bench preprocess --json PATH`
 
 
 if __name__ == "__main__":
