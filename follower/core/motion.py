@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-GRAVITY = 9.80665  # m/s^2, standard gravity
+# m/s^2. Local gravity is 9.78-9.83; 9.81 is what the simulator and the Bebop link have always used and
+# what every simulated figure (the demo, the closed loop, the datasets' flights) was made with. The
+# autopilots' 9.80665 differs by 0.04 %, far below the tilt they resolve.
+GRAVITY = 9.81
 RATE_HZ = 30.0  # the control rate: the camera's frame rate, one command per frame
 CONTROL_PERIOD = 1.0 / RATE_HZ  # s, one command is held this long
 
