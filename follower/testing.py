@@ -9,7 +9,7 @@ that are cheap, for the tests and the benches, and the console's request generat
 - `generate`: one generated console request (random bytes and JSON, mutated commands, bracket bombs,
   bad encodings, several frames), as (category, frames);
 - `fuzz_console`: those requests from another process against a live daemon's console
-  (bench/fuzz_console.py runs it long, tests/test_hardening_console.py briefly).
+  (bench/fuzz_console.py runs it long, tests/test_fuzz.py briefly).
 """
 
 from __future__ import annotations
