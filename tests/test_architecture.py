@@ -13,9 +13,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "follower"
 
 # Package (or top-level module) of follower/ -> the others of ours it may import (besides itself).
-# "follower" is the package's own __init__ (its version). Read it top down: each row may only name
-# rows above it, except where a comment says why not.
+# "follower" is the package's own __init__. Top down: each row names only rows above it (no cycles).
 ALLOWED = {
+    "follower": set(),  # the package's __init__: its version only
     "core": set(),  # pure: numbers, types and laws, no I/O
     "files": set(),  # atomic writes and sha256
     "tomlfile": set(),
@@ -80,7 +80,7 @@ def all_files():
 
 
 def test_every_package_has_a_row():
-    rooms = {room_of(p) for p in all_files()} - {"follower"}
+    rooms = {room_of(p) for p in all_files()}
     assert rooms == set(ALLOWED), f"add a row to ALLOWED for {sorted(rooms - set(ALLOWED))}; " \
                                   f"remove the rows of {sorted(set(ALLOWED) - rooms)}"
 
@@ -110,6 +110,12 @@ def test_the_table_allows_only_what_is_used():
             used[room_of(path)] |= {room(m) for m in follower_imports(path)} - {room_of(path)}
     unused = {name: sorted(ALLOWED[name] - used[name]) for name in ALLOWED if ALLOWED[name] - used[name]}
     assert not unused, f"remove from ALLOWED: {unused}"
+
+
+def test_each_row_names_only_rows_above_it():
+    order = list(ALLOWED)
+    upward = {name: sorted(r for r in ALLOWED[name] if order.index(r) >= order.index(name)) for name in order}
+    assert not any(upward.values()), f"reorder ALLOWED, or these import upwards: { {k: v for k, v in upward.items() if v} }"
 
 
 def test_the_table_has_no_cycles():
