@@ -1,6 +1,6 @@
 """How late the daemon's tick wakes after its deadline: asyncio.sleep alone against MonotonicClock.sleep_until.
 
-    .venv/bin/python bench/wakeup.py [--ticks 300] [--rounds 2]
+    .venv/bin/python -m bench.wakeup [--ticks 300] [--rounds 2]
 
 Each round runs `--ticks` 30 Hz deadlines with each, alternating; prints lateness p50/p99/max.
 """
@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from follower.core.motion import CONTROL_PERIOD
 from follower.daemon.clock import MonotonicClock
 
 
@@ -21,7 +22,7 @@ async def lateness(ticks: int, sleep) -> np.ndarray:
     late = []
     t = time.monotonic() + 0.05
     for _ in range(ticks):
-        t += 1 / 30
+        t += CONTROL_PERIOD
         await sleep(t)
         late.append(1000.0 * (time.monotonic() - t))
     return np.array(late)
