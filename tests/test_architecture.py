@@ -36,8 +36,6 @@ ALLOWED = {
     "cli": {"follower", "commands"},
 }
 NEVER_DAEMON = ("sim", "learn", "policy", "core", "links", "video")
-# follower.learn.dataset is follower.dataset's old name, kept for one file another branch is changing.
-OLD_DATASET_USERS = {"follower/commands/sim.py"}
 
 
 def follower_imports(path: Path) -> set[str]:
@@ -126,11 +124,6 @@ def test_the_table_has_no_cycles():
     assert not cycles, f"rooms that import themselves back through others: {cycles}"
 
 
-def test_the_old_dataset_name_is_used_only_where_it_must_be():
-    users = {str(p.relative_to(ROOT)) for p in all_files() if "follower.learn.dataset" in follower_imports(p)}
-    assert users <= OLD_DATASET_USERS, f"import follower.dataset instead in {sorted(users - OLD_DATASET_USERS)}"
-
-
 def test_tests_import_nothing_from_bench():
     bad = []
     for path in sorted((ROOT / "tests").rglob("*.py")):
@@ -201,7 +194,7 @@ def test_the_size_check_counts_lines_and_methods():
 
 MISSING_DOCUMENTS = ("DESIGN.md", "MEASURED.md")  # not in the repository: a citation of them leads nowhere
 # Files another branch is changing now, which still cite them (each to be rephrased there).
-KNOWN_CITATIONS = {"follower/sim/vehicles/ardupilot.py", "follower/sim/vehicles/px4.py", "follower/video/stream.py"}
+KNOWN_CITATIONS = {"follower/video/stream.py"}
 
 
 def test_nothing_cites_a_document_the_repository_lacks():

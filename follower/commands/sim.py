@@ -157,7 +157,7 @@ def _on_sigterm(signum, frame):
 
 
 def _acquire(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.sim.acquire import AcquireConfig, WorkerError, acquire
 
     try:
@@ -185,7 +185,7 @@ def _acquire(args) -> int:
 
 
 def _preview(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.sim.card import contact_sheet, save_png
 
     try:
@@ -198,7 +198,7 @@ def _preview(args) -> int:
 
 
 def _card(args) -> int:
-    from follower.learn.dataset import DatasetError
+    from follower.dataset import DatasetError
     from follower.sim.card import make_card
 
     try:

@@ -25,11 +25,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from follower.core.motion import GRAVITY, acceleration_for, tilt_for
+from follower.core.motion import acceleration_for, tilt_for
 from follower.core.types import HOVER, Control, world_to_yaw, wrap_angle, yaw_to_world
 from follower.sim.state import CameraState
 
-G = GRAVITY  # the name follower/sim/vehicles imports (another branch is changing it); new code: core.motion
 
 
 @dataclass(frozen=True)

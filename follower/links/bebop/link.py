@@ -71,11 +71,11 @@ from follower.links.bebop.codec import (
     SendFailed,
     UnknownCommandReceived,
 )
+from follower.core.motion import GRAVITY as G
 from follower.links.bebop.discovery import HandshakeError, HandshakeRequest, handshake
 
 log = logging.getLogger(__name__)
 
-G = 9.81
 PCMD_PERIOD = 0.05  # s between dead-man hover PCMDs
 PUMP_PERIOD = 0.02  # s between the thread's checks (dead-man, retries, pings)
 PING_PERIOD = 1.0  # s

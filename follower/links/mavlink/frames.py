@@ -12,9 +12,8 @@ import math
 
 import numpy as np
 
+from follower.core.motion import GRAVITY
 from follower.core.types import Odometry, world_to_yaw, wrap_angle, yaw_to_world
-
-GRAVITY = 9.80665  # m/s^2
 
 
 def ned_to_enu(v) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""A simulated ArduCopter (4.x) on MAVLink 2, behaving as real ArduCopter SITL did (docs: MEASURED.md).
+"""A simulated ArduCopter (4.x) on MAVLink 2, behaving as real ArduCopter SITL did (docs/vehicles.md).
 
 - Nothing but HEARTBEAT (and answers) until a stream is asked for (SET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
   or the older REQUEST_DATA_STREAM); no position messages before the EKF has its origin.

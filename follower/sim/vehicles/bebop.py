@@ -39,7 +39,7 @@ from follower.core.types import wrap_angle, yaw_to_world
 from follower.links.bebop.codec import ArNetwork, CommandReceived
 from follower.links.bebop.commands import ALERT_STATES
 from follower.links.bebop.discovery import MAX_MESSAGE, HandshakeResponse, parse_request
-from follower.sim.drone import G
+from follower.core.motion import GRAVITY as G
 
 log = logging.getLogger(__name__)
 

@@ -39,7 +39,8 @@ os.environ["MAVLINK_DIALECT"] = "ardupilotmega"
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from follower.core.types import wrap_angle, world_to_yaw, yaw_to_world  # noqa: E402
-from follower.sim.drone import G, DroneParams  # noqa: E402
+from follower.core.motion import GRAVITY as G  # noqa: E402
+from follower.sim.drone import DroneParams  # noqa: E402
 
 log = logging.getLogger(__name__)
 

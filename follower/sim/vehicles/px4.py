@@ -1,4 +1,4 @@
-"""A simulated PX4 multicopter on MAVLink 2, behaving as real PX4 SITL did (docs: MEASURED.md).
+"""A simulated PX4 multicopter on MAVLink 2, behaving as real PX4 SIH did (docs/vehicles.md).
 
 - Streams its default set (PX4's "normal" link rates) until told otherwise by SET_MESSAGE_INTERVAL.
 - OFFBOARD is entered only while setpoints stream (for about a second, the last less than 0.5 s old);
