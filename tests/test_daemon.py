@@ -2,12 +2,14 @@
 
 import asyncio
 import gc
+import threading
 
 import numpy as np
 import pytest
 
 from follower.config import parse_config
-from follower.daemon.runtime import Daemon
+from follower.daemon.runtime import FRAME_WATCHDOG_PERIODS, RATE_SLACK, Daemon
+from follower.sim.devices import SimCamera
 from follower.sim.render import Renderer
 from tests.simflight import NanPolicy, ResetCountingPolicy, SlowPolicy, TruePosePolicy, make_flight
 
@@ -305,3 +307,97 @@ def test_implausible_odometry_holds_within_one_tick_and_the_log_has_what_was_sen
     flown = [r for r in records if r.command is not None]
     assert [r.sent for r in flown] == forged.outgoing[: len(flown)]  # the log has what the link sent
     assert all(r.sent is None for r in records if r.command is None)
+
+
+def build_with_camera(renderer, camera_of):
+    """build() with the camera replaced (camera_of(flight, clock)); records also get the frame each tick used."""
+    daemon, flight, clock, link, records = build(renderer)
+    daemon.camera = camera_of(flight, clock)
+    frames = []
+    daemon.on_tick = lambda r: (records.append(r), frames.append(daemon.last_frame))
+    return daemon, flight, clock, link, records, frames
+
+
+def test_each_new_frame_runs_the_tick_at_once(renderer):
+    """A 25 fps camera: 25 ticks a second, each on a frame of its own the moment it arrived (not on a
+    30 Hz clock of the daemon's own, where a frame waits up to a period for the next tick)."""
+    daemon, flight, clock, link, records, frames = build_with_camera(renderer, lambda f, c: SimCamera(f, c, fps=25))
+    asyncio.run(fly(daemon, clock, 2.0, [(0.2, lambda: daemon.request("engage"))]))
+    assert len(records) == 50
+    assert [f.seq for f in frames] == list(range(50))
+    assert all(r.time == f.received and r.late_ms == 0.0 for r, f in zip(records, frames))
+    assert records[-1].state == "engaged" and records[-1].output == "policy"
+
+
+def test_a_camera_faster_than_the_rate_is_ticked_at_the_rate_on_its_newest_frames(renderer):
+    daemon, flight, clock, link, records, frames = build_with_camera(renderer, lambda f, c: SimCamera(f, c, fps=60))
+    asyncio.run(fly(daemon, clock, 2.0))
+    assert len(records) == 60  # daemon.rate_hz, not 60
+    assert np.diff([r.time for r in records]).min() >= (1 - RATE_SLACK) / 30 - 1e-9
+    assert all(0.0 <= r.time - f.received < 1 / 60 for r, f in zip(records, frames))  # the newest frame
+
+
+class StallingCamera:
+    """A frame-triggered camera whose stream can stall: no new frame, no ring (a frozen RTSP server)."""
+
+    def __init__(self, camera):
+        self.camera = camera
+        self.stalled = False
+        self.frame = None
+
+    def subscribe(self, callback):
+        self.camera.subscribe(lambda: self.stalled or callback())
+
+    def run(self):
+        return self.camera.run()
+
+    def latest(self):
+        if not self.stalled:
+            self.frame = self.camera.latest()
+        return self.frame
+
+    def health(self, now):
+        return self.camera.health(now)
+
+    def close(self):
+        self.camera.close()
+
+
+def test_when_frames_stop_the_watchdog_ticks_and_holds_then_frames_run_it_again(renderer):
+    daemon, flight, clock, link, records, frames = build_with_camera(renderer, lambda f, c: StallingCamera(SimCamera(f, c)))
+    camera = daemon.camera
+    script = [(0.2, lambda: daemon.request("engage")), (2.0, lambda: setattr(camera, "stalled", True)),
+              (3.0, lambda: setattr(camera, "stalled", False))]
+    asyncio.run(fly(daemon, clock, 5.0, script))
+    t0 = records[0].time
+    during = [r for r in records if 2.05 < r.time - t0 < 3.0]
+    np.testing.assert_allclose(np.diff([r.time for r in during]), FRAME_WATCHDOG_PERIODS / 30, atol=1e-9)
+    stale = [r for r in during if r.time - t0 > 2.3]
+    assert stale and all(r.state == "hold" and "frame_stale" in r.faults and r.command == [0.0] * 4 for r in stale)
+    after = [r for r in records if r.time - t0 > 3.05]
+    assert np.diff([r.time for r in after]) == pytest.approx(1 / 30)  # on each frame again
+    assert records[-1].state == "engaged"
+
+
+class LoopNeedingPolicy(TruePosePolicy):
+    """Its step ends only once the event loop has run a callback: a loop blocked while the tick waits
+    for the inference thread holds each step to the deadline."""
+
+    loop = None
+
+    def infer(self, images, odom):
+        ran = threading.Event()
+        self.loop.call_soon_threadsafe(ran.set)
+        ran.wait(2.0)
+        return super().infer(images, odom)
+
+
+def test_the_loop_runs_while_the_inference_thread_computes(renderer):
+    config = parse_config({"daemon": {"inference_deadline_ms": 200}, "policies": {"load": ["truth"], "active": "truth"}})
+    daemon, flight, clock, link, records = build(renderer, config=config)
+    policy = daemon.policies["truth"] = LoopNeedingPolicy(flight, "truth")
+    script = [(0.1, lambda: setattr(policy, "loop", asyncio.get_running_loop())), (0.2, lambda: daemon.request("engage"))]
+    asyncio.run(fly(daemon, clock, 1.5, script))
+    engaged = [r for r in records if r.state == "engaged"]
+    assert engaged and all(r.output == "policy" for r in engaged)
+    assert daemon.stats.late_inferences == 0 and not any("output_late" in r.faults for r in records)

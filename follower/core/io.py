@@ -140,6 +140,10 @@ class FrameSource(Protocol):
     def latest(self) -> Frame | None:
         """The newest frame, or None if none has arrived yet. Never blocks."""
 
+    # Optional: `subscribe(callback)`: call `callback()` in the loop's thread each time a new frame is
+    # stored, so that the tick runs on it (frame-triggered). A source without it is ticked on the
+    # daemon's own clock at daemon.rate_hz.
+
     def health(self, now: float) -> VideoHealth: ...
 
     def close(self) -> None: ...

@@ -9,6 +9,9 @@ test can run a minute of flight in a fraction of a second, deterministically:
   its inference thread holds time still, so compute is free in virtual time.
 - `await wait_until(t)`: for observers (a scripted operator, a test): returns once time has reached t
   and never holds time back, so an observer waiting on a socket cannot stall the world.
+- `await sleep_until(t, bell)`: the same, but it returns early once `bell.ring()` is called (the
+  frame-triggered tick: a new frame rings, t is the watchdog). A bell rung while nobody sleeps on it
+  makes the next such sleep return at once.
 """
 
 from __future__ import annotations
@@ -26,11 +29,43 @@ import time
 WAKE_MARGIN_S = 0.002
 
 
+class Bell:
+    """Brings a sleep_until(t, bell) forward. ring() is called from the loop's thread (a thread of its
+    own hands it over with loop.call_soon_threadsafe)."""
+
+    def __init__(self):
+        self.rung = False
+        self._sleeper: asyncio.Future | None = None
+        self._on_wake = None  # the virtual clock marks the sleeper awake here, before time can move
+
+    def ring(self) -> None:
+        self.rung = True
+        sleeper, on_wake = self._sleeper, self._on_wake
+        if sleeper is not None and not sleeper.done():
+            if on_wake is not None:
+                on_wake()
+            sleeper.set_result(None)
+
+    def take(self) -> bool:
+        """Whether it rang since the last take()."""
+        rung, self.rung = self.rung, False
+        return rung
+
+    def _arm(self, sleeper: asyncio.Future, on_wake=None) -> None:
+        self._sleeper, self._on_wake = sleeper, on_wake
+
+    def _disarm(self) -> None:
+        self._sleeper = self._on_wake = None
+
+
 class MonotonicClock:
     def now(self) -> float:
         return time.monotonic()
 
-    async def sleep_until(self, t: float) -> None:
+    async def sleep_until(self, t: float, bell: Bell | None = None) -> None:
+        if bell is not None:
+            await self._sleep_or_ring(t, bell)
+            return
         early = t - WAKE_MARGIN_S - time.monotonic()
         if early > 0.0:
             await asyncio.sleep(early)
@@ -40,7 +75,27 @@ class MonotonicClock:
         if rest > 0.0:
             time.sleep(rest)
 
-    wait_until = sleep_until
+    async def wait_until(self, t: float) -> None:
+        await self.sleep_until(t)
+
+    @staticmethod
+    async def _sleep_or_ring(t: float, bell: Bell) -> None:
+        if bell.rung:
+            await asyncio.sleep(0)
+            return
+        loop = asyncio.get_running_loop()
+        sleeper = loop.create_future()
+        bell._arm(sleeper)
+        timer = loop.call_later(max(0.0, t - WAKE_MARGIN_S - time.monotonic()),
+                                lambda: sleeper.done() or sleeper.set_result(None))
+        try:
+            await sleeper
+        finally:
+            timer.cancel()
+            bell._disarm()
+        rest = t - time.monotonic()
+        if not bell.rung and rest > 0.0:
+            time.sleep(rest)
 
 
 class VirtualClock:
@@ -65,16 +120,25 @@ class VirtualClock:
     def advance(self, dt: float) -> None:
         self._t += dt
 
-    async def sleep_until(self, t: float) -> None:
+    async def sleep_until(self, t: float, bell: Bell | None = None) -> None:
         task = asyncio.current_task()
         if task not in self._pacers:
             self._pacers.add(task)
             task.add_done_callback(self._leave)
+        if bell is not None and bell.rung:
+            await asyncio.sleep(0)
+            return
         self._asleep.add(task)
+        sleeper = self._wake_at(t)
+        if bell is not None:
+            # Awake from the ring on, synchronously: the driver must not move time before this task ran.
+            bell._arm(sleeper, lambda: self._asleep.discard(task))
         try:
-            await self._wake_at(t)
+            await sleeper
         finally:
             self._asleep.discard(task)
+            if bell is not None:
+                bell._disarm()
 
     async def wait_until(self, t: float) -> None:
         await self._wake_at(t)

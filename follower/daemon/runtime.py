@@ -1,4 +1,4 @@
-"""The tick: one asyncio loop at a fixed rate on absolute deadlines.
+"""The tick: one asyncio task, run by each new frame (at most daemon.rate_hz), with a watchdog.
 
 Each tick takes the newest frame and odometry, runs the active policy in the one inference thread,
 lets the supervisor decide, clamps through the fence, sends, and hands the tick's messages to the
@@ -6,6 +6,16 @@ flight log's and the live view's outlets (queues their own threads write from: a
 slow disk never delays or stops the tick). A tick whose inference is not
 back within the deadline sends hover (the supervisor sees `output_late`), and while the inference
 thread is still busy with a late frame the next ticks do not queue more work behind it.
+
+When the tick runs: a camera that can say when a frame arrives (FrameSource.subscribe) rings a bell,
+and the tick runs on that frame at once, so no frame waits for an unrelated clock (up to a period of
+glass-to-command latency). The rate stays at most rate_hz (a token bucket: a frame up to RATE_SLACK of
+a period early still runs at once, the average never exceeds the rate); when frames stop, a watchdog
+ticks every FRAME_WATCHDOG_PERIODS periods on the last frame, which the supervisor then judges stale
+and holds on. A camera that cannot say is ticked on absolute deadlines at rate_hz.
+
+The tick never blocks the loop: it awaits the inference thread's result as an event, so the links'
+receive callbacks, the console and the devices run meanwhile; the deadline is a timer on that wait.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ from follower.config import Config, ControllerParams, describe_error
 from follower.core import fence as fence_mod
 from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
-from follower.daemon.clock import VirtualClock
+from follower.daemon.clock import Bell, VirtualClock
 from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
 from follower.daemon.topics import FRAME, encode_tick_messages
@@ -33,6 +43,12 @@ from follower.policy.base import Outputs, Policy
 log = logging.getLogger("follower.daemon")
 
 DEVICE_STOP_S = 5.0  # how long a closed camera or link may take to end its run() task
+# With no new frame for this many periods the tick runs anyway (on the last frame): more than one, so
+# that a frame a little late still triggers its own tick rather than losing it to the watchdog.
+FRAME_WATCHDOG_PERIODS = 2.0
+# A frame this fraction of a period earlier than the rate allows still ticks at once (camera and
+# decoder jitter); over many ticks the rate stays at most rate_hz.
+RATE_SLACK = 0.25
 
 # States in which the policy runs (in HOLD too, so that its faults are seen before it flies again).
 FLYING = (State.ENGAGED, State.HOLD)
@@ -252,23 +268,36 @@ class Daemon:
         the daemon's clock)."""
         devices = [asyncio.ensure_future(self._device(d)) for d in (self.camera, self.link)]
         start = self.clock.now()
-        k = 0
+        end = math.inf if duration is None else start + duration - 1e-9
+        subscribe = getattr(self.camera, "subscribe", None)
+        bell = Bell() if callable(subscribe) else None
+        if bell is not None:
+            subscribe(bell.ring)
+        wait = FRAME_WATCHDOG_PERIODS * self.period if bell is not None else self.period
+        timer = start  # when the next tick runs without a frame (the watchdog, or the fixed rate)
+        earliest = start  # the rate's token bucket: no tick before this
         self._collector.start()
         try:
             while not self._stop.is_set():
-                slot = start + k * self.period
-                if duration is not None and slot - start >= duration - 1e-9:
+                await self.clock.sleep_until(min(timer, end), bell)
+                due = timer
+                if bell is not None and bell.take():
+                    frame = self.camera.latest()
+                    arrived = frame.received if frame is not None and frame.received is not None else self.clock.now()
+                    due = max(earliest, min(arrived, self.clock.now()))
+                if due >= end:
                     break
-                await self.clock.sleep_until(slot)
+                if due > self.clock.now():  # a frame early for the rate (one arriving meanwhile is newer still)
+                    await self.clock.sleep_until(due)
                 now = self.clock.now()
-                late = now - slot
-                if late >= self.period:  # skip the slots we missed instead of bursting to catch up
+                late = now - due
+                if late >= self.period:  # count the periods we missed; never burst to catch up
                     missed = int(late // self.period)
                     self.stats.deadline_misses += missed
-                    k += missed
-                    slot = start + k * self.period
-                await self.tick(now, late=max(0.0, now - slot))
-                k += 1
+                    due += missed * self.period
+                await self.tick(now, late=max(0.0, now - due))
+                earliest = max(earliest, due - RATE_SLACK * self.period) + self.period
+                timer = due + wait
         finally:
             self._collector.stop()
             self.shutdown()
@@ -382,16 +411,15 @@ class Daemon:
             return None, None, None, True  # the thread is still on an earlier, late frame
         t0 = time.perf_counter()
         self._busy = self._executor.submit(_timed_step, policy, image, odom)
-        try:
-            # Waited for in the loop's thread: the worker's result wakes it directly, where awaiting the
-            # future adds a self-pipe write, an epoll wake-up and a task switch (median hand-off 0.07 ms
-            # against 0.17 ms, bench/loop.py). The tick has nothing else to do meanwhile, the wait ends
-            # at the deadline, and the worker thread keeps a hung policy from holding the loop past it.
-            outputs, cpu_s = self._busy.result(timeout=self.deadline)
-        except TimeoutError:
+        done = asyncio.wrap_future(self._busy)  # set on the loop when the thread is done: no blocking wait
+        await asyncio.wait((done,), timeout=self.deadline)
+        if not done.done():
             self.stats.late_inferences += 1
             self._busy.add_done_callback(self._report_late_step(policy.name, t0))
+            done.add_done_callback(lambda f: f.cancelled() or f.exception())  # reported there, not here
             return None, None, None, True
+        try:
+            outputs, cpu_s = done.result()
         except Exception as exc:  # a policy that raises is treated like one that returns NaN
             log.error("policy %s failed: %s", policy.name, exc)
             return Outputs(np.full(4, np.nan)), None, None, False

@@ -95,9 +95,14 @@ class SimCamera:
         self._frame: Frame | None = None
         self._seq = 0
         self._closed = asyncio.Event()
+        self._subscribers: list = []
+
+    def subscribe(self, callback) -> None:
+        """callback() after each new frame (follower.core.io.FrameSource): called in the loop, at once."""
+        self._subscribers.append(callback)
 
     async def run(self) -> None:
-        next_frame = self.clock.now()
+        start = self.clock.now()
         while not self._closed.is_set():
             now = self.clock.now()
             f = self.flight
@@ -105,8 +110,10 @@ class SimCamera:
             t, image = f.render_delayed()
             self._frame = Frame(image=image, time=f.to_clock(t), seq=self._seq, received=now)
             self._seq += 1
-            next_frame += self.frame_period
-            await self.clock.sleep_until(next_frame)
+            for callback in self._subscribers:
+                callback()
+            # Absolute times (not a running sum): the frames, and the ticks they trigger, do not drift.
+            await self.clock.sleep_until(start + self._seq * self.frame_period)
 
     def latest(self) -> Frame | None:
         return self._frame
