@@ -94,6 +94,9 @@ class StreamVideo(_Model):
 
     kind: Literal["rtsp", "sdp"]
     url: str = Field(min_length=1, description="rtsp://host/path or the path of an SDP file")
+    # GStreamer hands each picture to the decoder at its last packet; FFmpeg's parser a frame period
+    # later (bench/video_latency.py --decoder). GStreamer needs Debian's python3-gi and its plugins.
+    decoder: Literal["gstreamer", "ffmpeg"] = Field("gstreamer", description="who decodes the H.264 stream")
     open_timeout_ms: int = Field(3000, gt=0, le=60000)
     read_timeout_ms: int = Field(500, gt=0, le=60000, description="a frozen stream is noticed after 2-3x this")
     # About one frame period plus a few ms on loopback at 30 fps (bench/video_latency.py); too high is the

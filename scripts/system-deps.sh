@@ -2,7 +2,9 @@
 # Install the Debian packages the project needs, only those that are missing.
 # MuJoCo renders headless through EGL on Mesa's llvmpipe (MUJOCO_GL=egl).
 # GStreamer serves RTSP and sends RTP for the video tests and the simulated vehicles
-# (follower/sim/vehicles/camera_sender.py, run with Debian's /usr/bin/python3 for python3-gi; x264enc is in -ugly).
+# (follower/sim/vehicles/camera_sender.py, run with Debian's /usr/bin/python3 for python3-gi; x264enc is in -ugly),
+# and decodes the network camera for the daemon (follower/video/gst_decoder.py: avdec_h264 is in -libav,
+# sdpdemux in -bad).
 set -euo pipefail
 packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
   python3-gi gir1.2-gst-rtsp-server-1.0 gstreamer1.0-rtsp gstreamer1.0-tools

@@ -12,6 +12,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -42,7 +43,8 @@ def _gstreamer_missing() -> str:
     probe = (
         "import gi; gi.require_version('Gst', '1.0'); gi.require_version('GstRtspServer', '1.0');"
         "from gi.repository import Gst, GstRtspServer; Gst.init(None);"
-        "assert all(Gst.ElementFactory.find(e) for e in ('x264enc', 'rtph264pay', 'appsrc', 'udpsink'))"
+        "assert all(Gst.ElementFactory.find(e) for e in ('x264enc', 'rtph264pay', 'appsrc', 'udpsink', 'rtspsrc',"
+        "'sdpdemux', 'rtph264depay', 'avdec_h264', 'appsink'))"
     )
     result = subprocess.run([DEBIAN_PYTHON, "-c", probe], capture_output=True, timeout=30)
     if result.returncode != 0:
@@ -180,15 +182,27 @@ class Feeder:
 
 
 @needs_gstreamer
-def test_frames_arrive_preprocessed_in_order_with_capture_times(processes):
+@pytest.mark.parametrize("decoder", ["gstreamer", "ffmpeg"])
+def test_frames_arrive_preprocessed_in_order_with_capture_times(processes, decoder):
     _, url = processes.rtsp_server("--size", "320x240")
+    rings = []
 
     async def scenario():
-        async with streaming("rtsp", url) as source:
+        async with streaming("rtsp", url, decoder=decoder) as source:
             assert isinstance(source, FrameSource)
+            loop = asyncio.get_running_loop()
+            source.subscribe(lambda: rings.append(threading.current_thread() is threading.main_thread()))
             await until(source, connected, 10, "connection")
             frames = await distinct_frames(source, 0.7)
             health = source.health(time.monotonic())
+            assert loop.is_running()
+        # Each new frame told the subscriber, in the loop's thread (the daemon ticks on it).
+        assert len(rings) >= len(frames) and all(rings)
+        # GStreamer says when each picture's last packet was in: before its decoding ended.
+        if decoder == "gstreamer":
+            assert all(f.arrived is not None and 0.0 <= f.received - f.arrived < 0.1 for f in frames)
+        else:
+            assert all(f.arrived is None for f in frames)
         assert len(frames) >= 10, f"only {len(frames)} frames in 0.7 s of a 30 fps stream"
         assert all(f.image.shape == IMAGE_SHAPE and f.image.dtype == np.uint8 for f in frames)
         assert all(b.seq > a.seq and b.received > a.received for a, b in zip(frames, frames[1:]))

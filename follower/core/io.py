@@ -35,6 +35,7 @@ class Frame:
     # Why the source judged the picture unusable (its size was not the stream's, or below the minimum):
     # the supervisor treats the frame as corrupt, so it is never flown on.
     fault: str | None = None
+    arrived: float | None = None  # when its last packet was in, before decoding; None where the decoder does not say
 
 
 @dataclass(frozen=True, slots=True)

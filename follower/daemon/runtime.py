@@ -68,6 +68,8 @@ class TickRecord:
     frame_time: float | None
     frame_seq: int | None
     frame_age: float | None
+    frame_received: float | None  # when the frame was decoded in our process (the tick's wait starts there)
+    frame_arrived: float | None  # when its last packet was in, before decoding, where the decoder says
     odometry_time: float | None
     odometry_age: float | None
     odom: tuple[float, float] | None
@@ -78,7 +80,7 @@ class TickRecord:
     inference_cpu_ms: float | None  # the inference thread's CPU time for it: far below inference_ms = it waited
     link: str  # the vehicle link's connection (connecting, connected, lost)
     vehicle_mode: str | None  # the vehicle's flight mode, as the link reports it
-    late_ms: float  # how late the tick started after its deadline
+    late_ms: float  # how late the tick started after it was due (its frame's arrival, or the watchdog)
     sent_time: float  # when the command (or nothing) went out, on the daemon's clock
     gc_ms: float = 0.0  # time the garbage collector ran since the previous tick (it holds every thread)
     gc_generation: int | None = None  # the highest generation it collected then, None: it did not run
@@ -377,6 +379,8 @@ class Daemon:
             frame_time=frame.time if frame else None,
             frame_seq=frame.seq if frame else None,
             frame_age=(now - frame.time) if frame else None,
+            frame_received=frame.received if frame else None,
+            frame_arrived=frame.arrived if frame else None,
             odometry_time=sample.time if sample else None,
             odometry_age=(now - sample.time) if sample else None,
             odom=(float(odo.vx), float(odo.vy)) if odo else None,

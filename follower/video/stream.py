@@ -1,10 +1,19 @@
-"""The camera over the network: RTSP (a URL) or RTP described by an SDP file (the Bebop 2), decoded by
-OpenCV's FFmpeg backend in a thread of its own that keeps only the newest frame.
+"""The camera over the network: RTSP (a URL) or RTP described by an SDP file (the Bebop 2), decoded in a
+thread of its own that keeps only the newest frame, and tells subscribers (the tick) of each one.
 
-Measured on loopback (bench/video_latency.py, shared/notes/MEASURED.md):
-- One decoder thread (no frame-threading delay); glass to latest() is then one frame period plus 2-5 ms
-  (70 ms at 15 fps, 36 ms at 30, 18 ms at 60), as if each picture were closed only when the next
-  one starts.
+Two decoders (video.decoder), measured on loopback at 640x480, 30 fps (bench/video_latency.py
+--decoder, BENCHMARKS.md):
+- "gstreamer" (the default): gst_decoder.py in a process of its own (Debian's python3-gi), rtspsrc or
+  sdpdemux with no jitter buffer, rtph264depay, avdec_h264 on one thread, raw pictures over a pipe.
+  The depayloader closes a picture at its last packet (the RTP marker): glass to latest() 3 ms p50 over
+  RTSP, 5 ms over RTP/SDP. It also says when that last packet was in (Frame.arrived). Each picture
+  comes with its negotiated size, so a size change mid-stream is announced (no frame fault), and
+  the open and read timeouts below are its own: no picture within them ends the process.
+- "ffmpeg": OpenCV's FFmpeg backend, one decoder thread (no frame-threading delay). Its H.264 parser
+  closes a picture only when the next one starts: glass to latest() one frame period plus 2-5 ms
+  (70 ms at 15 fps, 36 ms at 30, 18 ms at 60); FFmpeg's low-delay flags (flags low_delay, max_delay 0,
+  reorder_queue_size 0) change nothing (36 ms), fflags nobuffer loses the first key frame (below).
+With FFmpeg:
 - RTSP opens with a probe of the first packet only, which it keeps: the server's session description
   carries the H.264 parameters (sprop-parameter-sets), so the first frame comes 0.08 s after the open
   starts, which is what a reconnect costs. FFmpeg's default probe takes about 1 s; `fflags nobuffer`
@@ -20,6 +29,7 @@ Measured on loopback (bench/video_latency.py, shared/notes/MEASURED.md):
   after two or three read timeouts, and close() waits for that at most.
 - OpenCV scales a picture whose size changes mid-stream to the size the capture opened with; the
   stretch to the policy's 108x60 is the same either way, and the new size shows after a reconnect.
+With either:
 - A picture whose size is not the one the capture announced, or below video.min_width x
   video.min_height (2x2, 2048x16: nothing to fly on once stretched to 108x60), is a frame fault: the
   frame is marked (Frame.fault) and counted (VideoHealth.wrong_size), and the supervisor holds on it.
@@ -36,8 +46,13 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import math
 import os
+import select
+import struct
+import subprocess
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -93,6 +108,106 @@ class _StreamTime:
         return pts + self._offsets[0][1] - self.latency
 
 
+_GST_DECODER = Path(__file__).with_name("gst_decoder.py")
+_GST_HEADER = struct.Struct("<4sIIqd")  # gst_decoder.HEADER: magic, width, height, pts ns (-1: none), depayloaded
+_GST_MAGIC = b"FRM1"
+SYSTEM_PYTHON = "/usr/bin/python3"  # python3-gi is visible from Debian's python only
+
+
+class GstCapture:
+    """The GStreamer decoder (gst_decoder.py, its own process) behind the part of cv2.VideoCapture's
+    interface StreamSource uses. Open = the first picture decoded within the open timeout (kept for
+    the first read()); a read with no picture within the read timeout fails, as FFmpeg's does."""
+
+    def __init__(self, kind: str, url: str, open_timeout_ms: int, read_timeout_ms: int):
+        self.read_timeout = read_timeout_ms / 1000.0
+        self.size = (0, 0)
+        self.pts_ms = 0.0  # none: StreamSource's timing then falls back to receive - latency
+        self.depayloaded: float | None = None  # CLOCK_MONOTONIC time of the last picture's last packet
+        self.error = ""
+        self.timed_out = False
+        self._first = None
+        try:
+            self._process = subprocess.Popen([SYSTEM_PYTHON, str(_GST_DECODER), "--kind", kind, "--url", url],
+                                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        except OSError as exc:
+            self._process, self.error = None, f"cannot start the GStreamer decoder: {exc}"
+            return
+        self._first = self._read_picture(open_timeout_ms / 1000.0)
+
+    def isOpened(self) -> bool:  # noqa: N802 - cv2.VideoCapture's name
+        return self._first is not None
+
+    def get(self, prop: int) -> float:
+        if prop == cv2.CAP_PROP_FRAME_WIDTH:
+            return float(self.size[0])
+        if prop == cv2.CAP_PROP_FRAME_HEIGHT:
+            return float(self.size[1])
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return self.pts_ms
+        return 0.0
+
+    def read(self):
+        if self._first is not None:
+            image, self._first = self._first, None
+            return True, image
+        image = self._read_picture(self.read_timeout)
+        return image is not None, image
+
+    def _read_exactly(self, n: int, deadline: float) -> bytes | None:
+        fd, chunks, left = self._process.stdout.fileno(), [], n
+        while left:
+            wait = deadline - time.monotonic()
+            if wait <= 0 or not select.select([fd], [], [], wait)[0]:
+                self.timed_out, self.error = True, "timed out: no picture"
+                return None
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                self.error = self._exit_reason()
+                return None
+            chunks.append(chunk)
+            left -= len(chunk)
+        return b"".join(chunks)
+
+    def _read_picture(self, timeout: float):
+        if self._process is None:
+            return None
+        deadline = time.monotonic() + timeout
+        header = self._read_exactly(_GST_HEADER.size, deadline)
+        if header is None:
+            return None
+        magic, width, height, pts, depayloaded = _GST_HEADER.unpack(header)
+        if magic != _GST_MAGIC or not (0 < width <= 8192 and 0 < height <= 8192):
+            self.error = "the GStreamer decoder wrote something other than a picture"
+            return None
+        # A picture already in flight gets the rest of a read timeout from its header on.
+        data = self._read_exactly(width * height * 3, max(deadline, time.monotonic() + self.read_timeout))
+        if data is None:
+            return None
+        self.pts_ms = pts / 1e6 if pts >= 0 else 0.0
+        self.size = (width, height)
+        self.depayloaded = depayloaded if math.isfinite(depayloaded) else None
+        return np.frombuffer(data, np.uint8).reshape(height, width, 3)
+
+    def _exit_reason(self) -> str:
+        try:
+            self._process.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            return "the GStreamer decoder closed its output"
+        lines = self._process.stderr.read().decode(errors="replace").strip().splitlines()
+        return lines[-1] if lines else f"the GStreamer decoder exited with status {self._process.returncode}"
+
+    def release(self) -> None:
+        if self._process is None or self._process.poll() is not None:
+            return
+        self._process.terminate()
+        try:
+            self._process.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
+
+
 class StreamSource:
     """follower.core.io.FrameSource for config kinds "rtsp" (url = rtsp://...) and "sdp" (url = SDP file)."""
 
@@ -101,6 +216,7 @@ class StreamSource:
             raise ValueError(f"video kind must be one of {sorted(_PROTOCOL)}, got {config.kind!r}")
         self.kind = config.kind
         self.url = config.url
+        self.decoder = config.decoder
         self.clock = clock
         self.open_timeout_ms = int(config.open_timeout_ms)
         self.read_timeout_ms = int(config.read_timeout_ms)
@@ -126,13 +242,15 @@ class StreamSource:
         self._reason = f"opening {self.url}"
         self._source_size: tuple[int, int] | None = None
         self._receive_times: collections.deque[float] = collections.deque(maxlen=_FPS_WINDOW)
+        self._subscribers: list = []
+        self._loop: asyncio.AbstractEventLoop | None = None  # run()'s, where subscribers are called
 
     # --- the FrameSource contract -----------------------------------------------------------------
 
     async def run(self) -> None:
         if self._thread is not None:
             raise RuntimeError("StreamSource.run() called twice")
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         ended = loop.create_future()
 
         def decode_then_wake():
@@ -153,6 +271,10 @@ class StreamSource:
 
     def latest(self) -> Frame | None:
         return self._frame  # swapped whole under the lock by the decoder; reading a reference never waits
+
+    def subscribe(self, callback) -> None:
+        """callback() in run()'s loop after each new frame (handed over from the decoder thread)."""
+        self._subscribers.append(callback)
 
     def health(self, now: float) -> VideoHealth:
         with self._lock:
@@ -213,10 +335,20 @@ class StreamSource:
             self._set_reason(f"{outcome}; reopening")
             delay = min(2.0 * delay, self.reconnect_max)
 
-    def _open(self) -> tuple[cv2.VideoCapture | None, str]:
+    def _open(self) -> tuple[cv2.VideoCapture | GstCapture | None, str]:
         """An opened capture, or None and why not."""
         if self.kind == "sdp" and not Path(self.url).is_file():
             return None, f"no SDP file at {self.url}"
+        if self.decoder == "gstreamer":
+            capture = GstCapture(self.kind, self.url, self.open_timeout_ms, self.read_timeout_ms)
+            if not capture.isOpened():
+                capture.release()
+                if capture.timed_out:
+                    return None, f"cannot open {self.url} (refused, or no answer within {self.open_timeout_ms} ms)"
+                return None, f"cannot open {self.url}: {capture.error}"
+            self._timing.reset()
+            self._announced_size = capture.size
+            return capture, ""
         params = [
             cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, self.open_timeout_ms,
             cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms,
@@ -253,9 +385,15 @@ class StreamSource:
             while not self._stop.is_set():
                 ok, image = capture.read()
                 if not ok:
-                    return decoded, "stream ended or timed out"
+                    return decoded, getattr(capture, "error", "") or "stream ended or timed out"
                 received = self.clock.now()
-                decoded |= self._accept(image, received, capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+                arrived = None  # when its last packet was in, where the decoder says (GStreamer)
+                if isinstance(capture, GstCapture):
+                    # Each picture's size is its negotiated caps: a new size mid-stream is announced.
+                    self._announced_size = capture.size
+                    if capture.depayloaded is not None:
+                        arrived = received - max(0.0, time.monotonic() - capture.depayloaded)
+                decoded |= self._accept(image, received, capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, arrived)
         except cv2.error as exc:  # a decoder failure is the stream's fault: reconnect rather than die
             return decoded, f"decoder error: {str(exc).strip().splitlines()[-1]}"
         return decoded, "closed"
@@ -272,7 +410,7 @@ class StreamSource:
                     "(video.min_width, video.min_height)")
         return None
 
-    def _accept(self, image, received: float, pts: float) -> bool:
+    def _accept(self, image, received: float, pts: float, arrived: float | None = None) -> bool:
         """Preprocess a decoded picture and make it the newest frame; drop and count one that is unusable.
         A picture of the wrong size (_size_fault) is made the newest frame marked with its fault, and
         counted: the supervisor then holds on it, as on a corrupt frame."""
@@ -295,14 +433,24 @@ class StreamSource:
         fault = self._size_fault(size, (image.shape[1], image.shape[0]))
         policy_image = preprocess(image, color="bgr")
         with self._lock:
-            self._frame = Frame(image=policy_image, time=capture_time, seq=self._seq, received=received, fault=fault)
+            self._frame = Frame(image=policy_image, time=capture_time, seq=self._seq, received=received, fault=fault,
+                                arrived=arrived)
             if fault is not None:
                 self._wrong_size += 1
                 self._frame_fault = fault
             self._seq += 1
             self._source_size = size
             self._receive_times.append(received)
+        self._notify()
         return True
+
+    def _notify(self) -> None:
+        loop = self._loop
+        for callback in self._subscribers if loop is not None else ():
+            try:
+                loop.call_soon_threadsafe(callback)
+            except RuntimeError:  # the loop has closed: nobody ticks on frames any more
+                return
 
     def _set_reason(self, reason: str) -> None:
         with self._lock:
