@@ -1,7 +1,8 @@
 """Glass-to-latest latency of the network camera on loopback: frames carrying a time code go into a real
 sender and come out of follower.video.stream.StreamSource.latest().
 
-    .venv/bin/python bench/video_latency.py [--kind rtsp|sdp] [--seconds 15] [--size 640x480] [--fps 30]
+    .venv/bin/python bench/video_latency.py [--kind rtsp|sdp] [--decoder gstreamer|ffmpeg] [--seconds 15]
+        [--size 640x480] [--fps 30]
 
 rtsp: follower/sim/vehicles/camera_sender.py --stdin (GStreamer RTSP server, x264 zero-latency), read over TCP.
 sdp:  gst-launch-1.0 fdsrc ! x264enc ! rtph264pay ! udpsink, read through an SDP file (the Bebop's way).
@@ -108,50 +109,8 @@ def feed(sender, width, height, fps, sent: dict, stop: threading.Event):
         time.sleep(max(0.0, start + index * period - time.monotonic()))
 
 
-def gstreamer_pipeline(kind: str, url: str) -> list[str]:
-    """gst-launch-1.0 arguments that decode `url` to raw BGR on stdout: the GStreamer path to compare."""
-    if kind == "rtsp":
-        source = f"rtspsrc location={url} latency=0 protocols=tcp ! rtph264depay"
-    else:
-        port = next(line.split()[1] for line in Path(url).read_text().splitlines() if line.startswith("m=video"))
-        source = (f"udpsrc address=127.0.0.1 port={port} caps=application/x-rtp,media=video,encoding-name=H264,"
-                  "payload=96,clock-rate=90000 ! rtph264depay")
-    pipeline = f"{source} ! avdec_h264 max-threads=1 ! videoconvert ! video/x-raw,format=BGR ! fdsink fd=1 sync=false"
-    return ["gst-launch-1.0", "-q", *pipeline.split()]
-
-
-def measure_gstreamer(url, kind, seconds, width, height, sent):
-    """Glass to a decoded, preprocessed picture read from a gst-launch-1.0 pipeline (rtph264depay hands
-    the decoder each picture when its last packet, the RTP marker, arrives)."""
-    from follower.video.preprocess import preprocess
-
-    decoder = subprocess.Popen(gstreamer_pipeline(kind, url), stdout=subprocess.PIPE, bufsize=0)
-    size = width * height * 3
-    rows, unreadable, frames, start = [], 0, 0, time.monotonic()
-    try:
-        while time.monotonic() - start < seconds:
-            data = bytearray()
-            while len(data) < size:
-                chunk = decoder.stdout.read(size - len(data))
-                if not chunk:
-                    sys.exit(f"gst-launch-1.0 ended: {decoder.wait()}")
-                data += chunk
-            received = time.monotonic()
-            frames += 1
-            image = preprocess(np.frombuffer(bytes(data), np.uint8).reshape(height, width, 3), color="bgr")
-            glass = sent.get(read_index(image))
-            if glass is None or not 0 <= received - glass < 5:
-                unreadable += 1
-            elif received - start > WARM_UP_S:
-                rows.append((received - glass, received - glass, received - glass))
-    finally:
-        decoder.terminate()
-        decoder.wait(timeout=10)
-    return np.array(rows) * 1000, unreadable, frames
-
-
-async def measure(url, kind, seconds, latency_ms, sent):
-    config = StreamVideo(kind=kind, url=url, latency_ms=latency_ms)
+async def measure(url, kind, seconds, latency_ms, sent, decoder):
+    config = StreamVideo(kind=kind, url=url, latency_ms=latency_ms, decoder=decoder)
     source = StreamSource(config, MonotonicClock())
     task = asyncio.create_task(source.run())
     rows, last_seq, start, unreadable = [], None, time.monotonic(), 0
@@ -177,8 +136,7 @@ def main():
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--size", default="640x480")
     parser.add_argument("--fps", type=int, default=30)
-    parser.add_argument("--decoder", choices=("ffmpeg", "gstreamer"), default="ffmpeg",
-                        help="StreamSource (OpenCV's FFmpeg), or a GStreamer pipeline (gst-launch-1.0) to compare")
+    parser.add_argument("--decoder", choices=("gstreamer", "ffmpeg"), default=StreamVideo.model_fields["decoder"].default)
     parser.add_argument("--latency-ms", type=float, default=StreamVideo.model_fields["latency_ms"].default)
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
@@ -189,28 +147,17 @@ def main():
         feeder = threading.Thread(target=feed, args=(sender, width, height, args.fps, sent, stop), daemon=True)
         feeder.start()
         try:
-            if args.decoder == "gstreamer":
-                ms, unreadable, frames = measure_gstreamer(url, args.kind, args.seconds, width, height, sent)
-            else:
-                ms, unreadable, health = asyncio.run(measure(url, args.kind, args.seconds, args.latency_ms, sent))
+            ms, unreadable, health = asyncio.run(measure(url, args.kind, args.seconds, args.latency_ms, sent, args.decoder))
         finally:
             stop.set()
             sender.stdin.close()
             sender.terminate()
             sender.wait(timeout=10)
 
-    if args.decoder == "gstreamer":
-        if len(ms) == 0:
-            sys.exit("no frame measured")
-        print(f"{args.kind} {width}x{height} at {args.fps} fps through gst-launch-1.0 (avdec_h264), {len(ms)} frames "
-              f"measured after {WARM_UP_S:.0f} s, {unreadable} time codes unreadable, {frames} frames decoded")
-        print(f"glass to decoded: min {ms[:, 0].min():5.1f}  p50 {np.percentile(ms[:, 0], 50):5.1f}  "
-              f"p90 {np.percentile(ms[:, 0], 90):5.1f}  p99 {np.percentile(ms[:, 0], 99):5.1f}  max {ms[:, 0].max():5.1f} ms")
-        return
     if len(ms) == 0:
         sys.exit(f"no frame measured: {health.as_dict()}")
     pct = lambda column, q: float(np.percentile(ms[:, column], q))  # noqa: E731
-    print(f"{args.kind} {width}x{height} at {args.fps} fps, {len(ms)} frames measured after {WARM_UP_S:.0f} s, "
+    print(f"{args.kind} {width}x{height} at {args.fps} fps, {args.decoder}, {len(ms)} frames measured after {WARM_UP_S:.0f} s, "
           f"{unreadable} time codes unreadable; decoder: {health.frames} frames, {health.dropped} dropped, "
           f"{health.reconnects} reconnects, {health.detail.get('fps')} fps")  # fmt: skip
     print(f"glass to latest(): min {ms[:, 0].min():5.1f}  p50 {pct(0, 50):5.1f}  p90 {pct(0, 90):5.1f}  "
