@@ -334,7 +334,19 @@ def test_a_camera_faster_than_the_rate_is_ticked_at_the_rate_on_its_newest_frame
     asyncio.run(fly(daemon, clock, 2.0))
     assert len(records) == 60  # daemon.rate_hz, not 60
     assert np.diff([r.time for r in records]).min() >= (1 - RATE_SLACK) / 30 - 1e-9
-    assert all(0.0 <= r.time - f.received < 1 / 60 for r, f in zip(records, frames))  # the newest frame
+    assert all(r.time == f.received for r, f in zip(records, frames))  # every other frame, at once
+
+
+def test_a_camera_a_little_faster_than_the_rate_loses_a_frame_now_and_then_and_none_waits(renderer):
+    """30.3 fps (a camera clock 1 % fast, as the simulated vehicles' 33 ms frames): waiting for the rate
+    would make the frames wait longer and longer, up to a period; skipping one when the slack is spent
+    (about one in 26) keeps the rate and no frame waits."""
+    daemon, flight, clock, link, records, frames = build_with_camera(renderer, lambda f, c: SimCamera(f, c, fps=30.3))
+    asyncio.run(fly(daemon, clock, 10.0))
+    assert 290 <= len(records) <= 300  # at most rate_hz
+    assert all(r.time == f.received for r, f in zip(records, frames))
+    steps = np.diff([f.seq for f in frames])
+    assert steps.min() == 1 and steps.max() == 2  # no frame twice; a few skipped
 
 
 class StallingCamera:

@@ -449,6 +449,21 @@ def test_missing_sdp_file_is_named(tmp_path):
     asyncio.run(scenario())
 
 
+@needs_gstreamer
+def test_what_the_gstreamer_decoder_says_when_it_fails_is_the_reason(tmp_path, caplog):
+    path = tmp_path / "garbage.sdp"
+    path.write_text("not a session description\n")
+
+    async def scenario():
+        async with streaming("sdp", str(path)) as source:
+            await until(source, lambda h: f"cannot open {path}: gstreamer: " in h.reason, 5, "reason")
+            assert source.health(time.monotonic()).connection is Connection.CONNECTING
+
+    with caplog.at_level("INFO", logger="follower.video.native"):
+        asyncio.run(scenario())
+    assert any(r.getMessage().startswith("gstreamer: ") for r in caplog.records)  # in the journal too
+
+
 def test_run_after_close_returns_at_once():
     source = StreamSource(StreamVideo(kind="rtsp", url="rtsp://127.0.0.1:9/front", **FAST), MonotonicClock())
     source.close()

@@ -9,10 +9,12 @@ thread is still busy with a late frame the next ticks do not queue more work beh
 
 When the tick runs: a camera that can say when a frame arrives (FrameSource.subscribe) rings a bell,
 and the tick runs on that frame at once, so no frame waits for an unrelated clock (up to a period of
-glass-to-command latency). The rate stays at most rate_hz (a token bucket: a frame up to RATE_SLACK of
-a period early still runs at once, the average never exceeds the rate); when frames stop, a watchdog
-ticks every FRAME_WATCHDOG_PERIODS periods on the last frame, which the supervisor then judges stale
-and holds on. A camera that cannot say is ticked on absolute deadlines at rate_hz.
+glass-to-command latency). The rate stays at most rate_hz: a frame up to RATE_SLACK of a period
+earlier than the rate allows (jitter) still runs at once, one earlier still is skipped rather than
+waited for (a camera faster than the rate: the next frame is newer), and over many ticks the rate
+never exceeds rate_hz (a virtual schedule, as a token bucket's). When frames stop, a watchdog ticks
+every FRAME_WATCHDOG_PERIODS periods on the last frame, which the supervisor then judges stale and
+holds on. A camera that cannot say is ticked on absolute deadlines at rate_hz.
 
 The tick never blocks the loop: it awaits the inference thread's result as an event, so the links'
 receive callbacks, the console and the devices run meanwhile; the deadline is a timer on that wait.
@@ -47,7 +49,7 @@ DEVICE_STOP_S = 5.0  # how long a closed camera or link may take to end its run(
 # that a frame a little late still triggers its own tick rather than losing it to the watchdog.
 FRAME_WATCHDOG_PERIODS = 2.0
 # A frame this fraction of a period earlier than the rate allows still ticks at once (camera and
-# decoder jitter); over many ticks the rate stays at most rate_hz.
+# decoder jitter); an earlier one is skipped. Over many ticks the rate stays at most rate_hz.
 RATE_SLACK = 0.25
 
 # States in which the policy runs (in HOLD too, so that its faults are seen before it flies again).
@@ -276,8 +278,9 @@ class Daemon:
         if bell is not None:
             subscribe(bell.ring)
         wait = FRAME_WATCHDOG_PERIODS * self.period if bell is not None else self.period
-        timer = start  # when the next tick runs without a frame (the watchdog, or the fixed rate)
-        earliest = start  # the rate's token bucket: no tick before this
+        timer = start  # when the next tick runs without a new frame (the watchdog, or the fixed rate)
+        allowed = start  # the rate limit: a frame arriving before allowed - RATE_SLACK periods is skipped
+        used = None  # the sequence number of the frame the last tick ran on
         self._collector.start()
         try:
             while not self._stop.is_set():
@@ -285,12 +288,15 @@ class Daemon:
                 due = timer
                 if bell is not None and bell.take():
                     frame = self.camera.latest()
-                    arrived = frame.received if frame is not None and frame.received is not None else self.clock.now()
-                    due = max(earliest, min(arrived, self.clock.now()))
+                    if frame is None or frame.seq == used:
+                        continue  # a ring for a frame a tick already ran on
+                    arrived = min(frame.received if frame.received is not None else math.inf, self.clock.now())
+                    if arrived < allowed - RATE_SLACK * self.period:
+                        # Frames faster than rate_hz: skipped, not waited for (the next one is newer).
+                        continue
+                    due = arrived
                 if due >= end:
                     break
-                if due > self.clock.now():  # a frame early for the rate (one arriving meanwhile is newer still)
-                    await self.clock.sleep_until(due)
                 now = self.clock.now()
                 late = now - due
                 if late >= self.period:  # count the periods we missed; never burst to catch up
@@ -298,7 +304,8 @@ class Daemon:
                     self.stats.deadline_misses += missed
                     due += missed * self.period
                 await self.tick(now, late=max(0.0, now - due))
-                earliest = max(earliest, due - RATE_SLACK * self.period) + self.period
+                used = self.last_frame.seq if self.last_frame is not None else None
+                allowed = max(allowed, due) + self.period
                 timer = due + wait
         finally:
             self._collector.stop()

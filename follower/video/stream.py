@@ -59,6 +59,8 @@ import cv2
 import numpy as np
 
 from follower.core.io import Connection, Frame, VideoHealth
+from follower.video.native_log import level_of
+from follower.video.native_log import log as native_log
 from follower.video import timecode
 from follower.video.preprocess import preprocess
 
@@ -127,12 +129,15 @@ class GstCapture:
         self.error = ""
         self.timed_out = False
         self._first = None
+        self._said: collections.deque[str] = collections.deque(maxlen=5)  # its last lines on stderr
         try:
             self._process = subprocess.Popen([SYSTEM_PYTHON, str(_GST_DECODER), "--kind", kind, "--url", url],
                                              stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         except OSError as exc:
             self._process, self.error = None, f"cannot start the GStreamer decoder: {exc}"
             return
+        # Drained as it comes (a full pipe would stop the decoder), into the journal as FFmpeg's are.
+        threading.Thread(target=self._drain_stderr, name="gstreamer stderr", daemon=True).start()
         self._first = self._read_picture(open_timeout_ms / 1000.0)
 
     def isOpened(self) -> bool:  # noqa: N802 - cv2.VideoCapture's name
@@ -189,13 +194,20 @@ class GstCapture:
         self.depayloaded = depayloaded if math.isfinite(depayloaded) else None
         return np.frombuffer(data, np.uint8).reshape(height, width, 3)
 
+    def _drain_stderr(self) -> None:
+        for raw in self._process.stderr:
+            line = raw.decode(errors="replace").strip()
+            if line:
+                self._said.append(line)
+                native_log.log(level_of(line), "gstreamer: %s", line)
+
     def _exit_reason(self) -> str:
         try:
             self._process.wait(timeout=1.0)
         except subprocess.TimeoutExpired:
             return "the GStreamer decoder closed its output"
-        lines = self._process.stderr.read().decode(errors="replace").strip().splitlines()
-        return lines[-1] if lines else f"the GStreamer decoder exited with status {self._process.returncode}"
+        time.sleep(0.05)  # its last words, through the drain
+        return self._said[-1] if self._said else f"the GStreamer decoder exited with status {self._process.returncode}"
 
     def release(self) -> None:
         if self._process is None or self._process.poll() is not None:
