@@ -1,7 +1,8 @@
 """Glass-to-command latency: from the moment a frame is rendered to the moment the command computed from
 it reaches the vehicle, through the network camera and the vehicle protocol, next to the same in-process.
 
-    .venv/bin/python bench/glass_latency.py [--paths rtsp sdp inproc] [--seconds 20] [--policy a1]
+    follower bench latency [--paths rtsp sdp inproc] [--seconds 20] [--policy a1] [--json PATH]
+    .venv/bin/python bench/glass_latency.py ...   (the same)
 
 Paths, in one run, one after the other, each flown by the same policy from ENGAGED:
 - rtsp:   `follower sim vehicle --protocol ardupilot --camera-port P --timecode` (its own process; camera
@@ -27,19 +28,21 @@ Method (all times on the host's CLOCK_MONOTONIC, which every process here shares
   An earlier receive in the window is something else (a dead-man hover from the link's own thread
   after a stalled tick). Ticks with no receive in their window are counted as unpaired.
   In process, the command "reaches the vehicle" when SimLink.send is called.
-- glass to command = receive - frame_time; it splits into the frame's age when the tick started (the
-  video path plus the wait for the tick) and the tick's own work (inference, fence, link) plus delivery.
-  The camera and the tick both run at 30 Hz on one clock, so their phase is fixed within a run and
-  differs between runs (0 to 33 ms of the frame age): compare paths over more than one run.
+- glass to command = receive - frame_time, in stages that add up to it (the tick record's
+  frame_arrived and frame_received, its inference_ms):
+  encode_network  time code to the picture's last packet in our decoder (GStreamer says when): the
+                  simulated camera's render (the code is read before it), x264, RTP, the loopback hop;
+  decode          that last packet to the decoded picture in the daemon (depacketise, avdec_h264, the pipe);
+  video           the two together (in process 0: the frame is the daemon's when rendered);
+  wait            decoded to the tick's start: preprocessing, the hand-off to the loop, the rate limit
+                  (in process also the render, which SimCamera stamps before it renders);
+  inference       the policy's step in the inference thread;
+  send            the rest: supervisor, fence, the link's encoding, delivery to the vehicle.
 - Only engaged ticks that sent the policy's command count; a tick in HOLD (a late inference on a loaded
   machine, a stale frame) sends hover and is left out (the count of those is printed).
-Prints min/p50/p90/p99/max per path. No asserts.
-
-Measured here (2 cores shared with other work; 3 runs of 20 s per path, A1, 2026-12-15): glass to
-command p50 RTSP 62-78 ms, RTP/SDP 51-80 ms, in process 44-45 ms; p99 70-92, 70-89 and 50-56 ms. The
-spread between runs is mostly the camera/tick phase: a run's smallest frame age at a tick (28-61 ms over
-the network) is the video path plus that run's least wait for the tick (render to decoded alone is
-about 37 ms at 30 fps: bench/video_latency.py).
+Prints p50/p99/min/max per path and stage, with the CPU and the load average before and after; --json
+writes the same ({"rtsp": {"p50_ms", "p99_ms", ..., "stages": {...}}, "sdp": ..., "in_process": ...}).
+No asserts. Figures: BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import bisect
+import json
 import sys
 import tempfile
 import time
@@ -64,9 +68,9 @@ NETWORK_PATHS = {"rtsp": "ardupilot", "sdp": "bebop"}
 COMMAND_NAMES = {"ardupilot": "SET_ATTITUDE_TARGET", "bebop": "ardrone3.Piloting.PCMD"}
 
 
-def pair(ticks: list[dict], receives: list[float]) -> tuple[list[tuple[float, float, float]], int, int]:
-    """(frame_time, tick start, receive) per engaged policy tick, how many found no receive, and how many
-    ticks did not send the policy's command."""
+def pair(ticks: list[dict], receives: list[float]) -> tuple[list[tuple], int, int]:
+    """A row (STAGE_TIMES) per engaged policy tick, how many found no receive, and how many ticks did not
+    send the policy's command."""
     ticks = sorted(ticks, key=lambda r: r["time"])
     receives = sorted(receives)
     rows, unpaired, other = [], 0, 0
@@ -78,10 +82,59 @@ def pair(ticks: list[dict], receives: list[float]) -> tuple[list[tuple[float, fl
         end = min(following["time"] if following else float("inf"), tick["sent_time"] + PAIR_WITHIN_S)
         i = bisect.bisect_left(receives, end) - 1  # the last receive before the window closes
         if i >= 0 and receives[i] >= tick["time"]:
-            rows.append((tick["frame_time"], tick["time"], receives[i]))
+            rows.append(row(tick["frame_time"], tick.get("frame_arrived"), tick.get("frame_received"), tick["time"],
+                            tick.get("inference_ms"), receives[i]))
         else:
             unpaired += 1
     return rows, unpaired, other
+
+
+# Per command, in seconds: glass (render), the frame's last packet in, decoded, tick start, inference
+# (its duration), received by the vehicle. None where a path has no such moment (in process: no
+# packets), which makes that stage NaN.
+STAGE_TIMES = ("glass", "arrived", "received", "tick", "inference", "receive")
+
+
+def row(glass, arrived, received, tick, inference_ms, receive) -> tuple:
+    nan = float("nan")
+    return (glass, nan if arrived is None else arrived, glass if received is None else received, tick,
+            nan if inference_ms is None else inference_ms / 1000.0, receive)
+
+
+def stages(rows: list[tuple]) -> dict[str, np.ndarray]:
+    """Each stage's duration per command, ms: they add up to glass-to-command (NaN stages left out)."""
+    a = np.array(rows, dtype=np.float64) * 1000.0
+    glass, arrived, received, tick, inference, receive = a.T
+    has_packets = np.isfinite(arrived)
+    return {
+        "glass_to_command": receive - glass,
+        # From the time code (read before rendering: the simulated camera's render is in it) to the
+        # picture's last packet in our decoder: render, encode, packetise, the loopback hop.
+        "encode_network": np.where(has_packets, arrived - glass, np.nan),
+        "decode": np.where(has_packets, received - arrived, np.nan),  # depacketise, decode, to our process
+        "video": received - glass,  # the three above (in process: 0, the frame is ours when rendered)
+        "wait": tick - received,  # preprocess, the hand-off to the loop, the rate limit
+        "inference": inference,
+        "send": receive - tick - inference,  # supervisor, fence, the link's encoding, delivery
+    }
+
+
+def summary(rows: list[tuple], unpaired: int, note: str) -> dict:
+    """The JSON of one path: glass-to-command p50/p99 and each stage's."""
+    if not rows:
+        return {"commands": 0, "unpaired": unpaired, "note": note}
+    split = stages(rows)
+    total = split.pop("glass_to_command")
+
+    def figures(x):
+        x = x[np.isfinite(x)]
+        if not len(x):
+            return None
+        return {"p50_ms": round(float(np.percentile(x, 50)), 2), "p99_ms": round(float(np.percentile(x, 99)), 2),
+                "min_ms": round(float(x.min()), 2), "max_ms": round(float(x.max()), 2)}
+
+    return {**figures(total), "commands": len(rows), "unpaired": unpaired, "note": note,
+            "stages": {name: figures(x) for name, x in split.items()}}
 
 
 def flight_ticks(log_dir: Path) -> list[dict]:
@@ -126,7 +179,7 @@ def in_process(seconds: float, policy: str) -> tuple[list, int, str]:
     _, camera, link = simulated_world(0, clock)
     daemon = Daemon(config, camera, link, load_policies(ROOT / "policies", [policy]), clock)
     sends: list[float] = []
-    rows: list[tuple[float, float, float]] = []
+    rows: list[tuple] = []
     unpaired, other = [0], [0]
     send = link.send
 
@@ -139,7 +192,8 @@ def in_process(seconds: float, policy: str) -> tuple[list, int, str]:
     def on_tick(record):
         if record.state == "engaged" and record.output == "policy" and daemon.last_frame is not None:
             if sends and record.time <= sends[-1] <= record.sent_time:
-                rows.append((daemon.last_frame.received, record.time, sends[-1]))
+                frame = daemon.last_frame  # rendered (the glass) and ours at once: no packets, no decoding
+                rows.append(row(frame.received, None, frame.received, record.time, record.inference_ms, sends[-1]))
             else:
                 unpaired[0] += 1
         elif rows or unpaired[0]:  # once engaged: a tick that held
@@ -163,41 +217,58 @@ def in_process(seconds: float, policy: str) -> tuple[list, int, str]:
     return rows, unpaired[0], f"{other[0]} ticks without the policy's command, {daemon.stats.deadline_misses} deadline misses"
 
 
-def report(path: str, rows: list, unpaired: int, note: str) -> None:
-    if not rows:
-        print(f"{path:>6}: nothing measured ({unpaired} ticks unpaired; {note})")
+def report(path: str, result: dict) -> None:
+    if not result["commands"]:
+        print(f"{path:>10}: nothing measured ({result['unpaired']} ticks unpaired; {result['note']})")
         return
-    a = np.array(rows) * 1000.0
-    total, age, work = a[:, 2] - a[:, 0], a[:, 1] - a[:, 0], a[:, 2] - a[:, 1]
 
-    def stats(x):
-        return (f"min {x.min():5.1f}  p50 {np.percentile(x, 50):5.1f}  p90 {np.percentile(x, 90):5.1f}  "
-                f"p99 {np.percentile(x, 99):5.1f}  max {x.max():5.1f}")
+    def line(f):
+        return (f"p50 {f['p50_ms']:5.1f}  p99 {f['p99_ms']:5.1f}  min {f['min_ms']:5.1f}  max {f['max_ms']:5.1f}"
+                if f else "(not measured on this path)")
 
-    print(f"{path:>6}: glass to command  {stats(total)} ms   ({len(a)} commands, {unpaired} unpaired; {note})")
-    print(f"{'':>6}  frame age at tick {stats(age)} ms")
-    print(f"{'':>6}  tick to received  {stats(work)} ms")
+    print(f"{path:>10}: glass to command {line(result)} ms   ({result['commands']} commands, "
+          f"{result['unpaired']} unpaired; {result['note']})")
+    for name, f in result["stages"].items():
+        print(f"{'':>10}  {name:<15} {line(f)}")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def machine() -> dict:
+    """What ran it: the CPU, its cores, and the load while it ran (other work on the machine counts)."""
+    import os
+    import platform
+
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor())
+    return {"cpu": model, "cores": os.cpu_count(), "load_average": [round(v, 2) for v in os.getloadavg()]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="follower bench latency", description=__doc__.splitlines()[0])
     parser.add_argument("--paths", nargs="+", choices=("rtsp", "sdp", "inproc"), default=["rtsp", "sdp", "inproc"])
     parser.add_argument("--seconds", type=float, default=20.0, help="seconds of engaged flight per path")
     parser.add_argument("--policy", default="a1")
-    args = parser.parse_args()
+    parser.add_argument("--json", type=Path, help="also write the figures here (JSON)")
+    args = parser.parse_args(argv)
     if not 1.0 <= args.seconds <= 600.0:
         parser.error("--seconds must be 1..600")
-    results = []
+    results = {"policy": args.policy, "seconds": args.seconds, "machine_before": machine()}
     for path in args.paths:
         if path == "inproc":
-            results.append((path, *in_process(args.seconds, args.policy)))
+            results["in_process"] = summary(*in_process(args.seconds, args.policy))
         else:
             with tempfile.TemporaryDirectory() as tmp:
-                results.append((path, *network(path, args.seconds, args.policy, Path(tmp))))
-    print(f"glass (render) to command received by the vehicle, policy {args.policy}, {args.seconds:g} s per path:")
-    for result in results:
-        report(*result)
+                results[path] = summary(*network(path, args.seconds, args.policy, Path(tmp)))
+    results["machine_after"] = machine()
+    print(f"glass (render) to command received by the vehicle, policy {args.policy}, {args.seconds:g} s per path "
+          f"({results['machine_after']['cpu']}, {results['machine_after']['cores']} cores, load "
+          f"{results['machine_before']['load_average'][0]:.2f} before, {results['machine_after']['load_average'][0]:.2f} after):")
+    for path in ("rtsp", "sdp", "in_process"):
+        if path in results:
+            report(path, results[path])
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

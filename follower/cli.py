@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "follower.commands.sim",
     "follower.commands.learn",
     "follower.commands.experiments",
+    "follower.commands.bench",
 )
 
 

@@ -285,6 +285,7 @@ BASE = {
     ("experiments", "approach"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "report"): lambda i: ["--r2", i["run"], "--out", "OUT"],
     ("mavlink", "keygen"): lambda i: ["OUT"],
+    ("bench", "latency"): lambda i: ["--paths", "inproc", "--json", "OUT"],
 }
 REPLACING = [(w, a) for w, p in LEAVES.items() for a in A.output_actions(p)
              if isinstance(a.type, A.OutputFile) or a.type.writes]

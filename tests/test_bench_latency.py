@@ -1,0 +1,23 @@
+"""`follower bench latency` runs and writes its figures as JSON (the benchmark itself is not a test)."""
+
+import json
+
+import pytest
+
+from follower.cli import main
+
+
+@pytest.mark.slow  # three seconds of real-time flight
+def test_bench_latency_in_process_writes_each_stage_as_json(tmp_path, capsys):
+    out = tmp_path / "latency.json"
+    assert main(["bench", "latency", "--paths", "inproc", "--seconds", "3", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    ours = figures["in_process"]
+    assert ours["commands"] >= 30 and 0.0 < ours["p50_ms"] <= ours["p99_ms"]
+    stages = ours["stages"]
+    assert set(stages) == {"encode_network", "decode", "video", "wait", "inference", "send"}
+    assert stages["encode_network"] is None and stages["decode"] is None  # no packets in process
+    assert all(stages[s]["p50_ms"] >= 0.0 for s in ("wait", "inference", "send"))
+    assert figures["machine_after"]["cores"] >= 1 and "in_process: glass to command p50" in capsys.readouterr().out
+    # An existing file is replaced only when asked.
+    assert main(["bench", "latency", "--paths", "inproc", "--seconds", "3", "--json", str(out)]) == 2
