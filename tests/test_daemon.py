@@ -413,3 +413,44 @@ def test_the_loop_runs_while_the_inference_thread_computes(renderer):
     engaged = [r for r in records if r.state == "engaged"]
     assert engaged and all(r.output == "policy" for r in engaged)
     assert daemon.stats.late_inferences == 0 and not any("output_late" in r.faults for r in records)
+
+
+class SwitchingPolicy(TruePosePolicy):
+    """In its first step the operator switches away and back (the loop is free meanwhile), which tells
+    it to forget; what it remembered must not be dropped under the step that is using it."""
+
+    daemon = None
+
+    def __init__(self, flight, name):
+        super().__init__(flight, name)
+        self.events = []
+
+    def infer(self, images, odom):
+        self.events.append("step")
+        if self.events.count("step") == 1:
+            done = threading.Event()
+
+            def switch():
+                self.daemon.use("other")
+                self.daemon.use(self.name)
+                done.set()
+
+            self.daemon.loop.call_soon_threadsafe(switch)
+            done.wait(2.0)
+        outputs = super().infer(images, odom)
+        self.events.append("stepped")
+        return outputs
+
+    def reset(self):
+        self.events.append("reset")
+
+
+def test_a_policy_told_to_forget_during_its_step_forgets_after_it(renderer):
+    daemon, flight, clock, link, records = build(renderer)
+    policy = daemon.policies["truth"] = SwitchingPolicy(flight, "truth")
+    daemon.policies["other"] = TruePosePolicy(flight, "other")
+    policy.daemon = daemon
+    script = [(0.1, lambda: setattr(daemon, "loop", asyncio.get_running_loop())), (0.2, lambda: daemon.request("engage"))]
+    asyncio.run(fly(daemon, clock, 1.0, script))
+    first = policy.events.index("step")
+    assert policy.events[first:first + 3] == ["step", "stepped", "reset"]

@@ -168,7 +168,7 @@ class Daemon:
         if name not in self.policies:
             return False, f"unknown policy {name!r}; loaded: {sorted(self.policies)}"
         if name != self.active:  # what it remembers is from when it last flew (not in flight now: not active)
-            self.policies[name].reset()
+            self._forget(self.policies[name])
         self.active = name
         return True, f"using {name}"
 
@@ -205,6 +205,13 @@ class Daemon:
             return False, describe_error(mine[0], ("controller",))
         self._apply_controller(params)
         return True, f"{param} = {getattr(params, key)}"
+
+    def _forget(self, policy: Policy) -> None:
+        """policy.reset(), in the inference thread: after a step of it still running there, never during."""
+        try:
+            self._executor.submit(policy.reset)
+        except RuntimeError:  # the thread has stopped (the daemon too): nothing runs beside us
+            policy.reset()
 
     def _controller_now(self) -> dict:
         """The controller C parameters in use: the operator's, else the first policy's own."""
@@ -337,10 +344,10 @@ class Daemon:
     async def tick(self, now: float, late: float = 0.0) -> TickRecord:
         frame = self.camera.latest()
         sample = self.link.latest()
-        health = self.link_health = self.link.health(now)
         odo = sample.odometry if sample else None
         implausible = sample.implausible if sample else None
-        policy = self.policies[self.active]
+        name = self.active  # the console may switch policies while this one steps
+        policy = self.policies[name]
 
         verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level, fault=frame.fault) if frame else None
         position = odo.position if odo and implausible is None else None
@@ -351,11 +358,13 @@ class Daemon:
         inputs_usable = inputs_usable and odo is not None and odo.is_finite and implausible is None
         flying = self.supervisor.state in FLYING
         if flying and not self._was_flying:  # engaged afresh: what the policy remembers is from an earlier flight
-            policy.reset()
+            self._forget(policy)
         self._was_flying = flying
         if inputs_usable and flying:
             outputs, inference_ms, inference_cpu_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
         finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
+        # After the step: the link went on receiving meanwhile, and the decision takes what it heard.
+        health = self.link_health = self.link.health(now)
 
         decision: Decision = self.supervisor.step(
             now,
@@ -378,7 +387,7 @@ class Daemon:
         record = TickRecord(
             tick=self.stats.ticks,
             time=now,
-            policy=self.active,
+            policy=name,
             state=decision.state.value,
             output=decision.output.value,
             faults=decision.faults,
