@@ -16,6 +16,7 @@ Errors and the end of the stream: one line on stderr, exit status 1 (0 on SIGTER
 """
 
 import argparse
+import os
 import signal
 import struct
 import sys
@@ -63,9 +64,10 @@ def main() -> int:
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     bus = pipeline.get_bus()
+    parent = os.getppid()
     pipeline.set_state(Gst.State.PLAYING)
     try:
-        while not stopping:
+        while not stopping and os.getppid() == parent:  # a daemon killed outright leaves no decoder behind
             sample = sink.emit("try-pull-sample", 100 * Gst.MSECOND)
             if sample is None:
                 message = bus.pop_filtered(Gst.MessageType.ERROR | Gst.MessageType.EOS)
