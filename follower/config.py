@@ -99,8 +99,9 @@ class StreamVideo(_Model):
     decoder: Literal["gstreamer", "ffmpeg"] = Field("gstreamer", description="who decodes the H.264 stream")
     open_timeout_ms: int = Field(3000, gt=0, le=60000)
     read_timeout_ms: int = Field(500, gt=0, le=60000, description="a frozen stream is noticed after 2-3x this")
-    # About one frame period plus a few ms on loopback at 30 fps (bench/video_latency.py); too high is the
-    # safe side: frames then look older than they are.
+    # On loopback at 30 fps about one frame period plus a few ms with FFmpeg, a few ms with GStreamer
+    # (bench/video_latency.py), plus a real camera's own pipeline; too high is the safe side: frames
+    # then look older than they are.
     latency_ms: float = Field(40.0, ge=0.0, le=2000.0, description="glass to decoded of the fastest frames")
     lost_after_ms: float = Field(500.0, gt=0.0, le=60000.0, description="no frame for this long: the video is lost")
     reconnect_min_ms: float = Field(100.0, gt=0.0, le=60000.0, description="first wait before reopening")
