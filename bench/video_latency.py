@@ -1,7 +1,8 @@
 """Glass-to-latest latency of the network camera on loopback: frames carrying a time code go into a real
 sender and come out of follower.video.stream.StreamSource.latest().
 
-    .venv/bin/python -m bench.video_latency [--kind rtsp|sdp] [--seconds 15] [--size 640x480] [--fps 30]
+    .venv/bin/python -m bench.video_latency [--kind rtsp|sdp] [--decoder gstreamer|ffmpeg] [--seconds 15]
+        [--size 640x480] [--fps 30]
 
 rtsp: follower/sim/vehicles/camera_sender.py --stdin (GStreamer RTSP server, x264 zero-latency), read over TCP.
 sdp:  gst-launch-1.0 fdsrc ! x264enc ! rtph264pay ! udpsink, read through an SDP file (the Bebop's way).
@@ -108,8 +109,8 @@ def feed(sender, width, height, fps, sent: dict, stop: threading.Event):
         time.sleep(max(0.0, start + index * period - time.monotonic()))
 
 
-async def measure(url, kind, seconds, latency_ms, sent):
-    config = StreamVideo(kind=kind, url=url, latency_ms=latency_ms)
+async def measure(url, kind, seconds, latency_ms, sent, decoder):
+    config = StreamVideo(kind=kind, url=url, latency_ms=latency_ms, decoder=decoder)
     source = StreamSource(config, MonotonicClock())
     task = asyncio.create_task(source.run())
     rows, last_seq, start, unreadable = [], None, time.monotonic(), 0
@@ -135,6 +136,7 @@ def main():
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--size", default="640x480")
     parser.add_argument("--fps", type=int, default=30)
+    parser.add_argument("--decoder", choices=("gstreamer", "ffmpeg"), default=StreamVideo.model_fields["decoder"].default)
     parser.add_argument("--latency-ms", type=float, default=StreamVideo.model_fields["latency_ms"].default)
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
@@ -145,7 +147,7 @@ def main():
         feeder = threading.Thread(target=feed, args=(sender, width, height, args.fps, sent, stop), daemon=True)
         feeder.start()
         try:
-            ms, unreadable, health = asyncio.run(measure(url, args.kind, args.seconds, args.latency_ms, sent))
+            ms, unreadable, health = asyncio.run(measure(url, args.kind, args.seconds, args.latency_ms, sent, args.decoder))
         finally:
             stop.set()
             sender.stdin.close()
@@ -155,7 +157,7 @@ def main():
     if len(ms) == 0:
         sys.exit(f"no frame measured: {health.as_dict()}")
     pct = lambda column, q: float(np.percentile(ms[:, column], q))  # noqa: E731
-    print(f"{args.kind} {width}x{height} at {args.fps} fps, {len(ms)} frames measured after {WARM_UP_S:.0f} s, "
+    print(f"{args.kind} {width}x{height} at {args.fps} fps, {args.decoder}, {len(ms)} frames measured after {WARM_UP_S:.0f} s, "
           f"{unreadable} time codes unreadable; decoder: {health.frames} frames, {health.dropped} dropped, "
           f"{health.reconnects} reconnects, {health.detail.get('fps')} fps")  # fmt: skip
     print(f"glass to latest(): min {ms[:, 0].min():5.1f}  p50 {pct(0, 50):5.1f}  p90 {pct(0, 90):5.1f}  "

@@ -194,7 +194,7 @@ def test_the_size_check_counts_lines_and_methods():
 
 MISSING_DOCUMENTS = ("DESIGN.md", "MEASURED.md")  # not in the repository: a citation of them leads nowhere
 # Files another branch is changing now, which still cite them (each to be rephrased there).
-KNOWN_CITATIONS = {"follower/video/stream.py"}
+KNOWN_CITATIONS: set[str] = set()
 
 
 def test_nothing_cites_a_document_the_repository_lacks():

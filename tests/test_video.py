@@ -12,6 +12,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -42,7 +43,8 @@ def _gstreamer_missing() -> str:
     probe = (
         "import gi; gi.require_version('Gst', '1.0'); gi.require_version('GstRtspServer', '1.0');"
         "from gi.repository import Gst, GstRtspServer; Gst.init(None);"
-        "assert all(Gst.ElementFactory.find(e) for e in ('x264enc', 'rtph264pay', 'appsrc', 'udpsink'))"
+        "assert all(Gst.ElementFactory.find(e) for e in ('x264enc', 'rtph264pay', 'appsrc', 'udpsink', 'rtspsrc',"
+        "'sdpdemux', 'rtph264depay', 'avdec_h264', 'appsink'))"
     )
     result = subprocess.run([DEBIAN_PYTHON, "-c", probe], capture_output=True, timeout=30)
     if result.returncode != 0:
@@ -180,15 +182,27 @@ class Feeder:
 
 
 @needs_gstreamer
-def test_frames_arrive_preprocessed_in_order_with_capture_times(processes):
+@pytest.mark.parametrize("decoder", ["gstreamer", "ffmpeg"])
+def test_frames_arrive_preprocessed_in_order_with_capture_times(processes, decoder):
     _, url = processes.rtsp_server("--size", "320x240")
+    rings = []
 
     async def scenario():
-        async with streaming("rtsp", url) as source:
+        async with streaming("rtsp", url, decoder=decoder) as source:
             assert isinstance(source, FrameSource)
+            loop = asyncio.get_running_loop()
+            source.subscribe(lambda: rings.append(threading.current_thread() is threading.main_thread()))
             await until(source, connected, 10, "connection")
             frames = await distinct_frames(source, 0.7)
             health = source.health(time.monotonic())
+            assert loop.is_running()
+        # Each new frame told the subscriber, in the loop's thread (the daemon ticks on it).
+        assert len(rings) >= len(frames) and all(rings)
+        # GStreamer says when each picture's last packet was in: before its decoding ended.
+        if decoder == "gstreamer":
+            assert all(f.arrived is not None and 0.0 <= f.received - f.arrived < 0.1 for f in frames)
+        else:
+            assert all(f.arrived is None for f in frames)
         assert len(frames) >= 10, f"only {len(frames)} frames in 0.7 s of a 30 fps stream"
         assert all(f.image.shape == IMAGE_SHAPE and f.image.dtype == np.uint8 for f in frames)
         assert all(b.seq > a.seq and b.received > a.received for a, b in zip(frames, frames[1:]))
@@ -435,6 +449,21 @@ def test_missing_sdp_file_is_named(tmp_path):
     asyncio.run(scenario())
 
 
+@needs_gstreamer
+def test_what_the_gstreamer_decoder_says_when_it_fails_is_the_reason(tmp_path, caplog):
+    path = tmp_path / "garbage.sdp"
+    path.write_text("not a session description\n")
+
+    async def scenario():
+        async with streaming("sdp", str(path)) as source:
+            await until(source, lambda h: f"cannot open {path}: gstreamer: " in h.reason, 5, "reason")
+            assert source.health(time.monotonic()).connection is Connection.CONNECTING
+
+    with caplog.at_level("INFO", logger="follower.video.native"):
+        asyncio.run(scenario())
+    assert any(r.getMessage().startswith("gstreamer: ") for r in caplog.records)  # in the journal too
+
+
 def test_run_after_close_returns_at_once():
     source = StreamSource(StreamVideo(kind="rtsp", url="rtsp://127.0.0.1:9/front", **FAST), MonotonicClock())
     source.close()
@@ -504,3 +533,18 @@ def test_stream_config_defaults():
     video = parse_config({"video": {"kind": "sdp", "url": "configs/bebop.sdp"}}).video
     assert (video.open_timeout_ms, video.read_timeout_ms, video.lost_after_ms) == (3000, 500, 500.0)
     assert video.reconnect_min_ms <= video.reconnect_max_ms and video.latency_ms > 0
+
+
+def test_the_auto_decoder_is_gstreamer_where_installed_and_ffmpeg_elsewhere(monkeypatch):
+    from follower.video import stream
+
+    stream.gstreamer_missing.cache_clear()
+    try:
+        assert stream.resolve_decoder("auto") == "gstreamer"  # make system-deps installs it here
+        assert stream.resolve_decoder("ffmpeg") == "ffmpeg"
+        stream.gstreamer_missing.cache_clear()
+        monkeypatch.setattr(stream, "SYSTEM_PYTHON", "/nonexistent/python3")  # a station without Debian's python
+        assert "cannot run it" in stream.gstreamer_missing()
+        assert stream.resolve_decoder("auto") == "ffmpeg" and stream.resolve_decoder("gstreamer") == "gstreamer"
+    finally:
+        stream.gstreamer_missing.cache_clear()

@@ -35,6 +35,7 @@ class Frame:
     # Why the source judged the picture unusable (its size was not the stream's, or below the minimum):
     # the supervisor treats the frame as corrupt, so it is never flown on.
     fault: str | None = None
+    arrived: float | None = None  # when its last packet was in, before decoding; None where the decoder does not say
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,6 +140,10 @@ class FrameSource(Protocol):
 
     def latest(self) -> Frame | None:
         """The newest frame, or None if none has arrived yet. Never blocks."""
+
+    # Optional: `subscribe(callback)`: call `callback()` in the loop's thread each time a new frame is
+    # stored, so that the tick runs on it (frame-triggered). A source without it is ticked on the
+    # daemon's own clock at daemon.rate_hz.
 
     def health(self, now: float) -> VideoHealth: ...
 

@@ -1,4 +1,4 @@
-"""The tick: one asyncio loop at a fixed rate on absolute deadlines.
+"""The tick: one asyncio task, run by each new frame (at most daemon.rate_hz), with a watchdog.
 
 Each tick takes the newest frame and odometry, runs the active policy in the one inference thread,
 lets the supervisor decide, clamps through the fence, sends, and hands the tick's messages to the
@@ -6,6 +6,18 @@ flight log's and the live view's outlets (queues their own threads write from: a
 slow disk never delays or stops the tick). A tick whose inference is not
 back within the deadline sends hover (the supervisor sees `output_late`), and while the inference
 thread is still busy with a late frame the next ticks do not queue more work behind it.
+
+When the tick runs: a camera that can say when a frame arrives (FrameSource.subscribe) rings a bell,
+and the tick runs on that frame at once, so no frame waits for an unrelated clock (up to a period of
+glass-to-command latency). The rate stays at most rate_hz: a frame up to RATE_SLACK of a period
+earlier than the rate allows (jitter) still runs at once, one earlier still is skipped rather than
+waited for (a camera faster than the rate: the next frame is newer), and over many ticks the rate
+never exceeds rate_hz (a virtual schedule, as a token bucket's). When frames stop, a watchdog ticks
+every FRAME_WATCHDOG_PERIODS periods on the last frame, which the supervisor then judges stale and
+holds on. A camera that cannot say is ticked on absolute deadlines at rate_hz.
+
+The tick never blocks the loop: it awaits the inference thread's result as an event, so the links'
+receive callbacks, the console and the devices run meanwhile; the deadline is a timer on that wait.
 """
 
 from __future__ import annotations
@@ -24,7 +36,7 @@ from follower.config import Config, ControllerParams, describe_error
 from follower.core import fence as fence_mod
 from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
-from follower.daemon.clock import VirtualClock
+from follower.daemon.clock import Bell, VirtualClock
 from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
 from follower.core.jsonable import to_json
@@ -34,6 +46,12 @@ from follower.policy.base import Outputs, Policy
 log = logging.getLogger("follower.daemon")
 
 DEVICE_STOP_S = 5.0  # how long a closed camera or link may take to end its run() task
+# With no new frame for this many periods the tick runs anyway (on the last frame): more than one, so
+# that a frame a little late still triggers its own tick rather than losing it to the watchdog.
+FRAME_WATCHDOG_PERIODS = 2.0
+# A frame this fraction of a period earlier than the rate allows still ticks at once (camera and
+# decoder jitter); an earlier one is skipped. Over many ticks the rate stays at most rate_hz.
+RATE_SLACK = 0.25
 
 # States in which the policy runs (in HOLD too, so that its faults are seen before it flies again).
 FLYING = (State.ENGAGED, State.HOLD)
@@ -53,6 +71,8 @@ class TickRecord:
     frame_time: float | None
     frame_seq: int | None
     frame_age: float | None
+    frame_received: float | None  # when the frame was decoded in our process (the tick's wait starts there)
+    frame_arrived: float | None  # when its last packet was in, before decoding, where the decoder says
     odometry_time: float | None
     odometry_age: float | None
     odom: tuple[float, float] | None
@@ -63,7 +83,7 @@ class TickRecord:
     inference_cpu_ms: float | None  # the inference thread's CPU time for it: far below inference_ms = it waited
     link: str  # the vehicle link's connection (connecting, connected, lost)
     vehicle_mode: str | None  # the vehicle's flight mode, as the link reports it
-    late_ms: float  # how late the tick started after its deadline
+    late_ms: float  # how late the tick started after it was due (its frame's arrival, or the watchdog)
     sent_time: float  # when the command (or nothing) went out, on the daemon's clock
     gc_ms: float = 0.0  # time the garbage collector ran since the previous tick (it holds every thread)
     gc_generation: int | None = None  # the highest generation it collected then, None: it did not run
@@ -150,7 +170,7 @@ class Daemon:
         if name not in self.policies:
             return False, f"unknown policy {name!r}; loaded: {sorted(self.policies)}"
         if name != self.active:  # what it remembers is from when it last flew (not in flight now: not active)
-            self.policies[name].reset()
+            self._forget(self.policies[name])
         self.active = name
         return True, f"using {name}"
 
@@ -187,6 +207,13 @@ class Daemon:
             return False, describe_error(mine[0], ("controller",))
         self._apply_controller(params)
         return True, f"{param} = {getattr(params, key)}"
+
+    def _forget(self, policy: Policy) -> None:
+        """policy.reset(), in the inference thread: after a step of it still running there, never during."""
+        try:
+            self._executor.submit(policy.reset)
+        except RuntimeError:  # the thread has stopped (the daemon too): nothing runs beside us
+            policy.reset()
 
     def _controller_now(self) -> dict:
         """The controller C parameters in use: the operator's, else the first policy's own."""
@@ -254,23 +281,41 @@ class Daemon:
         the daemon's clock)."""
         devices = [asyncio.ensure_future(self._device(d)) for d in (self.camera, self.link)]
         start = self.clock.now()
-        k = 0
+        end = math.inf if duration is None else start + duration - 1e-9
+        subscribe = getattr(self.camera, "subscribe", None)
+        bell = Bell() if callable(subscribe) else None
+        if bell is not None:
+            subscribe(bell.ring)
+        wait = FRAME_WATCHDOG_PERIODS * self.period if bell is not None else self.period
+        timer = start  # when the next tick runs without a new frame (the watchdog, or the fixed rate)
+        allowed = start  # the rate limit: a frame arriving before allowed - RATE_SLACK periods is skipped
+        used = None  # the sequence number of the frame the last tick ran on
         self._collector.start()
         try:
             while not self._stop.is_set():
-                slot = start + k * self.period
-                if duration is not None and slot - start >= duration - 1e-9:
+                await self.clock.sleep_until(min(timer, end), bell)
+                due = timer
+                if bell is not None and bell.take():
+                    frame = self.camera.latest()
+                    if frame is None or frame.seq == used:
+                        continue  # a ring for a frame a tick already ran on
+                    arrived = min(frame.received if frame.received is not None else math.inf, self.clock.now())
+                    if arrived < allowed - RATE_SLACK * self.period:
+                        # Frames faster than rate_hz: skipped, not waited for (the next one is newer).
+                        continue
+                    due = arrived
+                if due >= end:
                     break
-                await self.clock.sleep_until(slot)
                 now = self.clock.now()
-                late = now - slot
-                if late >= self.period:  # skip the slots we missed instead of bursting to catch up
+                late = now - due
+                if late >= self.period:  # count the periods we missed; never burst to catch up
                     missed = int(late // self.period)
                     self.stats.deadline_misses += missed
-                    k += missed
-                    slot = start + k * self.period
-                await self.tick(now, late=max(0.0, now - slot))
-                k += 1
+                    due += missed * self.period
+                await self.tick(now, late=max(0.0, now - due))
+                used = self.last_frame.seq if self.last_frame is not None else None
+                allowed = max(allowed, due) + self.period
+                timer = due + wait
         finally:
             self._collector.stop()
             self.shutdown()
@@ -301,10 +346,10 @@ class Daemon:
     async def tick(self, now: float, late: float = 0.0) -> TickRecord:
         frame = self.camera.latest()
         sample = self.link.latest()
-        health = self.link_health = self.link.health(now)
         odo = sample.odometry if sample else None
         implausible = sample.implausible if sample else None
-        policy = self.policies[self.active]
+        name = self.active  # the console may switch policies while this one steps
+        policy = self.policies[name]
 
         verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level, fault=frame.fault) if frame else None
         position = odo.position if odo and implausible is None else None
@@ -315,11 +360,13 @@ class Daemon:
         inputs_usable = inputs_usable and odo is not None and odo.is_finite and implausible is None
         flying = self.supervisor.state in FLYING
         if flying and not self._was_flying:  # engaged afresh: what the policy remembers is from an earlier flight
-            policy.reset()
+            self._forget(policy)
         self._was_flying = flying
         if inputs_usable and flying:
             outputs, inference_ms, inference_cpu_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
         finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
+        # After the step: the link went on receiving meanwhile, and the decision takes what it heard.
+        health = self.link_health = self.link.health(now)
 
         decision: Decision = self.supervisor.step(
             now,
@@ -342,7 +389,7 @@ class Daemon:
         record = TickRecord(
             tick=self.stats.ticks,
             time=now,
-            policy=self.active,
+            policy=name,
             state=decision.state.value,
             output=decision.output.value,
             faults=decision.faults,
@@ -350,6 +397,8 @@ class Daemon:
             frame_time=frame.time if frame else None,
             frame_seq=frame.seq if frame else None,
             frame_age=(now - frame.time) if frame else None,
+            frame_received=frame.received if frame else None,
+            frame_arrived=frame.arrived if frame else None,
             odometry_time=sample.time if sample else None,
             odometry_age=(now - sample.time) if sample else None,
             odom=(float(odo.vx), float(odo.vy)) if odo else None,
@@ -384,16 +433,15 @@ class Daemon:
             return None, None, None, True  # the thread is still on an earlier, late frame
         t0 = time.perf_counter()
         self._busy = self._executor.submit(_timed_step, policy, image, odom)
-        try:
-            # Waited for in the loop's thread: the worker's result wakes it directly, where awaiting the
-            # future adds a self-pipe write, an epoll wake-up and a task switch (median hand-off 0.07 ms
-            # against 0.17 ms, bench/loop.py). The tick has nothing else to do meanwhile, the wait ends
-            # at the deadline, and the worker thread keeps a hung policy from holding the loop past it.
-            outputs, cpu_s = self._busy.result(timeout=self.deadline)
-        except TimeoutError:
+        done = asyncio.wrap_future(self._busy)  # set on the loop when the thread is done: no blocking wait
+        await asyncio.wait((done,), timeout=self.deadline)
+        if not done.done():
             self.stats.late_inferences += 1
             self._busy.add_done_callback(self._report_late_step(policy.name, t0))
+            done.add_done_callback(lambda f: f.cancelled() or f.exception())  # reported there, not here
             return None, None, None, True
+        try:
+            outputs, cpu_s = done.result()
         except Exception as exc:  # a policy that raises is treated like one that returns NaN
             log.error("policy %s failed: %s", policy.name, exc)
             return Outputs(np.full(4, np.nan)), None, None, False
