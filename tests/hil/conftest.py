@@ -121,8 +121,23 @@ class Vehicle:
         return self.truth.truth()
 
 
-def start_vehicle(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False,
-                  user: str = "scripted", setup=None, pose_camera: bool = False) -> Vehicle:
+# Ports are picked free (free_port) and bound by the child a moment later: another process on the machine
+# may take one between the two. Such a start is tried again with other ports, never any other failure.
+PORT_TAKEN = ("cannot listen on", "Address already in use", "cannot bind")
+
+
+def start_vehicle(*args, **kwargs) -> Vehicle:
+    """start_vehicle_once, tried again (up to three times in all) when a port it picked was taken meanwhile."""
+    for attempt in range(3):
+        try:
+            return start_vehicle_once(*args, **kwargs)
+        except pytest.fail.Exception as failure:
+            if attempt == 2 or not any(words in str(failure) for words in PORT_TAKEN):
+                raise
+
+
+def start_vehicle_once(protocol: str, log_dir: Path, seed: int = 0, daemon_listens: bool = False,
+                       user: str = "scripted", setup=None, pose_camera: bool = False) -> Vehicle:
     """A simulated vehicle process. MAVLink: the vehicle listens (udpin) and the daemon sends to it, or
     with `daemon_listens` the other way round, as SITL's --out does. `setup`: its own options (default
     VEHICLE_SETUP, as a user sets the vehicle up). `pose_camera` (MAVLink): the vehicle renders nothing;
