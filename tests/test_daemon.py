@@ -208,8 +208,9 @@ def test_outside_margin_hovers_and_needs_operator(renderer):
     assert all(min(r.command) >= -1.0 for r in before)
     assert outside and all(r.state == "hold" and r.command == [0.0, 0.0, 0.0, 0.0] for r in outside)
     assert "outside_margin" in outside[0].faults
-    # Inside again and fault-free, yet still holding: the latch waits for the operator.
+    # Inside again and fault-free, yet still holding: the latch waits for the operator, and status says so.
     assert after and all(r.state == "hold" and not r.faults for r in after)
+    assert daemon.status()["latched"] is True and daemon.status()["resume_in"] is None
     assert daemon.request("engage")[0] is True
 
 

@@ -319,6 +319,9 @@ def test_status_for_a_person_without_battery_faults_or_anything():
     assert "state" in render_status({}) and "no link report" in render_status({"link": None})
     bebop = dict(FULL_STATUS, link={"connection": "connected", "rtt_ms": 12.4, "codec": {"sent": 3}})
     assert "round trip 12 ms" in render_status(bebop)
+    # A HOLD says what it waits for: the operator (latched), or the hold-off.
+    assert "latched: needs an operator's engage" in render_status(dict(held, latched=True))
+    assert "engages again in 0.3 s" in render_status(dict(held, latched=False, resume_in=0.3))
 
 
 def test_console_status_is_for_a_person_and_json_for_scripts(capsys):

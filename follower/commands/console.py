@@ -204,7 +204,12 @@ def render_status(status: dict) -> str:
     rows = []
     state = str(status.get("state", "?")).upper()
     reason = status.get("reason") or ""
-    rows.append(("state", f"{state}" + (f" ({reason})" if reason and reason != state.lower() else "")))
+    waiting = ""
+    if status.get("latched"):
+        waiting = "; latched: needs an operator's engage"
+    elif isinstance(status.get("resume_in"), (int, float)):
+        waiting = f"; engages again in {status['resume_in']:.1f} s"
+    rows.append(("state", f"{state}" + (f" ({reason})" if reason and reason != state.lower() else "") + waiting))
     policy = status.get("policy", "?")
     policies = status.get("policies")
     loaded = f" of {', '.join(policies)}" if isinstance(policies, list) else ""

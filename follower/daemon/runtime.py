@@ -148,6 +148,7 @@ class Daemon:
         self.deadline = config.daemon.inference_deadline_ms / 1000.0
         self.stats = Stats()
         self.last: TickRecord | None = None
+        self.last_decision: Decision | None = None  # the supervisor's, as of the last tick
         self.last_frame = None  # the Frame the last tick used
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._busy: Future | None = None
@@ -228,7 +229,7 @@ class Daemon:
             policy.configure_controller(params.model_dump())
 
     def status(self) -> dict:
-        r = self.last
+        r, d = self.last, self.last_decision
         return {
             "time": self.clock.now(),  # the daemon's clock: the link's last_receive and messages' times are on it
             "state": self.supervisor.state.value,
@@ -240,6 +241,9 @@ class Daemon:
             "late_inferences": self.stats.late_inferences,
             "faults": list(r.faults) if r else [],
             "reason": r.reason if r else "starting",
+            # A latched HOLD waits for an operator's engage; a HOLD that resumes by itself says when.
+            "latched": d.latched if d else False,
+            "resume_in": d.resume_in if d else None,
             "command": r.command if r else None,
             "pose": r.pose if r else None,
             "frame_age": r.frame_age if r else None,
@@ -488,7 +492,7 @@ class Daemon:
         self.stats.ticks += 1
         self.last_frame = frame
         self.stats.per_policy_ticks[record.policy] = self.stats.per_policy_ticks.get(record.policy, 0) + 1
-        self.last = record
+        self.last, self.last_decision = record, decision
         for tr in decision.transitions:
             log.info("%s -> %s: %s", tr.source.value, tr.target.value, tr.reason)
         self._publish(record, decision, frame)
