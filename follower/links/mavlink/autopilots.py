@@ -532,7 +532,7 @@ class PX4(Autopilot):
             self.blind_hovers += 1
             return self.hover(vehicle, now)
         accel_en = yaw_to_world(np.array([ax, ay]), frames.yaw_ned_to_enu(vehicle.yaw))
-        accel_ne = np.array([accel_en[1], accel_en[0]])  # east-north to north-east
+        accel_ne = frames.enu_to_ned([accel_en[0], accel_en[1], 0.0])[:2]
         measured = vehicle.velocity[:2]
         lead = self.velocity.advance(accel_ne, measured, now) - measured
         target = measured + self.REFERENCE_GAIN * lead
