@@ -41,6 +41,9 @@ SCHEMA_VERSION = 1
 #   follower sim acquire --users 36 --minutes 1 --seed 9001 --test-sessions 0 --out data/test-users.h5
 # Training refuses a file made with it, so no model ever sees those people.
 TEST_SEED = 9001
+# The robustness sets (follower.experiments.robustness) are each made with a seed of their own, kept for
+# testing like TEST_SEED: far users, crowds, dark rooms, look-away.
+ROBUSTNESS_SEEDS = {"far": 9101, "crowd": 9102, "dark": 9103, "look-away": 9104}
 # The `generator` attribute of the files the simulator writes (follower.sim.acquire names itself with it).
 SIM_GENERATOR = "follower.sim.acquire"
 ATTRS_CRC = "attrs_crc32"  # the attribute holding a group's attribute checksum
@@ -65,6 +68,18 @@ class DatasetError(Exception):
 def is_standard_test_set(attrs: dict) -> bool:
     """Whether a file's attributes say it is the standard unseen-user test set (TEST_SEED)."""
     return attrs.get("generator") == SIM_GENERATOR and int(attrs.get("seed", -1)) == TEST_SEED
+
+
+def held_out(attrs: dict) -> str | None:
+    """What a file kept for testing is (the standard test set or a robustness set), or None: no model
+    may train on such a file."""
+    if attrs.get("generator") != SIM_GENERATOR:
+        return None
+    seed = int(attrs.get("seed", -1))
+    if seed == TEST_SEED:
+        return f"the standard unseen-user test set (seed {TEST_SEED})"
+    names = {v: k for k, v in ROBUSTNESS_SEEDS.items()}
+    return f"the {names[seed]} robustness set (seed {seed})" if seed in names else None
 
 
 def _h5py():
@@ -274,13 +289,16 @@ class Dataset:
                                f"(row {bad} of those read); fix or drop the session")
         return a
 
-    def session(self, name: str) -> Session:
-        arrays = {key: self.read(name, key) for key in FIELDS}
+    def session_attrs(self, name: str) -> dict:
+        """A session's attributes (its per-frame annotations among them) without its arrays."""
         try:
-            attrs = {k: v for k, v in self._file[name].attrs.items() if k != ATTRS_CRC}
+            return {k: v for k, v in self._file[name].attrs.items() if k != ATTRS_CRC}
         except _CORRUPT as exc:
             raise DatasetError(f"{self.path}: session {name}: {_why(exc)}") from None
-        return Session(name=name, attrs=attrs, **arrays)
+
+    def session(self, name: str) -> Session:
+        arrays = {key: self.read(name, key) for key in FIELDS}
+        return Session(name=name, attrs=self.session_attrs(name), **arrays)
 
     def __iter__(self) -> Iterator[Session]:
         return (self.session(s) for s in self.sessions)
@@ -323,9 +341,8 @@ class CombinedDataset:
             stems: set[str] = set()
             for ds in self.parts:
                 attrs = ds.attrs
-                if is_standard_test_set(attrs):
-                    raise DatasetError(f"{ds.path} is the standard unseen-user test set (seed {TEST_SEED}): "
-                                       "never train on it")
+                if held_out(attrs):
+                    raise DatasetError(f"{ds.path} is {held_out(attrs)}: never train on it")
                 if attrs.get("seed") is not None:
                     people = (attrs.get("generator"), int(attrs["seed"]))
                     if people in seen:

@@ -198,3 +198,21 @@ def test_a_worker_whose_renderer_cannot_start_fails_the_run_instead_of_hanging(t
         acquire(out, AcquireConfig(users=2, minutes=0.01), workers=2, show_progress=False)
     assert time.monotonic() - t0 < 30
     assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_conditions_reach_the_file_and_a_near_standoff_backs_off_nearer(tmp_path):
+    import json
+
+    from follower.sim.acquire import AcquireConfig, STANDOFF_LIMITS, acquire, acquisition_params
+    from follower.sim.world import Conditions
+
+    assert STANDOFF_LIMITS == (0.8, 3.5)
+    assert acquisition_params(AcquireConfig()).min_distance == 0.9  # the default is untouched
+    assert acquisition_params(AcquireConfig(standoff=(0.8, 3.5))).min_distance == pytest.approx(0.7)
+    cond = Conditions(bystanders=(3, 3), crowd_behind=1.0, dark_gap_s=5.0, dark_level=(0.01, 0.02))
+    path = acquire(tmp_path / "c.h5", AcquireConfig(users=1, minutes=0.2, seed=3, test_sessions=0, supersample=1,
+                                                    conditions=cond), workers=1, show_progress=False)
+    with Dataset(path) as ds:
+        assert json.loads(ds.attrs["conditions"])["bystanders"] == [3, 3]
+        attrs = ds.session_attrs("session_00")
+        assert attrs["bystanders"] == 3 and np.max(attrs["frame_crowd"]) >= 2

@@ -145,3 +145,65 @@ def test_go_around_limits_only_the_approach_it_cannot_stop_from():
     assert v[1] > 0.1  # and the rest of the approach goes around, on the side it leaned to
     # closing is relative to the head: a head walking away at 3 m/s is followed as fast
     assert np.array_equal(go_around(fast, np.array([-3.0, 0.0]), rel, 0.5, 2.0), fast)
+
+
+def _dark_spells(conditions, seconds: float = 600.0):
+    """Per frame: dark or not, and the light level during the spells, for a lighting schedule."""
+    ls = LightingSchedule(np.random.default_rng(3), conditions)
+    dark, level = [], []
+    for _ in range(int(seconds / DT)):
+        ls.step(DT)
+        dark.append(ls.lighting.dark)
+        level.append(ls.lighting.dark_level)
+    return np.array(dark), np.array(level)
+
+
+def test_dark_conditions_make_spells_longer_more_frequent_and_deeper():
+    from follower.sim.world import Conditions
+
+    plain_dark, plain_level = _dark_spells(Conditions())
+    dark, level = _dark_spells(Conditions(dark_gap_s=12.0, dark_seconds=(3.0, 8.0), dark_level=(0.01, 0.03)))
+    assert np.all(plain_level == 0.04)  # the default level: no draw
+    assert dark.mean() > 3 * plain_dark.mean() and 0.2 < dark.mean() < 0.5
+    starts = np.flatnonzero(dark[1:] & ~dark[:-1])
+    ends = np.flatnonzero(~dark[1:] & dark[:-1])
+    lengths = (ends[: len(starts)] - starts[: len(ends)]) * DT
+    assert lengths.min() >= 3.0 - 2 * DT and lengths.max() <= 8.0 + 2 * DT
+    spell_levels = np.unique(level[dark])
+    assert len(spell_levels) >= 5 and 0.01 <= spell_levels.min() and spell_levels.max() <= 0.03
+    for bad in (dict(dark_gap_s=0.0), dict(dark_seconds=(4.0, 1.0)), dict(dark_level=(0.0, 0.04)),
+                dict(bystanders=(2, 4)), dict(crowd_behind=1.5)):
+        with pytest.raises(ValueError):
+            Conditions(**bad)
+
+
+def test_the_default_conditions_draw_what_the_world_drew_before_they_existed():
+    # Files made before follower.sim.world.Conditions existed must be made again byte for byte: with
+    # the defaults, no condition draws from the generators.
+    from follower.sim.world import Conditions
+
+    a = LightingSchedule(np.random.default_rng(7))
+    b = LightingSchedule(np.random.default_rng(7), Conditions())
+    for _ in range(3000):
+        a.step(DT)
+        b.step(DT)
+    assert a.code == b.code and a.rng.random() == b.rng.random()
+    w1, w2 = World(session_seed(4, 2)), World(session_seed(4, 2), conditions=Conditions())
+    assert [(m.state.x, m.state.y) for _, m in w1.bystanders] == [(m.state.x, m.state.y) for _, m in w2.bystanders]
+
+
+def test_a_crowd_behind_the_user_starts_in_the_cameras_view():
+    from follower.sim.state import relative_pose
+    from follower.sim.world import Conditions
+
+    in_view = []
+    for i in range(20):
+        w = World(session_seed(8, i), conditions=Conditions(bystanders=(3, 3), crowd_behind=1.0))
+        assert len(w.bystanders) >= 2  # the room may not fit the third
+        cam = w.drone.camera()
+        d_target = math.hypot(w.person.pos[0] - cam.x, w.person.pos[1] - cam.y)
+        for look, m in w.bystanders:
+            p = relative_pose(look, m.state, cam)
+            assert math.hypot(p[0], p[1]) > d_target + 1.0  # behind the user, as seen from the drone
+            in_view.append(abs(math.degrees(math.atan2(p[1], p[0]))) < 40)
+    assert np.mean(in_view) > 0.9

@@ -13,6 +13,7 @@ from follower.experiments import COMMAND_FILE
 R2_OUTPUTS = ("r2.md", "r2.json", "r2-details.json", "r2.png")
 CLOSED_LOOP_OUTPUTS = ("closed_loop.md", "closed_loop.json", "trajectories.png")
 SWEEP_PLOT_OUTPUTS = ("sweep.md", "r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png")
+ROBUSTNESS_OUTPUTS = ("robustness.md", "robustness.json", "robustness.png")
 APPROACH_OUTPUTS = ("approach.md", "approach.json", "approach.png", "approach-90.png")
 
 
@@ -46,6 +47,25 @@ def register(sub) -> None:
                     help="folder for closed_loop.md/.json, trajectories.png")
     add_force(cl, "outputs in --out")
     cl.set_defaults(handler=_closed_loop)
+
+    rb = esub.add_parser("robustness", help="R² on far users, crowds, dark rooms and look-away, beside the standard test set")
+    rsub = rb.add_subparsers(dest="action", metavar="ACTION", required=True)
+    mk = rsub.add_parser("make", help="acquire the robustness sets a folder does not hold yet")
+    mk.add_argument("--dir", type=Path, default=Path("data"), help="folder of the sets (default data)")
+    mk.add_argument("--workers", type=count(1, 256), default=2)
+    mk.set_defaults(handler=_robustness_make)
+    ev = rsub.add_parser("evaluate", help="every policy on the standard set and each robustness set")
+    ev.add_argument("--dir", type=InputDir(), default=Path("data"),
+                    help="folder of the sets and of test-users.h5, the standard test set (default data)")
+    ev.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders, one per approach")
+    ev.add_argument("--baseline-data", required=True, type=InputFile(),
+                    help="training file the odometry-only linear fit is fitted on")
+    ev.add_argument("--sets", nargs="+", choices=["standard", "far", "crowd", "dark", "look-away"],
+                    help="which sets (default: all)")
+    ev.add_argument("--out", type=OutputDir(*ROBUSTNESS_OUTPUTS, COMMAND_FILE), required=True,
+                    help="folder for robustness.md/.json/.png")
+    add_force(ev, "outputs in --out")
+    ev.set_defaults(handler=_robustness_evaluate)
 
     sw = esub.add_parser("sweep", help="R² versus training-set size: train M1, M2, M3 on T frames, evaluate A1, A2, A3")
     sw.add_argument("--data", required=True, type=InputFile(), help="training dataset (e.g. data/synth-60.h5)")
@@ -128,6 +148,40 @@ def _r2(args) -> int:
     _record_command(args, args.out)
     print(table(ev), end="")
     print(f"wrote {args.out / 'r2.md'}, {args.out / 'r2.json'}, {args.out / 'r2.png'}")
+    return 0
+
+
+def _robustness_make(args) -> int:
+    from follower.dataset import DatasetError
+    from follower.experiments.robustness import make
+    from follower.sim.acquire import WorkerError
+
+    try:
+        for path in make(args.dir, workers=args.workers, progress=sys.stderr.isatty()):
+            print(path)
+    except (DatasetError, WorkerError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _robustness_evaluate(args) -> int:
+    from follower.dataset import DatasetError
+    from follower.experiments.robustness import below_paper, evaluate_sets, table, write
+    from follower.policy.base import PolicyError
+    from follower.policy.onnx import ModelError
+
+    try:
+        results = evaluate_sets(args.dir, args.policies, args.baseline_data, args.sets, progress=sys.stderr.isatty())
+    except (DatasetError, PolicyError, ModelError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    write(results, args.out)
+    _record_command(args, args.out)
+    print(table(results), end="")
+    below = below_paper(results)
+    print(f"below the paper's R²: {len(below)}" + "".join(f"\n  {b}" for b in below))
+    print(f"wrote {args.out / 'robustness.md'}, {args.out / 'robustness.json'}, {args.out / 'robustness.png'}")
     return 0
 
 

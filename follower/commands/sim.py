@@ -34,6 +34,16 @@ def register(sub) -> None:
     a.add_argument("--look-away", type=Number(float, 0.0, 30.0, "spells/min"), default=0.0, metavar="RATE",
                    help="spells per minute in which the drone turns 60-180 degrees away from the user for 1.5-4 s "
                         "(default 0, as the standard test set): frames of the room without them")
+    a.add_argument("--bystanders", nargs=2, type=count(0, 3), metavar=("MIN", "MAX"),
+                   help="bystanders per session, drawn uniformly (default: 0-3 at 30/30/25/15 %%)")
+    a.add_argument("--crowd-behind", type=Number(float, 0.0, 1.0, "share"), default=0.0, metavar="SHARE",
+                   help="share of sessions whose bystanders start behind the user, in view (default 0)")
+    a.add_argument("--dark-gap", type=Number(float, 1.0, 3600.0, "s"), default=50.0, metavar="S",
+                   help="mean time between very dark spells (default 50 s)")
+    a.add_argument("--dark-seconds", nargs=2, type=Number(float, 0.1, 600.0, "s"), default=(1.0, 4.0),
+                   metavar=("MIN", "MAX"), help="how long a dark spell lasts (default 1 4)")
+    a.add_argument("--dark-level", nargs=2, type=Number(float, 0.001, 1.0, "of the light"), default=(0.04, 0.04),
+                   metavar=("MIN", "MAX"), help="share of the light left in a dark spell, log-uniform (default 0.04 0.04)")
     a.add_argument("--supersample", type=count(1, 8), default=2, help="render at this multiple, then shrink")
     a.add_argument("--out", required=True, type=OutputFile(), help="output .h5 (written atomically)")
     add_force(a, "--out")
@@ -159,12 +169,16 @@ def _on_sigterm(signum, frame):
 def _acquire(args) -> int:
     from follower.dataset import DatasetError
     from follower.sim.acquire import AcquireConfig, WorkerError, acquire
+    from follower.sim.world import Conditions
 
     try:
         standoff = {"standoff": tuple(args.standoff)} if args.standoff else {}
+        conditions = Conditions(bystanders=tuple(args.bystanders) if args.bystanders else None,
+                                crowd_behind=args.crowd_behind, dark_gap_s=args.dark_gap,
+                                dark_seconds=tuple(args.dark_seconds), dark_level=tuple(args.dark_level))
         config = AcquireConfig(users=args.users, minutes=args.minutes, seed=args.seed,
                                test_sessions=args.test_sessions, supersample=args.supersample,
-                               look_away=args.look_away, **standoff)
+                               look_away=args.look_away, conditions=conditions, **standoff)
     except ValueError as exc:
         return _fail(str(exc))
     signal.signal(signal.SIGTERM, _on_sigterm)

@@ -232,11 +232,11 @@ def _check(cfg: SweepConfig) -> None:
     for p in (cfg.data, cfg.test_data):
         if not Path(p).is_file():
             raise SweepError(f"{p}: no such file")
-    from follower.dataset import TEST_SEED, Dataset, is_standard_test_set, split
+    from follower.dataset import Dataset, held_out, split
 
     with Dataset(cfg.data) as ds:  # refuse what training would refuse now, not hours into the sweep
-        if is_standard_test_set(ds.attrs):
-            raise SweepError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
+        if held_out(ds.attrs):
+            raise SweepError(f"{cfg.data} is {held_out(ds.attrs)}: never train on it")
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions)
     available = sp.count(sp.train)
     if max(cfg.sizes) > available:

@@ -11,6 +11,7 @@ label of the training sessions (so its R² on the test sessions is close to, not
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,9 +51,11 @@ def _rows(ds: Dataset, sessions: list[str], stride: int = 1):
 
 
 def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str = "test", max_frames: int | None = None,
-             progress: bool = True) -> Evaluation:
+             progress: bool = True, where: Callable[[Dataset, str], np.ndarray] | None = None) -> Evaluation:
     """Evaluate the policies in `policy_dirs` on the test sessions (or "all"); `max_frames` evaluates an
-    evenly spaced subset (a quick look; the model cards use every frame)."""
+    evenly spaced subset (a quick look; the model cards use every frame). `where(ds, session)` picks the
+    frames that are scored (a boolean per frame of the session): the policies still see every frame, in
+    order, as in flight, since their state (the view head's memory) depends on what came before."""
     from tqdm import tqdm
 
     from follower.policy.registry import load_policy
@@ -80,10 +83,15 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
         est = {p.manifest.approach: [] for p in policies}
         bar = tqdm(total=-(-total // stride) * len(policies), desc="evaluate", unit="frame", disable=not progress)
         owner = []  # the session of every evaluated row
+        keep = []  # whether each row is scored (`where`)
         for session, image, odom, pose, control in _rows(ds, sessions, stride):
             if not owner or owner[-1] != session:  # a new user: a policy's memory of the last one goes
                 for p in policies:
                     p.reset()
+                picked = np.ones(ds.session_length(session), bool) if where is None else np.asarray(where(ds, session), bool)
+                offset = 0
+            keep.append(picked[offset : offset + len(control) * stride : stride])
+            offset += len(control) * stride
             owner += [session] * len(control)
             labels.append(control.astype(np.float64))
             poses.append(pose.astype(np.float64))
@@ -95,33 +103,44 @@ def evaluate(data: str | Path, policy_dirs: list[str | Path], *, split_name: str
                         est[p.manifest.approach].append(out.pose)
                     bar.update(len(out.control))
         bar.close()
-    y = np.concatenate(labels)
-    true_pose = np.concatenate(poses)
-    result = Evaluation(frames=len(y), sessions=list(sessions))
+    keep = np.concatenate(keep)
+    if not keep.any():
+        raise ValueError(f"{data}: no frame is picked to score")
+    y = np.concatenate(labels)[keep]
+    true_pose = np.concatenate(poses)[keep]
+    owner = np.asarray(owner)[keep]
+    scored = [s for s in sessions if (owner == s).any()]
+    result = Evaluation(frames=len(y), sessions=scored)
     for p in policies:
         a = p.manifest.approach
-        u = np.concatenate(preds[a])
+        u = np.concatenate(preds[a])[keep]
         result.r2[a] = M.per_variable(M.r2(y, u))
         result.rmse[a] = M.per_variable(M.rmse(y, u))
         if est[a]:
-            result.pose_r2[a] = M.per_variable(M.pose_r2(true_pose, np.concatenate(est[a])), POSE_FIELDS)
+            result.pose_r2[a] = _pose_scores(true_pose, np.concatenate(est[a])[keep])
         result.policies[a] = str(p.folder)
-    owner = np.asarray(owner)
     for a in result.policies:
-        u = np.concatenate(preds[a])
-        pose_est = np.concatenate(est[a]) if est[a] else None
+        u = np.concatenate(preds[a])[keep]
+        pose_est = np.concatenate(est[a])[keep] if est[a] else None
         result.per_session[a], pose_rows = {}, {}
-        for s in sessions:
+        for s in scored:
             rows = owner == s
             result.per_session[a][s] = M.per_variable(M.r2(y[rows], u[rows]))
             if pose_est is not None:
-                pose_rows[s] = M.per_variable(M.pose_r2(true_pose[rows], pose_est[rows]), POSE_FIELDS)
+                pose_rows[s] = _pose_scores(true_pose[rows], pose_est[rows])
         if pose_rows:
             result.pose_per_session[a] = pose_rows
     mean = train_mean if train_mean is not None else y.mean(axis=0)
     result.r2["mean"] = M.per_variable(M.r2(y, mean))
     result.rmse["mean"] = M.per_variable(M.rmse(y, mean))
     return result
+
+
+def _pose_scores(true_pose: np.ndarray, est: np.ndarray) -> dict[str, float]:
+    """R² of each pose field (theta wrap-aware) and of the range sqrt(x² + y²), what M1 finds hardest."""
+    scores = M.per_variable(M.pose_r2(true_pose, est), POSE_FIELDS)
+    scores["range"] = float(M.r2(np.hypot(true_pose[:, 0], true_pose[:, 1])[:, None], np.hypot(est[:, 0], est[:, 1])[:, None])[0])
+    return scores
 
 
 def _mean_label(ds: Dataset, sessions: list[str]) -> np.ndarray:

@@ -52,8 +52,8 @@ from follower.core.mirror import FLIPPED_COLUMNS
 from follower.learn import models
 from follower.learn.control_loss import ERRORS as CONTROL_ERRORS
 from follower.learn.control_loss import ControlLoss, make_control_loss
-from follower.dataset import (FIELDS, TEST_SEED, CombinedDataset, Dataset, DatasetError, Index,
-                                    is_standard_test_set, split)
+from follower.dataset import (FIELDS, CombinedDataset, Dataset, DatasetError, Index,
+                                    held_out, split)
 
 # What bench/train_speed.py measured fastest without a loss penalty (docs/learning.md).
 PRECISION = "bf16"
@@ -583,8 +583,8 @@ def _load_run_data(cfg: TrainConfig):
     subsample; everything in memory."""
     kind = cfg.model
     with open_data(cfg.data) as ds:
-        if is_standard_test_set(ds.attrs):
-            raise TrainError(f"{cfg.data} is the standard unseen-user test set (seed {TEST_SEED}): never train on it")
+        if held_out(ds.attrs):
+            raise TrainError(f"{cfg.data} is {held_out(ds.attrs)}: never train on it")
         sp = split(ds, val_frames=cfg.val_frames, val_mode=cfg.val_mode, val_sessions=cfg.val_sessions,
                    seed=cfg.split_seed)
         train_index = subsample(sp.train, cfg.size, cfg.seed)

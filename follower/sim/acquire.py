@@ -21,7 +21,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,11 +33,11 @@ from follower.dataset import SIM_GENERATOR, Session, write_dataset
 from follower.sim.artifacts import KINDS, Artifacts
 from follower.sim.person import HEADWEAR, TARGET
 from follower.sim.state import projected_radius_px, relative_pose
-from follower.sim.world import AcqParams, World
+from follower.sim.world import AcqParams, Conditions, World
 
-# Standoff distances acquisition may be asked for, m: nearer than the controller's back-off distance or
-# farther than the rooms allow makes no sense.
-STANDOFF_LIMITS = (AcqParams.min_distance, 3.5)
+# Standoff distances acquisition may be asked for, m: nearer than 0.8 m the drone's keep-out and back-off
+# leave no room, and farther than 3.5 m the rooms do not allow.
+STANDOFF_LIMITS = (0.8, 3.5)
 MAX_LOOK_AWAY = 30.0  # look-away spells per minute (each lasts 1.5-4 s)
 
 GENERATOR = SIM_GENERATOR
@@ -60,6 +60,7 @@ class AcquireConfig:
     supersample: int = 2
     standoff: tuple[float, float] = AcqParams.distance  # m, range of the acquisition's standoff distance
     look_away: float = AcqParams.look_away  # look-away spells per minute (follower.sim.world.AcqParams)
+    conditions: Conditions = Conditions()  # bystanders and darkness (follower.sim.world.Conditions)
 
     def __post_init__(self):
         if self.users < 1 or not (0 < self.minutes <= MAX_MINUTES) or self.supersample < 1:
@@ -76,6 +77,14 @@ class AcquireConfig:
     @property
     def frames(self) -> int:
         return max(1, int(round(self.minutes * 60.0 * FPS)))
+
+
+def acquisition_params(config: AcquireConfig) -> AcqParams:
+    """C_acq's parameters for `config`: its standoff range and look-away rate; a standoff range that
+    reaches nearer than the default back-off distance backs off nearer too."""
+    lo = float(config.standoff[0])
+    return replace(AcqParams(), distance=tuple(config.standoff), look_away=float(config.look_away),
+                   min_distance=min(AcqParams.min_distance, lo - 0.1))
 
 
 def session_name(index: int) -> str:
@@ -114,7 +123,7 @@ def record_session(
     # so short sessions keep the share of bold and aggressive motion of long ones.
     caution = TARGET.caution_time * min(1.0, config.minutes / 3.0)
     world = World(ss, headwear=HEADWEAR[index % len(HEADWEAR)], caution_time=caution,
-                  acquisition=replace(AcqParams(), distance=tuple(config.standoff), look_away=float(config.look_away)))
+                  acquisition=acquisition_params(config), conditions=config.conditions)
     renderer.new_session(world.looks, np.random.default_rng(world.render_seed))
     artifacts = Artifacts(np.random.default_rng(world.artifact_seed))
     n = config.frames
@@ -328,6 +337,7 @@ def acquire(
         "supersample": int(config.supersample),
         "standoff": json.dumps(list(map(float, config.standoff))),
         "look_away": float(config.look_away),
+        "conditions": json.dumps(asdict(config.conditions)),
         "code_sha256": code_digest(),
         "test_sessions": json.dumps(default_test_sessions(config)),
         "split": "test: whole sessions in test_sessions; validation: follower.dataset.split "

@@ -397,16 +397,27 @@ def place_bystanders(
     *,
     min_gap: float = 1.2,
     limit: float = ROOM_LIMIT,
+    behind: bool = False,
 ) -> list[tuple[float, float]]:
     """Random positions for n bystanders: farther from the drone than the target by min_gap, and
-    at least 1 m from the target. Fewer are returned if the room cannot fit them."""
+    at least 1 m from the target. Fewer are returned if the room cannot fit them. `behind` draws them
+    within 30 degrees of the line from the drone through the target (in the camera's view at the start:
+    a crowd behind the user) instead of anywhere in the room."""
     target_xy = np.asarray(target_xy, dtype=np.float64)
     drone_xy = np.asarray(drone_xy, dtype=np.float64)
     d_target = float(np.hypot(*(target_xy - drone_xy)))
+    bearing = math.atan2(*(target_xy - drone_xy)[::-1])
     out: list[tuple[float, float]] = []
     for _ in range(n):
         for _ in range(200):
-            p = rng.uniform(-limit, limit, 2)
+            if behind:
+                a = bearing + rng.uniform(-math.radians(30.0), math.radians(30.0))
+                r = d_target + rng.uniform(min_gap, min_gap + 3.0)
+                p = drone_xy + r * np.array([math.cos(a), math.sin(a)])
+                if np.any(np.abs(p) > limit):
+                    continue
+            else:
+                p = rng.uniform(-limit, limit, 2)
             if np.hypot(*(p - drone_xy)) < d_target + min_gap or np.hypot(*(p - target_xy)) < 1.0:
                 continue
             if any(np.hypot(p[0] - q[0], p[1] - q[1]) < 0.8 for q in out):

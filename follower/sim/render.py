@@ -58,14 +58,15 @@ from follower.sim.scene import (  # noqa: E402
 from follower.core.camera import CAMERA_HFOV_DEG, vertical_fov_deg  # noqa: E402
 from follower.sim.state import (  # noqa: E402
     CROUCH_DROP,
+    Lighting,
     PersonLook,
     Snapshot,
     head_centre,
 )
 from follower.video.preprocess import preprocess  # noqa: E402
 
-DARK_FACTOR = 0.04  # light left during a dark spell
-SCREEN_DARK_FACTOR = 0.25  # screens keep glowing a little in the dark
+SCREEN_DARK_FACTOR = 0.25  # screens keep glowing a little in the dark (at the default dark level)
+DEFAULT_DARK_LEVEL = Lighting.dark_level
 JACKETS = ((0.12, 0.14, 0.22), (0.08, 0.08, 0.08), (0.35, 0.35, 0.36), (0.35, 0.25, 0.18), (0.3, 0.32, 0.2), (0.7, 0.62, 0.5))
 
 
@@ -421,7 +422,7 @@ class Renderer:
     def _set_lights(self, lighting) -> None:
         m = self.model
         on = (*lighting.overhead_on, *lighting.spot_on)
-        scale = DARK_FACTOR if lighting.dark else 1.0
+        scale = lighting.dark_level if lighting.dark else 1.0
         ambient = np.full(3, 0.03)  # never pitch black: some light leaks in from outside
         for k, lid in enumerate(self._lid):
             m.light_active[lid] = bool(on[k])
@@ -445,7 +446,8 @@ class Renderer:
         for k, g in enumerate(self._lamp_geoms):
             level = scale if on[k] else 0.0
             m.geom_rgba[g] = (0.25 + 0.75 * level, 0.25 + 0.75 * level, 0.24 + 0.71 * level, 1.0)
-        screen = SCREEN_DARK_FACTOR if lighting.dark else 1.0
+        # Screens glow on their own: a deeper dark dims them in proportion.
+        screen = SCREEN_DARK_FACTOR * min(1.0, lighting.dark_level / DEFAULT_DARK_LEVEL) if lighting.dark else 1.0
         m.geom_rgba[self._screen_geoms] = self._screen_rgba * np.array([screen, screen, screen, 1.0])
 
     @contextlib.contextmanager

@@ -76,6 +76,7 @@ class Lighting:
     spot_pos: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-3.0, -3.0, 2.5), (3.0, 3.0, 2.5))
     spot_color: tuple[RGB, RGB] = ((1.0, 1.0, 1.0), (1.0, 1.0, 1.0))
     dark: bool = False  # a very dark spell: everything dimmed to a few percent
+    dark_level: float = 0.04  # the share of the light left during a dark spell
 
 
 @dataclass(frozen=True)

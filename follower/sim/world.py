@@ -41,13 +41,40 @@ ACQ_FENCE = Fence(
 )
 
 
+@dataclass(frozen=True)
+class Conditions:
+    """What a session's room holds besides the user and the drone. The defaults are the standard test
+    set's; the robustness sets and the broad training data change them."""
+
+    bystanders: tuple[int, int] | None = None  # how many, drawn uniformly; None: 0-3 at 30/30/25/15 %
+    crowd_behind: float = 0.0  # share of sessions whose bystanders start behind the user, in the camera's view
+    dark_gap_s: float = 50.0  # mean time between very dark spells
+    dark_seconds: tuple[float, float] = (1.0, 4.0)  # how long a dark spell lasts
+    dark_level: tuple[float, float] = (Lighting.dark_level, Lighting.dark_level)  # light left in one
+
+    def __post_init__(self):
+        if self.bystanders is not None and not (0 <= self.bystanders[0] <= self.bystanders[1] <= MAX_BYSTANDERS):
+            raise ValueError(f"bystanders must be MIN <= MAX within [0, {MAX_BYSTANDERS}], got {self.bystanders}")
+        if not 0 <= self.crowd_behind <= 1:
+            raise ValueError(f"crowd_behind is a share of sessions in [0, 1], got {self.crowd_behind}")
+        if not (self.dark_gap_s > 0 and 0 < self.dark_seconds[0] <= self.dark_seconds[1]
+                and 0 < self.dark_level[0] <= self.dark_level[1] <= 1):
+            raise ValueError(f"dark spells need a gap > 0, 0 < seconds MIN <= MAX and 0 < level MIN <= MAX <= 1, "
+                             f"got {self.dark_gap_s}, {self.dark_seconds}, {self.dark_level}")
+
+
+MAX_BYSTANDERS = 3  # the renderer draws four people at most
+
+
 class LightingSchedule:
     """Two overhead lights and two movable spots, toggled and moved at random; rare very dark spells."""
 
     WARM, WHITE, COOL = (1.0, 0.82, 0.62), (1.0, 1.0, 1.0), (0.75, 0.87, 1.0)
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, conditions: Conditions = Conditions()):
         self.rng = rng
+        self.conditions = conditions
+        self.dark_level = conditions.dark_level[0]
         self.overhead = [bool(rng.random() < 0.8), bool(rng.random() < 0.8)]
         self.spot = [bool(rng.random() < 0.6), bool(rng.random() < 0.6)]
         self.spot_pos = [self._random_spot_pos(), self._random_spot_pos()]
@@ -95,8 +122,11 @@ class LightingSchedule:
         self._ensure_one_on()
         if self.dark_left > 0:
             self.dark_left = max(0.0, self.dark_left - dt)
-        elif self._event(1 / 50, dt):
-            self.dark_left = float(self.rng.uniform(1.0, 4.0))
+        elif self._event(1 / self.conditions.dark_gap_s, dt):
+            self.dark_left = float(self.rng.uniform(*self.conditions.dark_seconds))
+            lo, hi = self.conditions.dark_level
+            if hi > lo:  # no draw at a fixed level: default sessions stay what they were
+                self.dark_level = float(np.exp(self.rng.uniform(np.log(lo), np.log(hi))))
 
     @property
     def lighting(self) -> Lighting:
@@ -106,6 +136,7 @@ class LightingSchedule:
             spot_pos=tuple(tuple(float(v) for v in p) for p in self.spot_pos),  # type: ignore[arg-type]
             spot_color=(self.spot_color[0], self.spot_color[1]),
             dark=self.dark_left > 0,
+            dark_level=self.dark_level,
         )
 
     @property
@@ -254,6 +285,7 @@ class World:
         drone_params: DroneParams = DroneParams(),
         caution_time: float = TARGET.caution_time,
         acquisition: AcqParams = AcqParams(),
+        conditions: Conditions = Conditions(),
     ):
         (s_look, s_motion, s_by, s_light, s_drone, s_acq, self.render_seed, self.artifact_seed) = seed_seq.spawn(8)
         rng_look = np.random.default_rng(s_look)
@@ -275,9 +307,13 @@ class World:
             position=(float(start[0]), float(start[1]), float(head[2])),
             yaw=math.atan2(to_head[1], to_head[0]),
         )
-        if n_bystanders is None:
+        if n_bystanders is None and conditions.bystanders is None:
             n_bystanders = int(rng_by.choice(4, p=(0.3, 0.3, 0.25, 0.15)))
-        spots = place_bystanders(rng_by, n_bystanders, self.person.pos, start)
+        elif n_bystanders is None:
+            n_bystanders = int(rng_by.integers(conditions.bystanders[0], conditions.bystanders[1] + 1))
+        # No draw without crowds behind: default sessions stay what they were.
+        behind = conditions.crowd_behind > 0 and bool(rng_by.random() < conditions.crowd_behind)
+        spots = place_bystanders(rng_by, n_bystanders, self.person.pos, start, behind=behind)
         self.bystanders = [
             (
                 sample_look(rng_by),
@@ -291,7 +327,7 @@ class World:
             )
             for bx, by in spots
         ]
-        self.lights = LightingSchedule(np.random.default_rng(s_light))
+        self.lights = LightingSchedule(np.random.default_rng(s_light), conditions)
         self.acq = AcquisitionController(np.random.default_rng(s_acq), acquisition)
         self.t = 0.0
 
