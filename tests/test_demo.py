@@ -166,3 +166,21 @@ def test_demo_holds_the_user_as_well_as_the_closed_loop_experiment_says(demo, tm
     for a in results["approaches"].values():
         assert a["per_seed"]["0"]["distance_error_median"] == a["distance_error_median"] and a["worst_seed"] == 0
     assert "worst person" in (tmp_path / "closed_loop.md").read_text()
+
+
+def test_closed_loop_flights_start_at_a_standoff_drawn_per_seed(tmp_path):
+    """--standoff starts each seed's flight at its own distance from the user (the same for every
+    approach), and the reference closes it to controller C's 1.5 m."""
+    import numpy as np
+
+    from follower.experiments.closed_loop import fly, start_standoff
+
+    assert start_standoff(3, None) is None
+    drawn = [start_standoff(s, (0.8, 3.5)) for s in range(40)]
+    assert all(0.8 <= d <= 3.5 for d in drawn) and np.ptp(drawn) > 2.0
+    assert start_standoff(3, (0.8, 3.5)) == drawn[3]  # one seed, one distance
+    track = fly(None, 3, 12.0, standoff=3.2)
+    d, h = np.array(track.drone), np.array(track.head)
+    start = np.hypot(*(d[0, :2] - h[0, :2]))
+    assert abs(start - 3.2) < 0.05
+    assert abs(np.hypot(*(d[-1, :2] - h[-1, :2])) - 1.5) < 0.3

@@ -51,7 +51,11 @@ def test_a3_folder_holds_both_models_a_manifest_and_a_card(a3, runs):
     assert manifest.input.resize == "area" and manifest.input.layout == "NHWC" and "255" in manifest.input.scaling
     assert manifest.provenance.training["m1"].train_size > 0 and len(manifest.provenance.dataset_sha256) == 64
     assert set(manifest.metrics.r2) == {"ax", "ay", "vz", "wz"} and manifest.metrics.frames == 24
-    assert set(manifest.metrics.pose_r2) == {"x", "y", "z", "theta"}
+    assert set(manifest.metrics.pose_r2) == {"x", "y", "z", "theta", "range"}
+    # the distances M1 trained on, measured on its training file, bound the range A3 acts on
+    guard = manifest.range_guard
+    assert guard is not None and 0 < guard.min_m < guard.max_m and str(runs[1]) in guard.source
+    assert "## Range guard" in (folder / "README.md").read_text()
     # the parity figures were printed and are within tolerance
     diffs = [float(m.group(1)) for line in lines if (m := re.search(r"max \|diff\| = (\S+)", line))]
     assert len(diffs) == 2 and max(diffs) < 1e-4
@@ -99,7 +103,7 @@ def test_export_evaluates_on_a_file_of_unseen_users_with_the_spread(runs, tmp_pa
     assert mt.split == "unseen users" and mt.users == 3 and mt.frames == 48 and mt.data == str(users)
     for v in ("ax", "ay", "vz", "wz"):
         assert mt.r2_worst[v] <= mt.r2_median[v]  # the worst user is no better than the median one
-    assert set(mt.pose_r2_worst) == {"x", "y", "z", "theta"}
+    assert set(mt.pose_r2_worst) == {"x", "y", "z", "theta", "range"}
     card = (tmp_path / "a1" / "README.md").read_text()
     assert "On 3 unseen users" in card and "worst user" in card
 
@@ -230,12 +234,13 @@ def test_a_mirror_averaged_policy_averages_m1_on_the_frame_and_its_mirror(runs, 
     expected = average_poses(here, there)
     assert np.abs(expected - here).max() > 1e-3  # the mirror changes the answer: the test can tell
     np.testing.assert_allclose(a1.infer(images, odom).pose, expected, atol=1e-5)
-    np.testing.assert_allclose(a1.infer(images, odom).control, control(expected, odom.astype(np.float64)), atol=1e-5)
+    # the control follows from that pose, its range within the distances M1 trained on (the range guard)
+    np.testing.assert_allclose(a1.infer(images, odom).control, control(a1.guarded_pose(expected), odom.astype(np.float64)), atol=1e-5)
     np.testing.assert_allclose(plain_a1.infer(images, odom).pose, here, atol=1e-6)
     from follower.learn.from_onnx import onnx_pose_predictions  # what an M3 learns from (--pose-from)
 
     np.testing.assert_allclose(onnx_pose_predictions(a1.folder / "m1.onnx", images, mirror_average=True), expected, atol=1e-5)
-    u3 = a3m.models["m3"].run(pose=expected.astype(np.float32), odom=odom)["control"]
+    u3 = a3m.models["m3"].run(pose=a3m.guarded_pose(expected).astype(np.float32), odom=odom)["control"]
     np.testing.assert_allclose(a3m.infer(images, odom).control, u3, atol=1e-5)
     assert not np.allclose(plain_a3.infer(images, odom).control, u3, atol=1e-4)
     step = a1.step(images[0], odom[0])  # the tick's single frame: M1 on a batch of two

@@ -282,6 +282,8 @@ BASE = {
     ("view-head",): lambda i: [str(POLICIES / "a1"), "--data", i["data"], "--out", "OUT"],
     ("experiments", "r2"): lambda i: ["--data", i["data"], "--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "closed-loop"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
+    ("experiments", "robustness", "evaluate"): lambda i: ["--dir", str(i["root"]), "--policies", str(POLICIES / "a1"), "--baseline-data", i["data"],
+                                                          "--out", "OUT"],
     ("experiments", "sweep-plot"): lambda i: [str(i["root"]), "--out", "OUT"],
     ("experiments", "approach"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "report"): lambda i: ["--r2", i["run"], "--out", "OUT"],

@@ -141,7 +141,7 @@ def test_a1_flies_the_rule_on_the_view_m1_gives(policies):
     np.testing.assert_allclose(out.pose, raw[0], atol=1e-6)  # this toy policy does not mirror-average
     params, v = policy.controller_params(), policy.manifest.view
     side = LastSeenSide(v.seen_confidence, v.seen_bearing_deg).update(raw[1], raw[0])
-    expected = toward_unseen_head(control(out.pose, odom, **params), raw[1], side, rate=v.turn_rate, ax_scale=v.ax_scale)
+    expected = toward_unseen_head(control(policy.guarded_pose(out.pose), odom, **params), raw[1], side, rate=v.turn_rate, ax_scale=v.ax_scale)
     np.testing.assert_allclose(out.control, expected, atol=1e-9)
     np.testing.assert_allclose(out.view, raw[1], atol=1e-6)
     # frame by frame, as the daemon flies it, the same commands: the memory carries across steps

@@ -43,29 +43,14 @@ def register(sub) -> None:
     # Longer than the engage delay (follower.experiments.closed_loop.ENGAGE_AT), or nothing is measured.
     cl.add_argument("--seconds", type=seconds(1.0, 3600.0, above=False), default=48.0,
                     help="per flight (48: two cycles of the scripted user)")
+    cl.add_argument("--standoff", nargs=2, type=Number(float, 0.5, 4.0, "m"), metavar=("MIN", "MAX"),
+                    help="start each flight this far from the user, drawn per seed (default 1.5 m, where C holds it)")
     cl.add_argument("--out", type=OutputDir(*CLOSED_LOOP_OUTPUTS, COMMAND_FILE), required=True,
                     help="folder for closed_loop.md/.json, trajectories.png")
     add_force(cl, "outputs in --out")
     cl.set_defaults(handler=_closed_loop)
 
-    rb = esub.add_parser("robustness", help="R² on far users, crowds, dark rooms and look-away, beside the standard test set")
-    rsub = rb.add_subparsers(dest="action", metavar="ACTION", required=True)
-    mk = rsub.add_parser("make", help="acquire the robustness sets a folder does not hold yet")
-    mk.add_argument("--dir", type=Path, default=Path("data"), help="folder of the sets (default data)")
-    mk.add_argument("--workers", type=count(1, 256), default=2)
-    mk.set_defaults(handler=_robustness_make)
-    ev = rsub.add_parser("evaluate", help="every policy on the standard set and each robustness set")
-    ev.add_argument("--dir", type=InputDir(), default=Path("data"),
-                    help="folder of the sets and of test-users.h5, the standard test set (default data)")
-    ev.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders, one per approach")
-    ev.add_argument("--baseline-data", required=True, type=InputFile(),
-                    help="training file the odometry-only linear fit is fitted on")
-    ev.add_argument("--sets", nargs="+", choices=["standard", "far", "crowd", "dark", "look-away"],
-                    help="which sets (default: all)")
-    ev.add_argument("--out", type=OutputDir(*ROBUSTNESS_OUTPUTS, COMMAND_FILE), required=True,
-                    help="folder for robustness.md/.json/.png")
-    add_force(ev, "outputs in --out")
-    ev.set_defaults(handler=_robustness_evaluate)
+    _add_robustness(esub)
 
     sw = esub.add_parser("sweep", help="R² versus training-set size: train M1, M2, M3 on T frames, evaluate A1, A2, A3")
     sw.add_argument("--data", required=True, type=InputFile(), help="training dataset (e.g. data/synth-60.h5)")
@@ -129,6 +114,27 @@ def register(sub) -> None:
     rp.set_defaults(handler=_report)
 
 
+
+def _add_robustness(esub) -> None:
+    rb = esub.add_parser("robustness", help="R² on far users, crowds, dark rooms and look-away, beside the standard test set")
+    rsub = rb.add_subparsers(dest="action", metavar="ACTION", required=True)
+    mk = rsub.add_parser("make", help="acquire the robustness sets a folder does not hold yet")
+    mk.add_argument("--dir", type=OutputDir(), default="data", help="folder of the sets (default data)")
+    mk.add_argument("--workers", type=count(1, 256), default=2)
+    mk.set_defaults(handler=_robustness_make)
+    ev = rsub.add_parser("evaluate", help="every policy on the standard set and each robustness set")
+    ev.add_argument("--dir", type=InputDir(), default="data",
+                    help="folder of the sets and of test-users.h5, the standard test set (default data)")
+    ev.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders, one per approach")
+    ev.add_argument("--baseline-data", required=True, type=InputFile(),
+                    help="training file the odometry-only linear fit is fitted on")
+    ev.add_argument("--sets", nargs="+", choices=["standard", "far", "crowd", "dark", "look-away"],
+                    help="which sets (default: all)")
+    ev.add_argument("--out", type=OutputDir(*ROBUSTNESS_OUTPUTS, COMMAND_FILE), required=True,
+                    help="folder for robustness.md/.json/.png")
+    add_force(ev, "outputs in --out")
+    ev.set_defaults(handler=_robustness_evaluate)
+
 def _r2(args) -> int:
     from follower.learn.evaluation import evaluate, table, write
     from follower.dataset import DatasetError
@@ -191,7 +197,11 @@ def _closed_loop(args) -> int:
     from follower.policy.onnx import ModelError
 
     try:
-        results = run(args.policies, args.seeds, args.seconds, args.out, progress=sys.stderr.isatty())
+        standoff = tuple(args.standoff) if args.standoff else None
+        if standoff is not None and not standoff[0] < standoff[1]:
+            print(f"error: --standoff MIN MAX needs MIN < MAX, got {standoff[0]:g} {standoff[1]:g}", file=sys.stderr)
+            return 2
+        results = run(args.policies, args.seeds, args.seconds, args.out, progress=sys.stderr.isatty(), standoff=standoff)
     except (PolicyError, ModelError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -22,33 +22,7 @@ def register(sub) -> None:
     p = sub.add_parser("sim", help="the simulated world: generate, preview and describe synthetic datasets")
     ssub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
 
-    a = ssub.add_parser("acquire", help="record synthetic sessions into an HDF5 dataset")
-    a.add_argument("--users", type=count(1, 10_000), default=15, help="sessions, one per simulated user")
-    a.add_argument("--minutes", type=MINUTES, default=3.0, help="minutes per session (30 frames/s)")
-    a.add_argument("--seed", type=SEED, default=0)
-    a.add_argument("--workers", type=count(1, 256), default=2, help="processes, one renderer each")
-    a.add_argument("--test-sessions", type=count(0, 10_000), default=3, help="whole sessions kept for test")
-    a.add_argument("--standoff", nargs=2, type=Number(float, 0.0, 100.0, "m"), metavar=("MIN", "MAX"),
-                   help="range the acquisition's standoff distance wanders in (default 1.0 2.0, as the standard "
-                        "test set; follower.sim.acquire.STANDOFF_LIMITS bound it)")
-    a.add_argument("--look-away", type=Number(float, 0.0, 30.0, "spells/min"), default=0.0, metavar="RATE",
-                   help="spells per minute in which the drone turns 60-180 degrees away from the user for 1.5-4 s "
-                        "(default 0, as the standard test set): frames of the room without them")
-    a.add_argument("--bystanders", nargs=2, type=count(0, 3), metavar=("MIN", "MAX"),
-                   help="bystanders per session, drawn uniformly (default: 0-3 at 30/30/25/15 %%)")
-    a.add_argument("--crowd-behind", type=Number(float, 0.0, 1.0, "share"), default=0.0, metavar="SHARE",
-                   help="share of sessions whose bystanders start behind the user, in view (default 0)")
-    a.add_argument("--dark-gap", type=Number(float, 1.0, 3600.0, "s"), default=50.0, metavar="S",
-                   help="mean time between very dark spells (default 50 s)")
-    a.add_argument("--dark-seconds", nargs=2, type=Number(float, 0.1, 600.0, "s"), default=(1.0, 4.0),
-                   metavar=("MIN", "MAX"), help="how long a dark spell lasts (default 1 4)")
-    a.add_argument("--dark-level", nargs=2, type=Number(float, 0.001, 1.0, "of the light"), default=(0.04, 0.04),
-                   metavar=("MIN", "MAX"), help="share of the light left in a dark spell, log-uniform (default 0.04 0.04)")
-    a.add_argument("--supersample", type=count(1, 8), default=2, help="render at this multiple, then shrink")
-    a.add_argument("--out", required=True, type=OutputFile(), help="output .h5 (written atomically)")
-    add_force(a, "--out")
-    a.add_argument("--no-progress", action="store_true")
-    a.set_defaults(handler=_acquire)
+    _add_acquire(ssub)
 
     v = ssub.add_parser("preview", help="contact sheet of frames with the head's projection and the labels")
     v.add_argument("file", type=InputFile())
@@ -138,6 +112,36 @@ VEHICLES = {
     "bebop": "follower.sim.vehicles.bebop:SimBebop",
 }
 
+
+
+def _add_acquire(ssub) -> None:
+    a = ssub.add_parser("acquire", help="record synthetic sessions into an HDF5 dataset")
+    a.add_argument("--users", type=count(1, 10_000), default=15, help="sessions, one per simulated user")
+    a.add_argument("--minutes", type=MINUTES, default=3.0, help="minutes per session (30 frames/s)")
+    a.add_argument("--seed", type=SEED, default=0)
+    a.add_argument("--workers", type=count(1, 256), default=2, help="processes, one renderer each")
+    a.add_argument("--test-sessions", type=count(0, 10_000), default=3, help="whole sessions kept for test")
+    a.add_argument("--standoff", nargs=2, type=Number(float, 0.0, 100.0, "m"), metavar=("MIN", "MAX"),
+                   help="range the acquisition's standoff distance wanders in (default 1.0 2.0, as the standard "
+                        "test set; follower.sim.acquire.STANDOFF_LIMITS bound it)")
+    a.add_argument("--look-away", type=Number(float, 0.0, 30.0, "spells/min"), default=0.0, metavar="RATE",
+                   help="spells per minute in which the drone turns 60-180 degrees away from the user for 1.5-4 s "
+                        "(default 0, as the standard test set): frames of the room without them")
+    a.add_argument("--bystanders", nargs=2, type=count(0, 3), metavar=("MIN", "MAX"),
+                   help="bystanders per session, drawn uniformly (default: 0-3 at 30/30/25/15 %%)")
+    a.add_argument("--crowd-behind", type=Number(float, 0.0, 1.0, "share"), default=0.0, metavar="SHARE",
+                   help="share of sessions whose bystanders start behind the user, in view (default 0)")
+    a.add_argument("--dark-gap", type=Number(float, 1.0, 3600.0, "s"), default=50.0, metavar="S",
+                   help="mean time between very dark spells (default 50 s)")
+    a.add_argument("--dark-seconds", nargs=2, type=Number(float, 0.1, 600.0, "s"), default=(1.0, 4.0),
+                   metavar=("MIN", "MAX"), help="how long a dark spell lasts (default 1 4)")
+    a.add_argument("--dark-level", nargs=2, type=Number(float, 0.001, 1.0, "of the light"), default=(0.04, 0.04),
+                   metavar=("MIN", "MAX"), help="share of the light left in a dark spell, log-uniform (default 0.04 0.04)")
+    a.add_argument("--supersample", type=count(1, 8), default=2, help="render at this multiple, then shrink")
+    a.add_argument("--out", required=True, type=OutputFile(), help="output .h5 (written atomically)")
+    add_force(a, "--out")
+    a.add_argument("--no-progress", action="store_true")
+    a.set_defaults(handler=_acquire)
 
 def _fail(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)

@@ -35,10 +35,11 @@ class Track:
 
 
 def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None, *, user=None, start=None,
-        look_seed: int | None = None) -> Track:
+        look_seed: int | None = None, standoff: float | None = None) -> Track:
     """One flight on the virtual clock; policy_dir None flies the reference. Default: the scripted
-    user, drawn by `seed`; given `user` (e.g. StillUser), that user with the look drawn by `look_seed`
-    and the drone starting at `start` (x, y, z, yaw), `seed` drawing only the drone's noise."""
+    user, drawn by `seed`, the drone starting `standoff` in front of them (default 1.5 m); given `user`
+    (e.g. StillUser), that user with the look drawn by `look_seed` and the drone starting at `start`
+    (x, y, z, yaw), `seed` drawing only the drone's noise."""
     from follower.policy.registry import load_policy
 
     if not seconds > ENGAGE_AT:  # the engage request would wait for a clock that has stopped
@@ -46,7 +47,7 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None,
 
     clock = VirtualClock(0.0)
     if user is None:
-        flight, camera, link = simulated_world(seed, clock, renderer)
+        flight, camera, link = simulated_world(seed, clock, renderer, standoff=standoff)
     else:
         flight, camera, link = _world_with(user, start, seed, look_seed, clock, renderer)
     policy = TruePosePolicy(flight) if policy_dir is None else load_policy(policy_dir)
@@ -89,7 +90,17 @@ def summarise(tracks: list[Track], period: float) -> dict:
     return error_summary([row for tr in tracks for row in tr.errors], period)
 
 
-def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Path, progress: bool = True) -> dict:
+def start_standoff(seed: int, standoff: tuple[float, float] | None) -> float | None:
+    """The distance a flight of `seed` starts at, drawn from the range (the same for every approach)."""
+    if standoff is None:
+        return None
+    return round(float(np.random.default_rng([int(seed), 1_500]).uniform(*standoff)), 3)
+
+
+def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Path, progress: bool = True,
+        standoff: tuple[float, float] | None = None) -> dict:
+    """Every policy (and the reference) flown with every seed; `standoff` (MIN, MAX) starts each seed's
+    flight at a distance drawn from it, so the approaches must close or open the distance first."""
     from tqdm import tqdm
 
     from follower.progress import Heartbeat
@@ -104,13 +115,16 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
         for name, folder in named:
             tracks = []
             for seed in seeds:
-                tracks.append(fly(folder, seed, seconds, renderer))
+                tracks.append(fly(folder, seed, seconds, renderer, standoff=start_standoff(seed, standoff)))
                 bar.update()
                 if not progress:
                     heartbeat.beat(f"{bar.n} of {bar.total} flights ({name}, seed {seed})")
             results[name] = summarise(tracks, CONTROL_PERIOD)
             # Each seed draws another person: the spread over people, and who is hardest to follow.
             per_seed = {str(seed): error_summary(tr.errors, CONTROL_PERIOD) for seed, tr in zip(seeds, tracks)}
+            if standoff is not None:
+                for seed in seeds:
+                    per_seed[str(seed)]["start_standoff"] = start_standoff(seed, standoff)
             results[name]["per_seed"] = per_seed
             flown = {k: v for k, v in per_seed.items() if v.get("seconds")}
             if flown:
@@ -119,7 +133,8 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
                 results[name]["worst_distance_error_median"] = flown[worst]["distance_error_median"]
             first_tracks[name] = tracks[0]
     renderer.close()
-    results = {"seconds_per_flight": seconds, "seeds": seeds, "approaches": results}
+    results = {"seconds_per_flight": seconds, "seeds": seeds, "standoff": list(standoff) if standoff else None,
+               "approaches": results}
     (out / "closed_loop.json").write_text(to_json(results, indent=2) + "\n")
     (out / "closed_loop.md").write_text(table(results))
     plot_tracks(first_tracks, out / "trajectories.png")
@@ -127,8 +142,10 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
 
 
 def table(results: dict) -> str:
+    start = (f", each starting {results['standoff'][0]:g}-{results['standoff'][1]:g} m from the user"
+             if results.get("standoff") else "")
     lines = [f"Closed loop: {len(results['seeds'])} flights of {results['seconds_per_flight']:g} s per approach "
-             "(scripted user), engaged ticks only. Errors in m and rad.", "",
+             f"(scripted user{start}), engaged ticks only. Errors in m and rad.", "",
              "| approach | seconds | distance error median | p90 | angle error median | p90 | facing error median "
              "| worst person (seed): distance error median |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -40,6 +40,7 @@ from follower.policy.manifest import (
     Metrics,
     ModelEntry,
     Provenance,
+    RangeGuard,
     TensorSpec,
     TrainingProvenance,
     load_manifest,
@@ -258,6 +259,34 @@ def _training_provenance(record: dict) -> TrainingProvenance:
     return TrainingProvenance(**{k: v for k, v in p.items() if k in keys})
 
 
+def _trained_files(record) -> dict[str, str]:
+    """Each file a run trained on -> its sha256."""
+    p = record["provenance"]
+    return p.get("dataset_files") or ({p["dataset"]: p["dataset_sha256"]} if p.get("dataset") else {})
+
+
+RANGE_PERCENTILES = (0.5, 99.5)  # of the true head distances trained on: the guard's interval
+
+
+def trained_range(m1_record: dict, echo=print) -> RangeGuard | None:
+    """The head distances an M1 was trained on (the manifest's [range_guard]): carried over from a
+    policy folder, or measured on the run's training files where they are at hand (None otherwise)."""
+    if m1_record.get("range_guard"):
+        return RangeGuard(**m1_record["range_guard"])
+    paths = [Path(f) for f in _trained_files(m1_record)]
+    if not paths or not all(p.exists() for p in paths):
+        echo("note: the files M1 trained on are not at hand: the policy gets no [range_guard]")
+        return None
+    distances = []
+    for path in paths:
+        with Dataset(path) as ds:
+            distances += [np.hypot(*ds.read(s, "pose")[:, :2].T) for s in ds.sessions]
+    lo, hi = np.percentile(np.concatenate(distances), RANGE_PERCENTILES)
+    return RangeGuard(min_m=round(float(lo), 2), max_m=round(float(hi), 2),
+                      source=f"p{RANGE_PERCENTILES[0]:g}-p{RANGE_PERCENTILES[1]:g} of the true distances in "
+                             + " + ".join(map(str, paths)))
+
+
 def export_policy(
     approach: str,
     runs: dict[str, str | Path],
@@ -292,17 +321,13 @@ def export_policy(
         trained[role] = (model, record)
     if "m3" in trained:
         check_pose_source(trained["m3"][1], trained["m1"][1], runs)
-    def files(record) -> dict[str, str]:  # each file a run trained on -> its sha256
-        p = record["provenance"]
-        return p.get("dataset_files") or ({p["dataset"]: p["dataset_sha256"]} if p.get("dataset") else {})
-
-    datasets = [Path(f) for _, r in trained.values() for f in files(r)]  # the first: the first run's primary file
+    datasets = [Path(f) for _, r in trained.values() for f in _trained_files(r)]  # the first: the first run's primary file
     if data is None and not datasets:
         raise ExportError("no dataset known for the parity check: give --data")
     data = Path(data) if data is not None else datasets[0]
     data_sha = sha256_file(data)
     for role, (_, record) in trained.items():
-        if data_sha not in files(record).values():
+        if data_sha not in _trained_files(record).values():
             echo(f"note: {role} was trained on {record['provenance']['dataset']} "
                  f"(sha256 {record['provenance']['dataset_sha256'][:12]}), checking on {data} ({data_sha[:12]})")
 
@@ -330,6 +355,7 @@ def export_policy(
                             scaling=models.INPUT_SCALING),
             models=entries, controller=params, mirror_average=mirror_average,
             view=trained["m1"][1].get("view") if "m1" in trained else None,
+            range_guard=trained_range(trained["m1"][1], echo) if "m1" in trained else None,
             provenance=Provenance(dataset=str(data), dataset_sha256=data_sha, commit=git_commit(), date=now,
                                   training={r: _training_provenance(rec) for r, (_, rec) in trained.items()}),
         )
@@ -433,6 +459,13 @@ def model_card(m: Manifest) -> str:
                   "one batch; the control is the mean of the two (the mirrored control's ay and wz negated). Not the "
                   "paper's: one more M2 run a tick, for commands that err less on unseen people. The metrics below "
                   "include it.", ""]
+    if m.range_guard is not None:
+        g = m.range_guard
+        lines += ["## Range guard", "",
+                  f"M1 was trained on heads {g.min_m:g}-{g.max_m:g} m away ({g.source}). The approach acts on M1's "
+                  "range only within that interval: an estimate beyond it is brought back to the nearest trained "
+                  "distance, bearing kept (follower.core.guard), so it never backs away from a user on a distance "
+                  "M1 has not learnt. The metrics below include it.", ""]
     for section in (_card_view, _card_metrics, _card_quantization_and_provenance, _card_training):
         lines += section(m)
     return "\n".join(lines)

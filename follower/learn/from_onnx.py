@@ -128,6 +128,8 @@ def load_from_policy(folder: str | Path, role: str | None = None) -> tuple[torch
               "source": str(folder / entry.file), "sha256": entry.sha256}
     if role == "m1" and manifest.view is not None:  # the file holds a view head: what describes it goes along
         record["view"] = manifest.view.model_dump(mode="json", exclude_none=True)
+    if role == "m1" and manifest.range_guard is not None:  # so do the distances it was trained on
+        record["range_guard"] = manifest.range_guard.model_dump(mode="json")
     return model, record
 
 

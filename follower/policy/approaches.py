@@ -37,7 +37,7 @@ class A1(Policy):
 
     def infer(self, images, odom) -> Outputs:
         head = self.estimate_head(images)
-        u = control(head["pose"], np.asarray(odom, dtype=np.float64), **self._controller)
+        u = control(self.guarded_pose(head["pose"]), np.asarray(odom, dtype=np.float64), **self._controller)
         view = head.get("view")
         if view is not None and self._seen is not None:  # turn towards a head out of view
             rate = min(self.manifest.view.turn_rate, self._controller.get("w_max", W_MAX))
@@ -69,5 +69,5 @@ class A3(Policy):
 
     def infer(self, images, odom) -> Outputs:
         pose = self.estimate_head(images)["pose"]  # M3 learnt from poses alone: a view head goes unused
-        u = self.models["m3"].run(pose=pose, odom=odom)["control"]
+        u = self.models["m3"].run(pose=self.guarded_pose(pose), odom=odom)["control"]
         return Outputs(u.astype(np.float64), pose)

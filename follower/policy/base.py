@@ -15,6 +15,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from follower.core.guard import clamp_range
 from follower.core.mirror import mirror_averaged
 from follower.core.types import IMAGE_SHAPE
 from follower.policy.onnx import OnnxModel
@@ -61,6 +62,12 @@ class Policy:
         if not self.manifest.mirror_average:
             return {k: v.astype(np.float64) for k, v in m1(images).items()}
         return mirror_averaged(m1, images)
+
+    def guarded_pose(self, pose: np.ndarray) -> np.ndarray:
+        """M1's pose as the approach acts on it: its range within the manifest's [range_guard], where
+        there is one (follower.core.guard)."""
+        guard = self.manifest.range_guard
+        return pose if guard is None else clamp_range(pose, guard.min_m, guard.max_m)[0]
 
     def controller_params(self) -> dict | None:
         """The parameters of the hand-designed controller C this policy runs, or None if it has none."""

@@ -269,6 +269,22 @@ class ViewHead(_Model):
     date: str
 
 
+class RangeGuard(_Model):
+    """The head distances M1 was trained on. A1 and A3 act on M1's range only within them: an estimate
+    beyond is brought back to the nearest trained distance (follower.core.guard.clamp_range), so a user
+    farther than any M1 has seen is approached at the farthest trained range, never extrapolated."""
+
+    min_m: float = Field(gt=0, lt=20)
+    max_m: float = Field(gt=0, lt=20)
+    source: str = Field(min_length=1)  # what the range was measured on
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "RangeGuard":
+        if not self.min_m < self.max_m:
+            raise ValueError(f"min_m must be below max_m, got {self.min_m} and {self.max_m}")
+        return self
+
+
 class Manifest(_Model):
     name: str = Field(min_length=1)
     approach: str = Field(min_length=1, description="A1, A2, A3 or a plugin's kind")
@@ -283,6 +299,7 @@ class Manifest(_Model):
     # M1 also runs on each frame mirrored left-right, and the two poses are averaged (follower.core.mirror):
     # one more M1 run a tick, for a pose that errs less on people it has not seen (not the paper's)
     mirror_average: bool = False
+    range_guard: RangeGuard | None = None  # M1's trained distances (A1, A3)
 
     _folder: Path | None = PrivateAttr(default=None)
 
@@ -299,6 +316,8 @@ class Manifest(_Model):
         m1 = self.models.get("m1")
         if (self.view is not None) != (m1 is not None and "view" in m1.outputs):
             raise ValueError("[view] describes an m1 output `view`: one needs the other")
+        if self.range_guard is not None and m1 is None:
+            raise ValueError("[range_guard] bounds M1's range: it needs an m1 model")
         int8 = sorted(r for r, e in self.models.items() if e.precision == "int8")
         if bool(int8) != (self.quantization is not None):
             raise ValueError(f"int8 models {int8} need [quantization], and [quantization] needs int8 models")

@@ -19,7 +19,7 @@ import numpy as np
 
 from follower.core.io import Connection, Frame, LinkHealth, OdometrySample, VideoHealth
 from follower.core.types import HOVER, Odometry
-from follower.sim.flight import SimFlight
+from follower.sim.flight import ScriptedUser, SimFlight
 
 
 class SimLink:
@@ -127,11 +127,15 @@ class SimCamera:
         self._closed.set()
 
 
-def simulated_world(seed: int, clock, renderer=None):
-    """A SimFlight with a scripted user, and the camera and link that fly it (on `clock`)."""
+def simulated_world(seed: int, clock, renderer=None, standoff: float | None = None):
+    """A SimFlight with a scripted user, and the camera and link that fly it (on `clock`). `standoff`:
+    the drone starts this far in front of the user (default: where controller C holds it, 1.5 m)."""
     from follower.sim.person import sample_look
     from follower.sim.render import Renderer  # MuJoCo: imported only when a world is built
 
     look = sample_look(np.random.default_rng(seed), headwear="none")
-    flight = SimFlight(renderer or Renderer(), look, seed=seed)
+    extra = {}
+    if standoff is not None:  # the scripted user faces -x from its origin; the drone faces +x
+        extra["start"] = (ScriptedUser().origin[0] - float(standoff), ScriptedUser().origin[1], 1.5, 0.0)
+    flight = SimFlight(renderer or Renderer(), look, seed=seed, **extra)
     return flight, SimCamera(flight, clock), SimLink(flight, clock)
