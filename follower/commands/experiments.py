@@ -107,6 +107,7 @@ def register(sub) -> None:
                     "(reported as partial while it runs)")
     rp.add_argument("--closed-loop", type=InputDir(), help="an `experiments closed-loop` output folder")
     rp.add_argument("--approach", type=InputDir(), help="an `experiments approach` output folder")
+    rp.add_argument("--robustness", type=InputDir(), help="an `experiments robustness evaluate` output folder")
     rp.add_argument("--notes", type=InputFile(), help="hand-written commentary (markdown), placed after the title")
     rp.add_argument("--out", type=OutputFile(), default="docs/results.md",
                     help="the page; its figures go to img/results/ beside it (default docs/results.md)")
@@ -278,7 +279,8 @@ def _approach(args) -> int:
 def _report(args) -> int:
     from follower.experiments.report import ReportError, report
 
-    folders = {k: getattr(args, k) for k in ("r2", "sweep", "sweep_paper", "closed_loop", "approach") if getattr(args, k)}
+    folders = {k: getattr(args, k) for k in ("r2", "robustness", "sweep", "sweep_paper", "closed_loop", "approach")
+               if getattr(args, k)}
     try:
         page = report(folders, args.out, notes=args.notes)
     except ReportError as exc:

@@ -24,6 +24,9 @@ SECTIONS = {
            ("r2.md",), ("r2.png",),
            "The paper, real data, 12 training users, 50k frames: " + ", ".join(f"{k} {v:.2f}" for k, v in PAPER_R2.items())
            + " (all three approaches alike)."),
+    "robustness": ("R² on far users, crowds, dark rooms and look-away, beside the standard test set",
+                   ("robustness.md",), ("robustness.png",),
+                   "The paper tested on recordings of its own room and users; it reports no such sets."),
     "sweep": ("R² versus training-set size (the paper's Figure 4)",
               ("sweep.md",), ("r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png"),
               "The paper: R² rises with T and levels off after about 10k frames; A1, A2 and A3 end within a few "
@@ -31,7 +34,7 @@ SECTIONS = {
     "sweep_paper": ("R² versus training-set size, the paper's preset (50, 20, 10, 5, 2, 2, 2, 2 replicas, early stopping)",
                     ("sweep.md",), ("r2_vs_size.png", "timeseries.png", "scatter.png", "frames.png"),
                     "The paper: as in the section above; its spread over replicas is widest at the small sizes."),
-    "closed_loop": ("Closed loop with a moving user, 10 people", ("closed_loop.md",), ("trajectories.png",),
+    "closed_loop": ("Closed loop with a moving user", ("closed_loop.md",), ("trajectories.png",),
                     "The paper flew real users; it reports trajectories and qualitative behaviour, no per-person error table."),
     "approach": ("Approaching a still user from 90, 45 and 0 degrees (the paper's Figures 6 and 7)",
                  ("approach.md",), ("approach-90.png", "approach.png"),
