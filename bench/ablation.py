@@ -1,8 +1,10 @@
-"""Ablation of the learning recipe for M1 (A1 = C(M1)): each change of docs/learning.md added in turn,
-at a reduced frame budget, scored on the standard unseen-user test set.
+"""Ablation of M1's learning recipe: each change of docs/learning.md added in turn, scored on unseen users.
 
-    nice .venv/bin/python -m bench.ablation --data data/synth-60.h5 --test data/test-users.h5 \
-        [--size 5000] [--epochs-max 20] [--threads 1] [--out runs/ablation] [--only NAME ...]
+    nice python -m bench ablation --data data/synth-60.h5 --test data/test-users.h5 \
+        [--size 5000] [--epochs-max 20] [--threads 1] [--out runs/ablation] [--only NAME ...] [--json PATH]
+
+A diagnostic (docs/learning.md cites its figures): A1 = C(M1), at a reduced frame budget, scored on the
+standard unseen-user test set.
 
 Variants (cumulative, in this order):
   paper       frame validation (13,000 random frames of the training users), flip only, x/y/z/theta head
@@ -23,11 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench import data_file, positive, standalone
 from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
 from follower.learn.evaluation import PAPER_R2, evaluate
 from follower.learn.export import export_policy
@@ -40,6 +44,7 @@ VARIANTS = {
     "+polar": dict(val_mode="sessions", augment="photometric", pose_head="polar"),
 }
 VAL_SESSIONS = 6
+KIND = "diagnostic"
 
 
 def run_variant(name: str, args, out: Path) -> dict:
@@ -74,17 +79,17 @@ def markdown(rows: list[dict], args) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True)
-    parser.add_argument("--test", type=Path, required=True)
-    parser.add_argument("--size", type=int, default=5000)
-    parser.add_argument("--epochs-max", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--data", type=data_file, required=True)
+    parser.add_argument("--test", type=data_file, required=True)
+    parser.add_argument("--size", type=positive(int), default=5000)
+    parser.add_argument("--epochs-max", type=positive(int), default=20)
+    parser.add_argument("--threads", type=positive(int), default=1)
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--only", nargs="+", choices=list(VARIANTS), help="run these variants only")
     parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "ablation.json"
     done = json.loads(results_path.read_text()) if results_path.exists() else {}
@@ -95,7 +100,10 @@ def main() -> None:
     text = markdown(rows, args)
     (args.out / "ablation.md").write_text(text)
     print(text)
+    return {r["variant"]: {"r2": r["r2"], "median_user_r2": r["r2_median_user"], "pose_r2": r["pose_r2"],
+                           "epochs_count": r["epochs"], "best_epoch_count": r["best_epoch"],
+                           "train_s": r["train_seconds"], "wall_s": r["wall_seconds"]} for r in rows}
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

@@ -3,15 +3,17 @@
 Compares the authors' braking law alone with the fence as built (braking law + stopping-distance
 bound). Prints the worst excursion beyond the walls over random starts at rest.
 
-    .venv/bin/python -m bench.fence_overshoot [--starts 1000]
+    python -m bench fence_overshoot [--starts 1000] [--json PATH]
 """
 
 import argparse
 import math
+import sys
 import time
 
 import numpy as np
 
+from bench import positive, standalone
 from follower.core.fence import Fence, braking_bounds, clamp
 from follower.core.motion import CONTROL_PERIOD
 
@@ -45,10 +47,10 @@ def worst_excursion(fn, starts, fence, seed=0, steps=300, dt=CONTROL_PERIOD):
     return worst
 
 
-def main():
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--starts", type=int, default=1000)
-    args = parser.parse_args()
+    parser.add_argument("--starts", type=positive(int), default=1000, help="random starts at rest")
+    args = parser.parse_args(argv)
     fence = Fence()
     print(f"fence {fence.x} x {fence.y}, eta {fence.eta}, tau {fence.tau}, delay {fence.delay}, a_max {fence.a_max}")
     results = {}
@@ -58,9 +60,9 @@ def main():
         dt = time.perf_counter() - t0
         calls = args.starts * 300
         print(f"{name:30s} worst excursion {max(w, 0.0):.3f} m   ({1e6 * dt / calls:.1f} us per call)")
-        results[name] = {"worst_excursion_m": max(w, 0.0), "us_per_call": 1e6 * dt / calls}
-    return results  # the figures, for `python -m bench fence_overshoot --json PATH`
+        results[name] = {"worst_excursion_m": max(w, 0.0), "per_call_us": 1e6 * dt / calls}
+    return results
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

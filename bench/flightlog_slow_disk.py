@@ -1,7 +1,9 @@
-"""The tick rate while the flight log's disk is slow: healthy disk, slow disk through the outlet (what
-the daemon does), and, for contrast, the same slow disk written on the tick (what it did before).
+"""The tick rate while the flight log's disk is slow: through the outlet, and written on the tick.
 
-    .venv/bin/python -m bench.flightlog_slow_disk [--seconds 10] [--delay-ms 200] [--policy a1]
+    python -m bench flightlog_slow_disk [--seconds 10] [--delay-ms 200] [--policy a1] [--json PATH]
+
+Three cases: a healthy disk, a slow disk through the outlet (what the daemon does), and, for contrast,
+the same slow disk written on the tick (what it did before).
 
 The daemon flies the simulated world at 30 Hz on the wall clock, engaged from 0.5 s. A slow disk is a
 real file whose every write sleeps --delay-ms first. Prints per case: ticks, skipped slots (deadline
@@ -11,11 +13,13 @@ misses), the achieved tick rate, how late ticks started (p50, p99, max), and the
 import argparse
 import asyncio
 import functools
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from bench import policy_folder, positive, simple_name, standalone
 from follower.config import parse_config
 from follower.daemon import runtime
 from follower.daemon.clock import MonotonicClock
@@ -50,31 +54,36 @@ def fly(policies, config, seconds: float, delay: float | None, inline: bool, out
     asyncio.run(daemon.fly(seconds))
     late = np.array([r.late_ms for r in records])
     outlet = daemon.outlets["flight log"].status()
-    return {"ticks": len(records), "misses": daemon.stats.deadline_misses, "rate": len(records) / seconds,
-            "late_p50": np.percentile(late, 50), "late_p99": np.percentile(late, 99), "late_max": late.max(),
-            "written": outlet["written"], "dropped": outlet["dropped"]}
+    return {"ticks_count": len(records), "deadline_misses_count": daemon.stats.deadline_misses,
+            "rate_hz": len(records) / seconds, "late_p50_ms": float(np.percentile(late, 50)),
+            "late_p99_ms": float(np.percentile(late, 99)), "late_max_ms": float(late.max()),
+            "written_count": outlet["written"], "dropped_count": outlet["dropped"]}
 
 
-def main():
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--delay-ms", type=float, default=200.0)
-    parser.add_argument("--policy", default="a1")
-    parser.add_argument("--policies", default="policies")
-    args = parser.parse_args()
+    parser.add_argument("--seconds", type=positive(float, high=600), default=10.0)
+    parser.add_argument("--delay-ms", type=positive(float, high=10_000), default=200.0)
+    parser.add_argument("--policy", type=simple_name, default="a1", help="a policy's name under --policies")
+    parser.add_argument("--policies", type=Path, default=Path("policies"), help="the folder of the policies")
+    args = parser.parse_args(argv)
+    policy_folder(str(args.policies / args.policy))  # one line where it is not there
     policies = load_policies(args.policies, [args.policy])
-    config = parse_config({"policies": {"dir": args.policies, "load": [args.policy], "active": args.policy}})
+    config = parse_config({"policies": {"dir": str(args.policies), "load": [args.policy], "active": args.policy}})
     cases = [("healthy disk, outlet", None, False), (f"{args.delay_ms:g} ms writes, outlet", args.delay_ms / 1000, False),
              (f"{args.delay_ms:g} ms writes, on the tick", args.delay_ms / 1000, True)]
     print(f"{args.seconds:g} s at 30 Hz on the wall clock, policy {args.policy}")
     print(f"{'case':>30} {'ticks':>6} {'misses':>7} {'rate Hz':>8} {'late p50':>9} {'p99':>7} {'max ms':>7} "
           f"{'written':>8} {'dropped':>8}")
+    figures = {}
     with tempfile.TemporaryDirectory() as d:
         for i, (name, delay, inline) in enumerate(cases):
-            r = fly(policies, config, args.seconds, delay, inline, Path(d) / f"{i}.mcap")
-            print(f"{name:>30} {r['ticks']:6d} {r['misses']:7d} {r['rate']:8.1f} {r['late_p50']:9.2f} "
-                  f"{r['late_p99']:7.2f} {r['late_max']:7.1f} {r['written']:8d} {r['dropped']:8d}")
+            r = figures[name] = fly(policies, config, args.seconds, delay, inline, Path(d) / f"{i}.mcap")
+            print(f"{name:>30} {r['ticks_count']:6d} {r['deadline_misses_count']:7d} {r['rate_hz']:8.1f} "
+                  f"{r['late_p50_ms']:9.2f} {r['late_p99_ms']:7.2f} {r['late_max_ms']:7.1f} {r['written_count']:8d} "
+                  f"{r['dropped_count']:8d}")
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

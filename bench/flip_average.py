@@ -7,27 +7,32 @@ approach's controller (C for A1, M3 for A3) runs on the average; A2's controls a
 
 Prints the pooled R² per variable, plain and averaged, and M1's pose R², on the sessions asked for.
 Choose with it on validation users (never on the test set), e.g. the held-out sessions of a
-training run; a policy exported with `--mirror-average` flies the averaged row:
+training run; a policy exported with `--mirror-average` flies the averaged row. A diagnostic
+(docs/learning.md cites its figures):
 
-    .venv/bin/python -m bench.flip_average --policy policies/a1 --data data/fresh-240d.h5 --sessions-from runs/m1-ft240
+    python -m bench flip_average --policy policies/a1 --data data/fresh-240d.h5 --sessions-from runs/m1-ft240 [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from bench import data_file, policy_folder, positive, run_folder, standalone
 from follower.core.controller import control
 from follower.core.mirror import average_poses, mirror, mirror_images
+from follower.core.types import CONTROL_FIELDS, POSE_FIELDS
 from follower.learn import metrics as M
 from follower.dataset import Dataset, split
 from follower.policy.registry import load_policy
 
 
 ODOM_SIGN = mirror(np.ones(2), "odom").astype(np.float32)
+KIND = "diagnostic"
 
 
 def run(policy, images, odom):
@@ -50,15 +55,15 @@ def run(policy, images, odom):
     return commands(pose), commands(pose_avg), pose, pose_avg
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", required=True)
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--policy", type=policy_folder, required=True)
+    ap.add_argument("--data", type=data_file, required=True)
     group = ap.add_mutually_exclusive_group(required=True)
-    group.add_argument("--sessions-from", help="a training run: its held-out validation users (its run.json)")
+    group.add_argument("--sessions-from", type=run_folder, help="a training run: its held-out validation users (its run.json)")
     group.add_argument("--all", action="store_true", help="every session of the file")
-    ap.add_argument("--stride", type=int, default=3, help="every N-th frame")
-    args = ap.parse_args()
+    ap.add_argument("--stride", type=positive(int), default=3, help="every N-th frame")
+    args = ap.parse_args(argv)
 
     policy = load_policy(args.policy)
     with Dataset(args.data) as ds:
@@ -83,18 +88,23 @@ def main() -> None:
                 rows["p"].append(p)
                 rows["pa"].append(pa)
     y = np.concatenate(rows["y"])
+    figures: dict = {"sessions_count": len(sessions), "frames_count": len(y), "r2": {}}
     print(f"{args.policy} on {len(sessions)} sessions of {args.data}, {len(y)} frames (every {args.stride}th)")
-    print("             ax     ay     vz     wz")
+    print("             " + " ".join(f"{k:>6s}" for k in CONTROL_FIELDS))
     for name, key in (("plain", "u"), ("averaged", "ua")):
         r2 = M.r2(y, np.concatenate(rows[key]))
+        figures["r2"][name] = dict(zip(CONTROL_FIELDS, map(float, r2)))
         print(f"{name:10s} " + " ".join(f"{v:6.3f}" for v in r2))
     if rows["pose"]:
         truth = np.concatenate(rows["pose"])
-        print("pose         x      y      z  theta")
+        figures["pose_r2"] = {}
+        print("pose       " + " ".join(f"{k:>6s}" for k in POSE_FIELDS))
         for name, key in (("plain", "p"), ("averaged", "pa")):
             r2 = M.pose_r2(truth, np.concatenate(rows[key]))
+            figures["pose_r2"][name] = dict(zip(POSE_FIELDS, map(float, r2)))
             print(f"{name:10s} " + " ".join(f"{v:6.3f}" for v in r2))
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

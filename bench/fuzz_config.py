@@ -1,6 +1,9 @@
-"""Fuzz the config loader with generated configs (issue 10; not in `make test`).
+"""Fuzz the config loader with generated configs: the long run of the test's fuzzer.
 
-    .venv/bin/python -m bench.fuzz_config [--configs 100000] [--seed 0]
+    python -m bench fuzz_config [--configs 100000] [--seed 0] [--json PATH]
+
+tests/test_fuzz.py runs the same fuzzer (tests/config_fuzzer.py) for a few seconds, under the slow
+marker; this is the longer budget (issue 10).
 
 Each input starts from a shipped config (configs/*.toml) or the empty one, and changes one to four
 numbers or booleans, found by walking the pydantic models (follower.config.config_ranges), to a
@@ -23,12 +26,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bench import positive, standalone
 from tests.config_fuzzer import FIELDS, fuzz
 
+KIND = "fuzzer"
 
-def main(argv=None) -> int:
+
+def main(argv: list[str] | None = None) -> tuple[dict, int]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--configs", type=int, default=100_000)
+    parser.add_argument("--configs", type=positive(int), default=100_000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     counts = fuzz(args.configs, args.seed)
@@ -42,8 +48,10 @@ def main(argv=None) -> int:
     print(f"crashes:           {counts['crashes']}")
     print(f"limits bypassed:   {counts['bypasses']}")
     print(f"hangs:             {counts['hangs']}  (slowest parse {1000 * slowest:.2f} ms)")
-    return 1 if counts["crashes"] or counts["bypasses"] or counts["hangs"] else 0
+    figures = {f"{k}_count": v for k, v in counts.items() if k not in ("seconds", "slowest_s")}
+    figures.update(fields_count=len(FIELDS), seconds_s=elapsed, slowest_parse_ms=1000 * slowest)
+    return figures, 1 if counts["crashes"] or counts["bypasses"] or counts["hangs"] else 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(standalone(__file__))

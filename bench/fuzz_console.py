@@ -1,6 +1,6 @@
-"""Fuzz the daemon's console against a live Daemon tick on the wall clock (issue 10; not in `make test`).
+"""Fuzz the daemon's console while it ticks on the wall clock: the long run of the test's fuzzer.
 
-    .venv/bin/python -m bench.fuzz_console [--requests 100000] [--clients 32] [--rate-hz 30] [--seed 0]
+    python -m bench fuzz_console [--requests 100000] [--clients 64] [--rate-hz 30] [--seed 0] [--json PATH]
 
 The daemon is the real Daemon, ConsoleServer and Services (run_daemon), with the minimal camera, link
 and policy of follower.testing, which implement follower.core.io and follower.policy.base (a still
@@ -22,7 +22,8 @@ a throwaway socket and counted apart). It prints:
 
 The console serves at most MAX_PER_POLL requests per tick, so 100,000 requests at 30 Hz take about
 4 minutes. Exit status 1 if any crash, hang or malformed reply was seen. The fuzzer is
-follower.testing.fuzz_console (tests/test_fuzz.py runs it briefly); this prints its figures.
+follower.testing.fuzz_console; tests/test_fuzz.py runs it for a few seconds under the slow marker,
+this is the longer budget (issue 10).
 """
 
 from __future__ import annotations
@@ -34,16 +35,21 @@ import sys
 
 import numpy as np
 
+from bench import positive, standalone
 from follower.testing import fuzz_console
 
+KIND = "fuzzer"
 
-def main(argv=None) -> int:
+
+def main(argv: list[str] | None = None) -> tuple[dict, int]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--requests", type=int, default=100_000)
-    parser.add_argument("--clients", type=int, default=64, help="REQ sockets with a request outstanding at once")
-    parser.add_argument("--rate-hz", type=float, default=30.0)
+    parser.add_argument("--requests", type=positive(int), default=100_000)
+    parser.add_argument("--clients", type=positive(int, high=1024), default=64,
+                        help="REQ sockets with a request outstanding at once")
+    parser.add_argument("--rate-hz", type=positive(float, high=1000.0), default=30.0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--hang-s", type=float, default=5.0, help="no reply within this long counts as a hang")
+    parser.add_argument("--hang-s", type=positive(float, high=600), default=5.0,
+                        help="no reply within this long counts as a hang")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.CRITICAL)  # the boundary logs what it catches; the counts are printed
 
@@ -51,7 +57,7 @@ def main(argv=None) -> int:
     result, crashes, times, daemon, services, link = run.result, run.crashes, run.times, run.daemon, run.services, run.link
     if not result:
         print(f"inputs tried: ?, crashes: {crashes}")
-        return 1
+        return {"crashes_count": crashes}, 1
     t = np.array([x for x in times if result["t0"] <= x <= result["t1"]])
     period = np.diff(t) if len(t) > 1 else np.array([np.nan])
     nominal = 1.0 / args.rate_hz
@@ -70,8 +76,17 @@ def main(argv=None) -> int:
           f"max {1000 * period.max():.2f} ms (nominal {1000 * nominal:.2f}); deadline misses {daemon.stats.deadline_misses}")
     print(f"vehicle:             {link.sent} commands sent, {link.hovers} hovers, {link.lands} lands; final state {daemon.supervisor.state.value}")
     bad = crashes or result["hangs"] or result["malformed"]
-    return 1 if bad else 0
+    figures = {
+        "tried_count": result["tried"], "seconds_s": result["seconds"], "answered_count": result["answered"],
+        "dropped_by_design_count": result["dropped_by_design"], "by_kind_count": dict(sorted(result["categories"].items())),
+        "crashes_count": crashes, "hangs_count": result["hangs"], "malformed_count": result["malformed"],
+        "caught_at_boundary_count": {"services": sum(caught.values()), "console": console_errors},
+        "ticks_count": len(t), "tick_rate_hz": (len(t) - 1) / (t[-1] - t[0]),
+        "tick_period_ms": {"p50": 1000 * float(np.median(period)), "p99": 1000 * float(np.percentile(period, 99)),
+                           "max": 1000 * float(period.max()), "nominal": 1000 * nominal},
+        "deadline_misses_count": daemon.stats.deadline_misses}
+    return figures, 1 if bad else 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(standalone(__file__))

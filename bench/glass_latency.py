@@ -1,9 +1,9 @@
-"""Glass-to-command latency: from the moment a frame is rendered to the moment the command computed from
-it reaches the vehicle, through the network camera and the vehicle protocol, next to the same in-process.
+"""Glass to command: a frame's render to the command computed from it reaching the vehicle, stage by stage.
 
     follower bench latency [--paths rtsp sdp inproc] [--seconds 20] [--policy a1] [--json PATH]
-    .venv/bin/python -m bench.glass_latency ...   (the same)
+    python -m bench glass_latency ...   (the same)
 
+Through the network camera and the vehicle protocol, next to the same in process.
 Paths, in one run, one after the other, each flown by the same policy from ENGAGED:
 - rtsp:   `follower sim vehicle --protocol ardupilot --camera-port P --timecode` (its own process; camera
           over follower/sim/vehicles/camera_sender.py's RTSP) and `follower run` (its own process), MAVLink on loopback;
@@ -40,9 +40,9 @@ Method (all times on the host's CLOCK_MONOTONIC, which every process here shares
   send            the rest: supervisor, fence, the link's encoding, delivery to the vehicle.
 - Only engaged ticks that sent the policy's command count; a tick in HOLD (a late inference on a loaded
   machine, a stale frame) sends hover and is left out (the count of those is printed).
-Prints p50/p99/min/max per path and stage, with the CPU and the load average before and after; --json
-writes the same ({"rtsp": {"p50_ms", "p99_ms", ..., "stages": {...}}, "sdp": ..., "in_process": ...}).
-No asserts. Figures: BENCHMARKS.md.
+Prints p50/p99/min/max per path and stage, with the CPU and the load average before and after; its
+figures (--json) are the same: {"rtsp": {"p50_ms", "p99_ms", ..., "stages": {...}}, "sdp": ..., "in_process": ...}.
+No asserts.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import bisect
-import json
+import os
 import sys
 import tempfile
 import time
@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench import ROOT, need_gstreamer, policy_name, positive, standalone
 from tests.hil.conftest import start_daemon, start_vehicle
 from tests.hil.test_vehicles import take_off_and_engage
 
@@ -121,7 +121,7 @@ def stages(rows: list[tuple]) -> dict[str, np.ndarray]:
 def summary(rows: list[tuple], unpaired: int, note: str) -> dict:
     """The JSON of one path: glass-to-command p50/p99 and each stage's."""
     if not rows:
-        return {"commands": 0, "unpaired": unpaired, "note": note}
+        return {"commands_count": 0, "unpaired_count": unpaired, "note": note}
     split = stages(rows)
     total = split.pop("glass_to_command")
 
@@ -132,7 +132,7 @@ def summary(rows: list[tuple], unpaired: int, note: str) -> dict:
         return {"p50_ms": round(float(np.percentile(x, 50)), 2), "p99_ms": round(float(np.percentile(x, 99)), 2),
                 "min_ms": round(float(x.min()), 2), "max_ms": round(float(x.max()), 2)}
 
-    return {**figures(total), "commands": len(rows), "unpaired": unpaired, "note": note,
+    return {**figures(total), "commands_count": len(rows), "unpaired_count": unpaired, "note": note,
             "stages": {name: figures(x) for name, x in split.items()}}
 
 
@@ -217,57 +217,43 @@ def in_process(seconds: float, policy: str) -> tuple[list, int, str]:
 
 
 def report(path: str, result: dict) -> None:
-    if not result["commands"]:
-        print(f"{path:>10}: nothing measured ({result['unpaired']} ticks unpaired; {result['note']})")
+    if not result["commands_count"]:
+        print(f"{path:>10}: nothing measured ({result['unpaired_count']} ticks unpaired; {result['note']})")
         return
 
     def line(f):
         return (f"p50 {f['p50_ms']:5.1f}  p99 {f['p99_ms']:5.1f}  min {f['min_ms']:5.1f}  max {f['max_ms']:5.1f}"
                 if f else "(not measured on this path)")
 
-    print(f"{path:>10}: glass to command {line(result)} ms   ({result['commands']} commands, "
-          f"{result['unpaired']} unpaired; {result['note']})")
+    print(f"{path:>10}: glass to command {line(result)} ms   ({result['commands_count']} commands, "
+          f"{result['unpaired_count']} unpaired; {result['note']})")
     for name, f in result["stages"].items():
         print(f"{'':>10}  {name:<15} {line(f)}")
 
 
-def machine() -> dict:
-    """What ran it: the CPU, its cores, and the load while it ran (other work on the machine counts)."""
-    import os
-    import platform
-
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor())
-    return {"cpu": model, "cores": os.cpu_count(), "load_average": [round(v, 2) for v in os.getloadavg()]}
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="follower bench latency", description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--paths", nargs="+", choices=("rtsp", "sdp", "inproc"), default=["rtsp", "sdp", "inproc"])
-    parser.add_argument("--seconds", type=float, default=20.0, help="seconds of engaged flight per path")
-    parser.add_argument("--policy", default="a1")
-    parser.add_argument("--json", type=Path, help="also write the figures here (JSON)")
+    parser.add_argument("--seconds", type=positive(float, high=600.0), default=20.0,
+                        help="seconds of engaged flight per path")
+    parser.add_argument("--policy", type=policy_name, default="a1", help="a name under policies/")
     args = parser.parse_args(argv)
-    if not 1.0 <= args.seconds <= 600.0:
-        parser.error("--seconds must be 1..600")
-    results = {"policy": args.policy, "seconds": args.seconds, "machine_before": machine()}
+    if set(args.paths) - {"inproc"}:
+        need_gstreamer()
+    load_before, figures = os.getloadavg()[0], {}
     for path in args.paths:
         if path == "inproc":
-            results["in_process"] = summary(*in_process(args.seconds, args.policy))
+            figures["in_process"] = summary(*in_process(args.seconds, args.policy))
         else:
             with tempfile.TemporaryDirectory() as tmp:
-                results[path] = summary(*network(path, args.seconds, args.policy, Path(tmp)))
-    results["machine_after"] = machine()
+                figures[path] = summary(*network(path, args.seconds, args.policy, Path(tmp)))
     print(f"glass (render) to command received by the vehicle, policy {args.policy}, {args.seconds:g} s per path "
-          f"({results['machine_after']['cpu']}, {results['machine_after']['cores']} cores, load "
-          f"{results['machine_before']['load_average'][0]:.2f} before, {results['machine_after']['load_average'][0]:.2f} after):")
+          f"({os.cpu_count()} cores, load {load_before:.2f} before, {os.getloadavg()[0]:.2f} after):")
     for path in ("rtsp", "sdp", "in_process"):
-        if path in results:
-            report(path, results[path])
-    if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
-    return 0
+        if path in figures:
+            report(path, figures[path])
+    return figures
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(standalone(__file__))

@@ -1,7 +1,7 @@
 """The whole policy step at batch 1 on one thread: ONNX fp32 vs ONNX int8 vs PyTorch eager, interleaved.
 
-    nice -n 5 .venv/bin/python -m bench.inference --policies policies/a1 policies/a2 policies/a3 \\
-        --int8 runs/perf/a1-int8 runs/perf/a2-int8 runs/perf/a3-int8 [--iterations 300]
+    nice -n 5 python -m bench inference --policies policies/a1 policies/a2 policies/a3 \\
+        --int8 policies/a1-int8 policies/a2-int8 policies/a3-int8 [--iterations 300] [--json PATH]
 
 For each policy, one step is what the daemon does with a camera frame: preprocess a 640x480 BGR frame
 (follower.video.preprocess), run the model(s), and controller C (A1) or M3 (A3). The variants run the same
@@ -25,13 +25,16 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 import onnxruntime as ort
 import torch
 
+from bench import policy_folder, positive, standalone
 from follower.core.controller import control
 from follower.core.mirror import mirror_averaged, mirror_averaged_control
 from follower.learn.from_onnx import module_from_onnx
@@ -39,6 +42,7 @@ from follower.policy.onnx import DISABLED_OPTIMIZERS, cpu_flags
 from follower.policy.onnx import session as project_session
 from follower.policy.registry import load_policy
 from follower.video.preprocess import preprocess
+
 
 def peak_macs_per_cycle() -> dict[str, int]:
     """One core's multiply-adds per cycle, fp32 and int8, from the CPU's flags (2 vector ports)."""
@@ -103,7 +107,7 @@ class TorchStep:
         return control(out.astype(np.float64), odom.astype(np.float64), **self.params) if self.approach == "A1" else out
 
 
-def session_settings(path, batch: int, rounds: int) -> None:
+def session_settings(path, batch: int, rounds: int) -> dict:
     """p50/p99 of one run at `batch` for each session setting, interleaved."""
     def plain(level=None, disabled=()):
         o = ort.SessionOptions()
@@ -131,17 +135,21 @@ def session_settings(path, batch: int, rounds: int) -> None:
             times[name].append(1000 * (time.perf_counter() - t0))
     base = pct(times["ORT default (ALL, NCHWc on)"], 50)
     print(f"\n{path} at batch {batch}, {rounds} interleaved rounds (one thread)")
+    figures = {}
     for name, t in times.items():
         diff = float(np.max(np.abs(sessions[name].run(None, feeds)[0] - ref)))
         print(f"  {name:28s} p50 {pct(t, 50):8.2f} ms  p99 {pct(t, 99):8.2f} ms  per frame {pct(t, 50) / batch:6.3f} ms  "
               f"default/this {base / pct(t, 50):4.2f}x  max |diff| {diff:.1g}")
+        figures[name] = {"p50_ms": pct(t, 50), "p99_ms": pct(t, 99), "per_frame_p50_ms": pct(t, 50) / batch,
+                         "default_over_this_p50_x": base / pct(t, 50), "max_abs_diff_to_default_units": diff}
+    return figures
 
 
 def pct(a, q) -> float:
     return float(np.percentile(a, q))
 
 
-def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndarray, odom: np.ndarray) -> None:
+def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndarray, odom: np.ndarray) -> dict:
     fp32, int8 = load_policy(fp32_dir), load_policy(int8_dir) if int8_dir else None
     eager = TorchStep(fp32)
     image = preprocess(frame)
@@ -179,9 +187,12 @@ def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndar
           f"PyTorch vs ONNX fp32 max |diff| {diff:.2g}; {iterations} interleaved rounds")
     print(f"  {'variant':14s} {'step p50':>9s} {'step p99':>9s} {'model p50':>10s} {'model p99':>10s} "
           f"{'eager/this p50':>15s} {'p99':>6s} {'% peak':>7s}")
+    figures = {"multiply_adds_per_step_macs": macs, "pytorch_vs_onnx_fp32_max_abs_diff_units": diff,
+               "int8": int8.name if int8 else None, "variants": {}}
     for name, (step, model) in times.items():
         if name == "preprocess only":
             print(f"  {name:14s} {pct(step, 50):7.2f}ms {pct(step, 99):7.2f}ms   (640x480 BGR -> 108x60 RGB, INTER_AREA)")
+            figures["variants"][name] = {"step_p50_ms": pct(step, 50), "step_p99_ms": pct(step, 99)}
             continue
         precision = "int8" if "int8" in name else "fp32"
         peak = PEAK_MACS_PER_CYCLE[precision] * ghz * 1e9
@@ -189,6 +200,11 @@ def bench_policy(fp32_dir, int8_dir, iterations: int, ghz: float, frame: np.ndar
         print(f"  {name:14s} {pct(step, 50):7.2f}ms {pct(step, 99):7.2f}ms {pct(model, 50):8.2f}ms {pct(model, 99):8.2f}ms "
               f"{pct(base[0], 50) / pct(step, 50):14.2f}x {pct(base[0], 99) / pct(step, 99):5.2f}x "
               f"{100 * fraction:6.1f}% ({precision})")
+        figures["variants"][name] = {
+            "step_p50_ms": pct(step, 50), "step_p99_ms": pct(step, 99), "model_p50_ms": pct(model, 50),
+            "model_p99_ms": pct(model, 99), "eager_over_this_p50_x": pct(base[0], 50) / pct(step, 50),
+            "eager_over_this_p99_x": pct(base[0], 99) / pct(step, 99), f"{precision}_peak_pct": 100 * fraction}
+    return figures
 
 
 def cpu_ghz() -> float:
@@ -199,15 +215,16 @@ def cpu_ghz() -> float:
     return round(max(mhz) / 1000, 2) if mhz else 2.5
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policies", nargs="+", default=["policies/a1", "policies/a2", "policies/a3"])
-    parser.add_argument("--int8", nargs="*", default=[], help="the int8 folders, in the order of --policies")
-    parser.add_argument("--iterations", type=int, default=300)
-    parser.add_argument("--ghz", type=float, default=cpu_ghz(), help="core clock for the peak figures (/proc/cpuinfo)")
-    parser.add_argument("--settings-rounds", type=int, default=200, help="batch-1 rounds of the settings comparison")
+    parser.add_argument("--policies", nargs="+", type=policy_folder, default=["policies/a1", "policies/a2", "policies/a3"])
+    parser.add_argument("--int8", nargs="*", type=policy_folder, default=[], help="the int8 folders, in the order of --policies")
+    parser.add_argument("--iterations", type=positive(int), default=300)
+    parser.add_argument("--ghz", type=positive(float, high=10.0), default=cpu_ghz(),
+                        help="core clock for the peak figures (/proc/cpuinfo)")
+    parser.add_argument("--settings-rounds", type=int, default=200, help="batch-1 rounds of the settings comparison (0: skip)")
     parser.add_argument("--batch-rounds", type=int, default=6, help="batch-256 rounds (0: skip)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.int8 and len(args.int8) != len(args.policies):
         parser.error("give one --int8 folder per --policies folder")
     torch.set_num_threads(1)
@@ -220,17 +237,21 @@ def main() -> None:
           f"{os.cpu_count()} CPUs")
     first = load_policy(args.policies[0]).manifest
     cnn = first.folder / first.models["m2" if "m2" in first.models else "m1"].file
-    if args.settings_rounds:
-        session_settings(cnn, 1, args.settings_rounds)
-    if args.int8 and args.settings_rounds:  # the quantized graph under the same settings
+    figures = {"peak_ghz": args.ghz, "settings": {}, "policies": {}}
+    if args.settings_rounds > 0:
+        figures["settings"][f"{first.name} fp32, batch 1"] = session_settings(cnn, 1, args.settings_rounds)
+    if args.int8 and args.settings_rounds > 0:  # the quantized graph under the same settings
         q = load_policy(args.int8[0]).manifest
-        session_settings(q.folder / q.models["m2" if "m2" in q.models else "m1"].file, 1, args.settings_rounds)
-    if args.batch_rounds:
-        session_settings(cnn, 256, args.batch_rounds)
+        figures["settings"][f"{q.name} int8, batch 1"] = session_settings(
+            q.folder / q.models["m2" if "m2" in q.models else "m1"].file, 1, args.settings_rounds)
+    if args.batch_rounds > 0:
+        figures["settings"][f"{first.name} fp32, batch 256"] = session_settings(cnn, 256, args.batch_rounds)
     for i, folder in enumerate(args.policies):
-        bench_policy(folder, args.int8[i] if args.int8 else None, args.iterations, args.ghz, frame, odom)
+        figures["policies"][Path(folder).name] = bench_policy(folder, args.int8[i] if args.int8 else None,
+                                                              args.iterations, args.ghz, frame, odom)
     print(f"\nload average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

@@ -1,6 +1,6 @@
 """The daemon at 30 Hz in process, flying the simulated world on the wall clock, with and without a competing load.
 
-    nice -n 5 .venv/bin/python -m bench.loop --policy policies/a1 [--seconds 20] [--handoff-rounds 200]
+    nice -n 5 python -m bench loop --policy policies/a1 [--seconds 20] [--handoff-rounds 200] [--json PATH]
 
 For each condition (no added load; one busy process pinned to the last CPU) prints, over the engaged ticks:
 - tick period jitter |actual period - 1/30 s| p50/p99 (absolute deadlines: no drift);
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import policy_folder, positive, standalone
 from follower.config import parse_config
 from follower.core.types import IMAGE_SHAPE
 from follower.daemon.app import freeze_startup_heap
@@ -76,7 +77,7 @@ def cpu_timed(obj, name: str, acc: list) -> None:
     setattr(obj, name, wrapper)
 
 
-def fly(folder: Path, seconds: float, freeze: bool = True) -> None:
+def fly(folder: Path, seconds: float, freeze: bool = True) -> dict:
     policy = load_policy(folder)
     policy.warm_up()
     timed = Timed(policy)
@@ -115,25 +116,43 @@ def fly(folder: Path, seconds: float, freeze: bool = True) -> None:
     own_part = [(r.sent_time - r.time) * 1000 for r in engaged]
     seen = [r.inference_ms for r in engaged if r.inference_ms is not None]
     ticks, wall = len(records), wall1 - wall0
+    figures = {
+        "ticks_count": ticks, "wall_s": wall, "engaged_count": len(engaged),
+        "deadline_misses_count": daemon.stats.deadline_misses, "late_inferences_count": daemon.stats.late_inferences,
+        "tick_jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99)},
+        "frame_to_command_ms": {"p50": pct(latency, 50), "p99": pct(latency, 99)},
+        "tick_to_command_ms": {"p50": pct(own_part, 50), "p99": pct(own_part, 99)},
+        "inference_seen_by_tick_ms": {"p50": pct(seen, 50), "p99": pct(seen, 99), "max": max(seen, default=float("nan"))},
+        "policy_step_in_thread_ms": {"p50": pct(timed.own, 50), "p99": pct(timed.own, 99)},
+        "cpu_per_tick_ms": 1000 * cpu / ticks, "cpu_pct": 100 * cpu / wall,
+        "cpu_per_tick_without_sim_ms": 1000 * (cpu - sim_cpu[0]) / ticks, "cpu_without_sim_pct": 100 * (cpu - sim_cpu[0]) / wall,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    j, f, o, i, s = (figures[k] for k in ("tick_jitter_ms", "frame_to_command_ms", "tick_to_command_ms",
+                                          "inference_seen_by_tick_ms", "policy_step_in_thread_ms"))
     print(f"  {ticks} ticks in {wall:.1f} s ({len(engaged)} engaged), deadline misses {daemon.stats.deadline_misses}, "
           f"late inferences {daemon.stats.late_inferences}")
-    print(f"  tick period jitter    p50 {pct(jitter, 50):6.2f} ms  p99 {pct(jitter, 99):6.2f} ms")
-    print(f"  frame-to-command      p50 {pct(latency, 50):6.2f} ms  p99 {pct(latency, 99):6.2f} ms  (includes 60 ms simulated camera latency)")
-    print(f"  tick-to-command       p50 {pct(own_part, 50):6.2f} ms  p99 {pct(own_part, 99):6.2f} ms")
-    print(f"  inference (tick)      p50 {pct(seen, 50):6.2f} ms  p99 {pct(seen, 99):6.2f} ms  max {max(seen, default=float('nan')):6.2f} ms")
-    print(f"  policy step (thread)  p50 {pct(timed.own, 50):6.2f} ms  p99 {pct(timed.own, 99):6.2f} ms")
-    print(f"  CPU per tick {1000 * cpu / ticks:.2f} ms ({100 * cpu / wall:.1f}% of one core); without the simulated "
-          f"world {1000 * (cpu - sim_cpu[0]) / ticks:.2f} ms ({100 * (cpu - sim_cpu[0]) / wall:.1f}%)")
-    print(f"  peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+    print(f"  tick period jitter    p50 {j['p50']:6.2f} ms  p99 {j['p99']:6.2f} ms")
+    print(f"  frame-to-command      p50 {f['p50']:6.2f} ms  p99 {f['p99']:6.2f} ms  (includes 60 ms simulated camera latency)")
+    print(f"  tick-to-command       p50 {o['p50']:6.2f} ms  p99 {o['p99']:6.2f} ms")
+    print(f"  inference (tick)      p50 {i['p50']:6.2f} ms  p99 {i['p99']:6.2f} ms  max {i['max']:6.2f} ms")
+    print(f"  policy step (thread)  p50 {s['p50']:6.2f} ms  p99 {s['p99']:6.2f} ms")
+    print(f"  CPU per tick {figures['cpu_per_tick_ms']:.2f} ms ({figures['cpu_pct']:.1f}% of one core); without the simulated "
+          f"world {figures['cpu_per_tick_without_sim_ms']:.2f} ms ({figures['cpu_without_sim_pct']:.1f}%)")
+    print(f"  peak RSS {figures['peak_rss_mib']:.0f} MiB")
+    figures["gc"] = {}
     for gen in range(3):
         d = [ms for g, ms in collections if g == gen]
+        figures["gc"][f"generation {gen}"] = {"collections_count": len(d), "p50_ms": pct(d, 50), "max_ms": max(d, default=float("nan"))}
         print(f"  gc generation {gen}: {len(d)} collections" + (f", p50 {pct(d, 50):.2f} ms, max {max(d):.2f} ms" if d else ""))
     t0 = time.perf_counter()
     gc.collect()
     full = 1000 * (time.perf_counter() - t0)
+    figures.update(tracked_objects_count=len(gc.get_objects()), frozen_objects_count=gc.get_freeze_count(),
+                   full_collection_ms=full)
     print(f"  objects tracked by the collector at the end {len(gc.get_objects())} (frozen {gc.get_freeze_count()}); "
           f"a full collection then took {full:.2f} ms")
     gc.unfreeze()
+    return figures
 
 
 def spin_on_last_cpu() -> subprocess.Popen:
@@ -147,7 +166,7 @@ def spin_on_last_cpu() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pin_at_nice_0)
 
 
-def handoff(folder: Path, rounds: int) -> None:
+def handoff(folder: Path, rounds: int) -> dict:
     policy = load_policy(folder)
     policy.warm_up()
     image = np.full(IMAGE_SHAPE, 128, dtype=np.uint8)
@@ -176,33 +195,34 @@ def handoff(folder: Path, rounds: int) -> None:
     executor.shutdown()
     for name, values in extra.items():
         print(f"  {name:15s} hand-off p50 {pct(values, 50):6.3f} ms  p99 {pct(values, 99):6.3f} ms  max {max(values):6.3f} ms")
+    return {name: {"p50_ms": pct(v, 50), "p99_ms": pct(v, 99), "max_ms": max(v)} for name, v in extra.items()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", type=Path, default=Path("policies/a1"), help="a policy folder")
-    parser.add_argument("--seconds", type=float, default=20.0, help="per condition")
-    parser.add_argument("--handoff-rounds", type=int, default=200)
+    parser.add_argument("--policy", type=policy_folder, default="policies/a1", help="a policy folder")
+    parser.add_argument("--seconds", type=positive(float, high=3600.0), default=20.0, help="per condition")
+    parser.add_argument("--handoff-rounds", type=int, default=200, help="0: skip")
     parser.add_argument("--no-freeze", action="store_true",
                         help="leave the start-up heap in the garbage collector (the daemon before it froze it)")
-    args = parser.parse_args()
-    if not (args.policy / "policy.toml").is_file():
-        parser.error(f"{args.policy}: not a policy folder (no policy.toml)")
+    args = parser.parse_args(argv)
+    figures = {}
     load = lambda: " ".join(f"{x:.2f}" for x in os.getloadavg())  # noqa: E731
     print(f"policy {args.policy}, {os.cpu_count()} CPUs, nice {os.getpriority(os.PRIO_PROCESS, 0)}, load average {load()}")
     for label, competing in (("no added load", False), ("one busy process on the last CPU", True)):
         spinner = spin_on_last_cpu() if competing else None
         try:
             print(f"\n{label} (load average {load()})")
-            fly(args.policy, args.seconds, freeze=not args.no_freeze)
+            figures[label] = fly(args.policy, args.seconds, freeze=not args.no_freeze)
         finally:
             if spinner is not None:
                 spinner.kill()
                 spinner.wait()
-    if args.handoff_rounds:
+    if args.handoff_rounds > 0:
         print(f"\nhand-off, {args.handoff_rounds} rounds each, interleaved (load average {load()})")
-        handoff(args.policy, args.handoff_rounds)
+        figures["hand-off"] = handoff(args.policy, args.handoff_rounds)
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

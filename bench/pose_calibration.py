@@ -1,6 +1,6 @@
-"""Would a calibration of M1's pose, fitted on people M1 never saw, help A1? (A diagnostic.)
+"""Would a calibration of M1's pose, fitted on people M1 never saw, help A1?
 
-    nice .venv/bin/python -m bench.pose_calibration --policy policies/a1 --data data/fresh-40b.h5
+    nice python -m bench pose_calibration --policy policies/a1 --data data/fresh-40b.h5 [--test data/test-users.h5] [--json PATH]
 
 A3's M3 learns the control from M1's estimates on unseen users and so corrects M1's systematic errors
 on new people; controller C cannot. This fits maps pose_est -> pose on `--data` (users the M1 never
@@ -16,16 +16,19 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from bench import data_file, policy_folder, positive, standalone
 from follower.core.controller import control
 from follower.core.types import CONTROL_FIELDS
 from follower.learn import metrics as M
 from follower.dataset import Dataset, split
 from follower.policy.registry import load_policy
 
+KIND = "diagnostic"
 
 def poses(policy, path: Path, sessions, stride: int, cache: Path) -> dict[str, np.ndarray]:
     key = hashlib.sha256(f"{policy.folder.resolve()}|{policy.manifest.models['m1'].sha256}|{policy.manifest.mirror_average}|{path.resolve()}|{sessions}|{stride}".encode()).hexdigest()[:16]
@@ -87,15 +90,15 @@ def a1_r2(arrays, W: np.ndarray | None) -> np.ndarray:
     return M.r2(arrays["control"], control(est, arrays["odom"]))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", type=Path, default=Path("policies/a1"))
-    ap.add_argument("--data", type=Path, default=Path("data/fresh-40b.h5"), help="users the M1 never trained on")
-    ap.add_argument("--val-sessions", type=int, default=6)
-    ap.add_argument("--test", type=Path, default=Path("data/test-users.h5"))
-    ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--policy", type=policy_folder, default="policies/a1")
+    ap.add_argument("--data", type=data_file, default="data/fresh-40b.h5", help="users the M1 never trained on")
+    ap.add_argument("--val-sessions", type=positive(int), default=6)
+    ap.add_argument("--test", type=data_file, default="data/test-users.h5")
+    ap.add_argument("--stride", type=positive(int), default=2)
     ap.add_argument("--cache", type=Path, default=Path("runs/pose_calibration"))
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     policy = load_policy(args.policy)
     with Dataset(args.data) as ds:
         sp = split(ds, val_mode="sessions", val_sessions=args.val_sessions)
@@ -110,12 +113,17 @@ def main() -> None:
           f"A1 R² {' / '.join(CONTROL_FIELDS)}")
     print(f"| map | held-out users ({len(sp.val)}) | test users ({len(test_sessions)}) |")
     print("| --- | --- | --- |")
+    figures = {"fitted_on_frames_count": len(train["est"]), "held_out_users_r2": {}, "test_users_r2": {}}
     for name, W in fits.items():
-        print(f"| {name} | {' / '.join(f'{v:.3f}' for v in a1_r2(held, W))} | {' / '.join(f'{v:.3f}' for v in a1_r2(test, W))} |")
+        held_r2, test_r2 = a1_r2(held, W), a1_r2(test, W)
+        figures["held_out_users_r2"][name] = dict(zip(CONTROL_FIELDS, map(float, held_r2)))
+        figures["test_users_r2"][name] = dict(zip(CONTROL_FIELDS, map(float, test_r2)))
+        print(f"| {name} | {' / '.join(f'{v:.3f}' for v in held_r2)} | {' / '.join(f'{v:.3f}' for v in test_r2)} |")
     for name, W in fits.items():
         if W is not None:
             print(f"{name}:\n{np.array2string(W, precision=3, suppress_small=True)}")
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

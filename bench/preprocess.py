@@ -1,6 +1,6 @@
 """follower.video.preprocess against OpenCV's direct INTER_AREA resize, interleaved in one process, one thread.
 
-    .venv/bin/python -m bench.preprocess [--rounds 3000] [--sizes 640x480 856x480 1280x720]
+    python -m bench preprocess [--rounds 3000] [--sizes 640x480 856x480 1280x720] [--json PATH]
 
 For each camera size prints p50/p99 of both (the BGR->RGB swap included in both) and how far apart their
 outputs are (largest difference in levels, share of values that differ) on a natural-looking frame
@@ -10,10 +10,12 @@ outputs are (largest difference in levels, share of values that differ) on a nat
 from __future__ import annotations
 
 import argparse
+import sys
 
 import cv2
 import numpy as np
 
+from bench import frame_size, positive, standalone
 from follower.core.types import IMAGE_SHAPE
 from follower.video.preprocess import preprocess
 
@@ -30,18 +32,17 @@ def frames(width: int, height: int, rng) -> dict[str, np.ndarray]:
     return {"natural": natural, "noise": rng.integers(0, 256, (height, width, 3), dtype=np.uint8)}
 
 
-def main() -> dict:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rounds", type=int, default=3000)
-    ap.add_argument("--sizes", nargs="+", default=["640x480", "856x480", "1280x720"])
-    args = ap.parse_args()
+    ap.add_argument("--rounds", type=positive(int), default=3000)
+    ap.add_argument("--sizes", nargs="+", type=frame_size, default=[(640, 480), (856, 480), (1280, 720)])
+    args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     rng = np.random.default_rng(0)
     print("| camera | frame | direct INTER_AREA p50 / p99 | preprocess p50 / p99 | speed-up (p50) | max diff | values differing |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     results = {}
-    for size in args.sizes:
-        width, height = map(int, size.split("x"))
+    for width, height in args.sizes:
         for name, frame in frames(width, height, rng).items():
             diff = np.abs(preprocess(frame).astype(int) - direct(frame))
             times = {"direct": [], "preprocess": []}
@@ -51,13 +52,13 @@ def main() -> dict:
                     fn(frame)
                     times[label].append(1000.0 * (cv2.getTickCount() - t0) / cv2.getTickFrequency())
             (d50, d99), (p50, p99) = (np.percentile(times[k], [50, 99]) for k in ("direct", "preprocess"))
-            print(f"| {size} | {name} | {d50:.3f} / {d99:.3f} ms | {p50:.3f} / {p99:.3f} ms | {d50 / p50:.2f}x "
+            print(f"| {width}x{height} | {name} | {d50:.3f} / {d99:.3f} ms | {p50:.3f} / {p99:.3f} ms | {d50 / p50:.2f}x "
                   f"| {diff.max()} | {100 * (diff > 0).mean():.3f} % |")
-            results[f"{size} {name}"] = {"direct_ms_p50": d50, "direct_ms_p99": d99, "preprocess_ms_p50": p50,
-                                         "preprocess_ms_p99": p99, "max_diff": int(diff.max()),
-                                         "differing_fraction": float((diff > 0).mean())}
-    return results  # the figures, for `python -m bench preprocess --json PATH`
+            results[f"{width}x{height} {name}"] = {
+                "direct_p50_ms": d50, "direct_p99_ms": d99, "preprocess_p50_ms": p50, "preprocess_p99_ms": p99,
+                "speedup_p50_x": d50 / p50, "max_diff_levels": int(diff.max()), "differing_fraction": float((diff > 0).mean())}
+    return results
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

@@ -1,6 +1,6 @@
 """Frames per second of the simulated front camera (follower.sim.render.Renderer).
 
-Usage: python -m bench.render_fps [--frames N] [--people K] [--supersample S] [--repeat R] [--processes P]
+    python -m bench render_fps [--frames N] [--people K] [--supersample S] [--repeat R] [--processes P] [--json PATH]
 
 Prints the settings and the measured rate. The people walk and turn, the camera moves and the lights
 change so that every frame differs, as in data acquisition. With --repeat it prints every run and
@@ -14,12 +14,14 @@ import argparse
 import math
 import multiprocessing as mp
 import os
+import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from bench import positive, standalone  # noqa: E402
 from follower.core.motion import RATE_HZ  # noqa: E402
 from follower.sim.state import CameraState, Lighting, PersonLook, PersonState, Snapshot  # noqa: E402
 
@@ -82,14 +84,14 @@ def _worker(args, barrier, out):
     out.put(run(args))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=600)
-    ap.add_argument("--people", type=int, default=3, help="people in the scene (target + others)")
-    ap.add_argument("--supersample", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--processes", type=int, default=1)
-    args = ap.parse_args()
+    ap.add_argument("--frames", type=positive(int), default=600)
+    ap.add_argument("--people", type=positive(int, high=16), default=3, help="people in the scene (target + others)")
+    ap.add_argument("--supersample", type=positive(int, high=8), default=2)
+    ap.add_argument("--repeat", type=positive(int), default=3)
+    ap.add_argument("--processes", type=positive(int, high=64), default=1)
+    args = ap.parse_args(argv)
 
     rates = []
     for r in range(args.repeat):
@@ -115,7 +117,8 @@ def main() -> None:
     print(f"best {max(rates):.0f} frames/s, median {float(np.median(rates)):.0f} frames/s "
           f"over {len(rates)} runs of {args.frames} frames, {args.processes} process(es); "
           f"load average {os.getloadavg()[0]:.1f}")
+    return {"runs_fps": rates, "best_fps": max(rates), "median_fps": float(np.median(rates))}
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

@@ -1,26 +1,30 @@
-"""Frames per second of synthetic acquisition (motion, rendering, artifacts, labels, HDF5 writing)
-for 1 and 2 worker processes. Worker start-up (spawn, renderer compile, GL context) is included.
+"""Frames per second of synthetic acquisition (follower sim acquire), by worker processes.
 
-    .venv/bin/python -m bench.sim_fps [--users 4] [--minutes 0.5]
+    python -m bench sim_fps [--users 4] [--minutes 0.5] [--workers 1 2] [--json PATH]
+
+Motion, rendering, artifacts, labels and HDF5 writing, for 1 and 2 worker processes, worker start-up
+(spawn, renderer compile, GL context) included; and the time per frame of each stage in one process.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench import positive, standalone
 from follower.core.motion import CONTROL_PERIOD
 from follower.sim.acquire import AcquireConfig, acquire, default_renderer, session_seed
 from follower.sim.artifacts import Artifacts
 from follower.sim.world import World
 
 
-def stages(frames: int = 600) -> str:
+def stages(frames: int = 600) -> dict:
     """Milliseconds per frame spent in the world (motion, drone, C_acq), the renderer and artifacts."""
     r = default_renderer()
     try:
@@ -44,19 +48,22 @@ def stages(frames: int = 600) -> str:
     finally:
         r.close()
     k = 1000.0 / frames
-    return f"per frame, one process: world {t_world * k:.2f} ms, render {t_render * k:.2f} ms, artifacts {t_art * k:.3f} ms"
+    return {"world_ms": t_world * k, "render_ms": t_render * k, "artifacts_ms": t_art * k}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--users", type=int, default=4)
-    ap.add_argument("--minutes", type=float, default=0.5)
-    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    args = ap.parse_args()
+    ap.add_argument("--users", type=positive(int), default=4)
+    ap.add_argument("--minutes", type=positive(float), default=0.5)
+    ap.add_argument("--workers", type=positive(int, high=64), nargs="+", default=[1, 2])
+    args = ap.parse_args(argv)
     config = AcquireConfig(users=args.users, minutes=args.minutes, seed=0)
     frames = config.users * config.frames
     print(f"{config.users} sessions x {config.frames} frames on {os.cpu_count()} CPUs (load {os.getloadavg()[0]:.1f})")
-    print(stages())
+    per_frame = stages()
+    print(f"per frame, one process: world {per_frame['world_ms']:.2f} ms, render {per_frame['render_ms']:.2f} ms, "
+          f"artifacts {per_frame['artifacts_ms']:.3f} ms")
+    figures = {"frames_count": frames, "per_frame_one_process": per_frame, "by_workers": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for w in args.workers:
             out = Path(tmp) / f"w{w}.h5"
@@ -64,8 +71,10 @@ def main() -> None:
             acquire(out, config, workers=w, show_progress=False)
             dt = time.perf_counter() - t0
             eta = 81_000 / (frames / dt) / 60.0
+            figures["by_workers"][str(w)] = {"rate_fps": frames / dt, "seconds_s": dt, "81k_frames_min": eta}
             print(f"workers={w}: {frames / dt:7.1f} frames/s  ({dt:5.1f} s; 81k frames would take {eta:4.1f} min)")
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

@@ -1,6 +1,7 @@
 """Soak: a long hardware-in-the-loop flight with a moving user, and what it did to the daemon.
 
-    .venv/bin/python -m bench.soak [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak] [--vehicle-nice N] [--busy] [--clock-rate R]
+    python -m bench soak [--protocol ardupilot|px4|bebop] [--minutes 30] [--policy a1|FOLDER] [--out runs/soak]
+        [--vehicle-nice N] [--busy] [--clock-rate R] [--json PATH]
 
 The daemon (`follower run`) flies a simulated vehicle over its real protocol, the camera streamed with
 render-time codes (RTSP, or RTP/SDP for the Bebop), while the scripted user walks, sidesteps, turns and
@@ -34,6 +35,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -41,11 +43,13 @@ from pathlib import Path
 
 import numpy as np
 
-from follower.core.jsonable import to_json
+from bench import need_gstreamer, positive, shipped_policy, standalone
 from bench.loop import spin_on_last_cpu
+from follower.core.jsonable import to_json
 from follower.daemon.flightlog import read_flight
 from tests.hil.conftest import VEHICLE_SETUP, start_daemon, start_vehicle
 from tests.hil.test_vehicles import take_off_and_engage
+
 
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU time of a process so far (/proc/PID/stat), s."""
@@ -362,25 +366,35 @@ def plot(samples, path: Path, protocol: str) -> None:
     plt.close(fig)
 
 
-def main() -> None:
+def figures_of(report: dict) -> dict:
+    """The report's figures, each with its unit in its key (soak.json keeps the report as it is)."""
+    keep = ("tick_jitter_ms", "inference_ms", "inference_cpu_ms", "frame_age_ms", "glass_to_command_ms", "rss_mb",
+            "distance_error_m", "azimuth_error_deg", "gc_ms", "engaged_fraction")
+    return {**{f"{k}_count": report[k] for k in ("ticks", "deadline_misses", "late_inferences", "stale_odometry_holds")},
+            "daemon_cpu_pct": report["daemon_cpu_percent_of_one_core"], **{k: report[k] for k in keep},
+            "transitions_count": len(report["transitions"]), "stalls_count": len(report["stalls"])}
+
+
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--protocol", default="ardupilot", choices=["ardupilot", "px4", "bebop"])
-    parser.add_argument("--minutes", type=float, default=30.0)
-    parser.add_argument("--policy", default="a1", help="a shipped policy's name, or a policy folder")
+    parser.add_argument("--minutes", type=positive(float, high=24 * 60.0), default=30.0)
+    parser.add_argument("--policy", type=shipped_policy, default="a1", help="a shipped policy's name, or a policy folder")
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
     parser.add_argument("--vehicle-nice", type=int, help="niceness of the simulated vehicle (renderer, encoder) once "
                         "flying; by default it inherits this process's, as the daemon does")
     parser.add_argument("--busy", action="store_true", help="a competing load: one process spinning on the last CPU")
-    parser.add_argument("--clock-rate", type=float, help="MAVLink: the vehicle clock's rate against the wall clock")
-    args = parser.parse_args()
-    if not (math.isfinite(args.minutes) and args.minutes > 0):
-        parser.error("--minutes must be a positive number")
+    parser.add_argument("--clock-rate", type=positive(float, high=2.0),
+                        help="MAVLink: the vehicle clock's rate against the wall clock")
+    args = parser.parse_args(argv)
+    need_gstreamer()
     with tempfile.TemporaryDirectory() as tmp:
         report = soak(args.protocol, args.minutes, args.policy, args.out, Path(tmp), args.vehicle_nice, args.busy,
                       args.clock_rate)
     print(markdown(report))
     print(json.dumps({k: report[k] for k in ("ticks", "deadline_misses", "late_inferences", "stale_odometry_holds")}))
+    return figures_of(report)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

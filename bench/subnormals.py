@@ -1,6 +1,6 @@
 """Subnormal weights in ONNX files, and what flushing them to zero does to the run time.
 
-    nice -n 5 .venv/bin/python -m bench.subnormals policies/a1/m1.onnx policies/a2/m2.onnx [--rounds 300]
+    nice -n 5 python -m bench subnormals policies/a1/m1.onnx policies/a2/m2.onnx [--rounds 300] [--json PATH]
 
 For each file: how many float32 weights are subnormal (0 < |w| < 1.2e-38), then batch 1 on one thread,
 the file as it is and a copy with those weights set to zero (what `follower export` writes since
@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench import onnx_file, positive, standalone
 from follower.learn.export import flush_subnormals
 from follower.policy.onnx import session
 
@@ -39,13 +41,14 @@ def feeds_for(sess, rng) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("models", nargs="+", type=Path)
-    parser.add_argument("--rounds", type=int, default=300)
-    args = parser.parse_args()
+    parser.add_argument("models", nargs="+", type=onnx_file)
+    parser.add_argument("--rounds", type=positive(int), default=300)
+    args = parser.parse_args(argv)
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     rng = np.random.default_rng(0)
+    figures = {}
     with tempfile.TemporaryDirectory() as tmp:
         for path in args.models:
             total = float_weights(path)
@@ -69,7 +72,13 @@ def main() -> None:
             print(f"{path}: {small} of {total} weights subnormal ({100 * small / total:.1f} %); "
                   f"as is p50 {p['as is'][0]:.2f} p99 {p['as is'][1]:.2f} ms, flushed p50 {p['flushed'][0]:.2f} "
                   f"p99 {p['flushed'][1]:.2f} ms ({p['as is'][0] / p['flushed'][0]:.2f}x); max |diff| {diff:.2g}")
+            figures[str(path)] = {"subnormal_count": small, "float_weights_count": total, "subnormal_pct": 100 * small / total,
+                                  "as_is_p50_ms": float(p["as is"][0]), "as_is_p99_ms": float(p["as is"][1]),
+                                  "flushed_p50_ms": float(p["flushed"][0]), "flushed_p99_ms": float(p["flushed"][1]),
+                                  "as_is_over_flushed_p50_x": float(p["as is"][0] / p["flushed"][0]),
+                                  "max_abs_diff_units": diff}
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

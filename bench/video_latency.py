@@ -1,8 +1,9 @@
-"""Glass-to-latest latency of the network camera on loopback: frames carrying a time code go into a real
-sender and come out of follower.video.stream.StreamSource.latest().
+"""Glass to latest(): the network camera's latency on loopback, through a real sender and decoder.
 
-    .venv/bin/python -m bench.video_latency [--kind rtsp|sdp] [--decoder gstreamer|ffmpeg] [--seconds 15]
-        [--size 640x480] [--fps 30]
+Frames carrying a time code go into a real sender and come out of follower.video.stream.StreamSource.latest().
+
+    python -m bench video_latency [--kind rtsp|sdp] [--decoder gstreamer|ffmpeg] [--seconds 15]
+        [--size 640x480] [--fps 30] [--json PATH]
 
 rtsp: follower/sim/vehicles/camera_sender.py --stdin (GStreamer RTSP server, x264 zero-latency), read over TCP.
 sdp:  gst-launch-1.0 fdsrc ! x264enc ! rtph264pay ! udpsink, read through an SDP file (the Bebop's way).
@@ -25,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import ROOT, frame_size, need_gstreamer, positive, standalone
 from follower.config import StreamVideo
 from follower.video.stream import StreamSource
 
-ROOT = Path(__file__).resolve().parents[1]
 BITS = 16
 COLUMNS = 8  # cells per row; two rows across the top of the frame
 WARM_UP_S = 1.0
@@ -130,16 +131,17 @@ async def measure(url, kind, seconds, latency_ms, sent, decoder):
     return np.array(rows) * 1000, unreadable, health
 
 
-def main():
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kind", choices=("rtsp", "sdp"), default="rtsp")
-    parser.add_argument("--seconds", type=float, default=15.0)
-    parser.add_argument("--size", default="640x480")
-    parser.add_argument("--fps", type=int, default=30)
-    parser.add_argument("--decoder", choices=("gstreamer", "ffmpeg"), default=StreamVideo.model_fields["decoder"].default)
+    parser.add_argument("--seconds", type=positive(float, high=3600.0), default=15.0)
+    parser.add_argument("--size", type=frame_size, default=(640, 480))
+    parser.add_argument("--fps", type=positive(int, high=240), default=30)
+    parser.add_argument("--decoder", choices=("gstreamer", "ffmpeg", "auto"), default=StreamVideo.model_fields["decoder"].default)
     parser.add_argument("--latency-ms", type=float, default=StreamVideo.model_fields["latency_ms"].default)
-    args = parser.parse_args()
-    width, height = (int(v) for v in args.size.split("x"))
+    args = parser.parse_args(argv)
+    width, height = args.size
+    need_gstreamer()
 
     sent, stop = {}, threading.Event()
     with tempfile.TemporaryDirectory() as workdir:
@@ -163,11 +165,18 @@ def main():
     print(f"glass to latest(): min {ms[:, 0].min():5.1f}  p50 {pct(0, 50):5.1f}  p90 {pct(0, 90):5.1f}  "
           f"p99 {pct(0, 99):5.1f}  max {ms[:, 0].max():5.1f} ms")  # fmt: skip
     print(f"capture-time error |estimate - glass| with latency_ms = {args.latency_ms:g}:")
+    figures = {"frames_count": len(ms), "unreadable_count": unreadable, "decoder_frames_count": health.frames,
+               "decoder_dropped_count": health.dropped, "reconnects_count": health.reconnects,
+               "glass_to_latest_ms": {"min": float(ms[:, 0].min()), "p50": pct(0, 50), "p90": pct(0, 90), "p99": pct(0, 99),
+                                      "max": float(ms[:, 0].max())},
+               "capture_time_error_ms": {}}
     for column, name in ((1, "receive - latency"), (2, "stream time (Frame.time)")):
         err = np.abs(ms[:, column])
         print(f"  {name:24s}  p50 {np.percentile(err, 50):5.1f}  p90 {np.percentile(err, 90):5.1f}  "
               f"p99 {np.percentile(err, 99):5.1f} ms")  # fmt: skip
+        figures["capture_time_error_ms"][name] = {q: float(np.percentile(err, int(q[1:]))) for q in ("p50", "p90", "p99")}
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(standalone(__file__))

@@ -40,6 +40,7 @@ FREE_TEXT = {
     ("data", "import-bags"): {"test_sessions"},  # numbers or names; unknown ones are warned about
     ("sim", "vehicle"): {"protocol", "listen", "param", "sdp", "mirror"},  # the protocol parses its own address
     ("sim", "camera"): {"pose_from"},  # parsed as the MAVLink vehicles' addresses, one-line error
+    ("bench",): {"args"},  # the benchmark's own arguments: its parser checks them (tests/test_bench_suite.py)
 }
 SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -286,7 +287,6 @@ BASE = {
     ("experiments", "approach"): lambda i: ["--policies", str(POLICIES / "a1"), "--out", "OUT"],
     ("experiments", "report"): lambda i: ["--r2", i["run"], "--out", "OUT"],
     ("mavlink", "keygen"): lambda i: ["OUT"],
-    ("bench", "latency"): lambda i: ["--paths", "inproc", "--json", "OUT"],
 }
 REPLACING = [(w, a) for w, p in LEAVES.items() for a in A.output_actions(p)
              if isinstance(a.type, A.OutputFile) or a.type.writes]

@@ -1,42 +1,48 @@
-"""`follower bench ...`: benchmarks of a source checkout (bench/), their figures printed and as JSON."""
+"""`follower bench ...`: the benchmarks of a source checkout (bench/), their figures printed and as JSON.
+
+    follower bench --list
+    follower bench NAME [--json PATH] [--force] [ARGS...]      e.g. follower bench inference --json runs/inference.json
+
+The same as `python -m bench ...` in the checkout this package runs from (bench/__init__.py: the
+harness and the JSON it writes); `follower bench latency` is bench/glass_latency.py.
+"""
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 from pathlib import Path
 
-from follower.commands.args import OutputFile, add_force, seconds, simple_name
-
-LATENCY_PATHS = ("rtsp", "sdp", "inproc")
+from follower.commands.args import simple_name
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks, from a source checkout: figures printed, and as JSON")
-    bsub = p.add_subparsers(dest="benchmark", metavar="BENCHMARK", required=True)
-    lat = bsub.add_parser("latency", help="glass to command: the simulated vehicle's camera through RTSP and "
-                                          "RTP/SDP, and in process, with the time of each stage")
-    lat.add_argument("--seconds", type=seconds(1.0, 600.0, above=False), default=20.0,
-                     help="of engaged flight per path")
-    lat.add_argument("--json", type=OutputFile(), help="write the figures here")
-    lat.add_argument("--paths", nargs="+", choices=LATENCY_PATHS, default=list(LATENCY_PATHS),
-                     help="rtsp: ArduPilot over MAVLink; sdp: the Bebop over ARSDK3; inproc: the simulated world in process")
-    lat.add_argument("--policy", type=simple_name, default="a1", help="a folder name under policies/")
-    add_force(lat, "--json")
-    lat.set_defaults(handler=_latency)
+    p = sub.add_parser("bench", help="benchmarks, from a source checkout: figures printed, and as JSON",
+                       description="Run a benchmark of bench/ (--list lists them). Options after NAME are the "
+                                   "benchmark's own, besides --json PATH (write the run's record, a common "
+                                   "JSON schema) and --force (replace it).")
+    p.add_argument("--list", action="store_true", help="list the benchmarks, one line each")
+    p.add_argument("name", nargs="?", type=simple_name, metavar="NAME", help="the benchmark (see --list)")
+    p.add_argument("args", nargs=argparse.REMAINDER, metavar="ARGS",
+                   help="--json PATH, --force, and the benchmark's own arguments (follower bench NAME --help)")
+    p.set_defaults(handler=_bench)
 
 
-def _latency(args) -> int:
-    argv = ["--seconds", f"{args.seconds:g}", "--policy", args.policy, "--paths", *args.paths]
-    return _run_bench("glass_latency", argv + (["--json", str(args.json)] if args.json is not None else []))
+def _bench(args) -> int:
+    if args.name is None and not args.list:
+        print("follower bench: error: give a benchmark's name, or --list", file=sys.stderr)
+        return 2
+    return _run_bench(["--list"] if args.name is None else [args.name, *args.args])
 
 
-def _run_bench(name: str, argv: list[str]) -> int:
-    """`python -m bench.NAME ARGV` in the checkout this package runs from: the benchmarks start the simulated
+def _run_bench(argv: list[str]) -> int:
+    """`python -m bench ARGV` in the checkout this package runs from: the benchmarks start the simulated
     vehicles and the daemon as tests/hil does, so they need the checkout, not only the installed package."""
     root = Path(__file__).resolve().parents[2]
-    if not (root / "bench" / f"{name}.py").is_file():
+    if not (root / "bench" / "__init__.py").is_file():
         print(f"error: follower bench runs the benchmarks of a source checkout; there is no {root / 'bench'}",
               file=sys.stderr)
         return 2
-    return subprocess.run([sys.executable, "-m", f"bench.{name}", *argv], cwd=root).returncode
+    sys.stdout.flush()
+    return subprocess.run([sys.executable, "-m", "bench", *argv], cwd=root).returncode
