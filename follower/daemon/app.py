@@ -106,9 +106,9 @@ class Services:
 def freeze_startup_heap() -> int:
     """Move everything allocated so far (modules, config, policies and their ONNX sessions) out of the
     garbage collector's reach, and return how many objects that was. A full collection otherwise walks
-    all of it from the loop's thread, holding the interpreter: 25-29 ms here with the int8 A1 loaded,
-    57-93 ms on a busy machine (BENCHMARKS.md), the likely cause of the 60 ms inferences of the HIL soaks. What the flight
-    allocates is still collected; reference counting frees the frozen objects as before."""
+    all of it from the loop's thread, holding the interpreter for tens of milliseconds, longer than an
+    inference's deadline on a busy machine (bench/loop.py --no-freeze measures it; BENCHMARKS.md). What the
+    flight allocates is still collected; reference counting frees the frozen objects as before."""
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()

@@ -23,9 +23,9 @@ import time
 
 
 # The event loop wakes late: its timeout goes to epoll in whole milliseconds, rounded up, so a tick
-# woke 0.7 ms after its deadline at the median on an idle machine. sleep_until therefore lets the loop
-# sleep to this margin before t and sleeps the rest in the thread (nanosleep): 0.07-0.09 ms late at the
-# median (bench/wakeup.py). The loop's other tasks wait that long (under 2 ms) once per tick.
+# woke most of a millisecond after its deadline. sleep_until therefore lets the loop sleep to this
+# margin before t and sleeps the rest in the thread (nanosleep), a tenth of that late (bench/wakeup.py;
+# BENCHMARKS.md has the figures). The loop's other tasks wait that long (under 2 ms) once per tick.
 WAKE_MARGIN_S = 0.002
 
 

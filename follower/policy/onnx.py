@@ -6,11 +6,10 @@ the loop responsive.
 
 Every session in the project is made here (`session`), with ORT_ENABLE_ALL, whose NCHWc layout
 transformer rewrites the convolutions into blocked-layout kernels plus reorders. Whether that pays
-depends on the CPU (bench/inference.py, BENCHMARKS.md), fp32 M1 at batch 1 with it against without:
-an Intel Xeon with AVX-512 ran 1.54x slower with it (also at offline evaluation's batch 256); an AMD
-EPYC with AVX2 ran 1.31x faster (1.38x at batch 256), and an AMD EPYC with AVX-512 1.27-1.39x faster
-(1.69-1.80x at batch 256). int8 changed by at most 1.07x either way. So it is switched off on Intel CPUs with
-AVX-512 only (`nchwc_pays`).
+depends on the CPU (bench/inference.py compares the settings; BENCHMARKS.md has the figures): fp32 M1,
+at batch 1 and at offline evaluation's batch 256, ran slower with it on an Intel Xeon with AVX-512, and
+faster on an AMD EPYC with AVX2 and on one with AVX-512; int8 barely changed either way. So it is
+switched off on Intel CPUs with AVX-512 only (`nchwc_pays`).
 """
 
 from __future__ import annotations

@@ -6,9 +6,10 @@ INTER_LINEAR aliases badly. Policy manifests record it as `resize = "area"`.
 
 Area resampling is separable, and camera heights (480, 720, 1080) are whole multiples of the policy's
 60 rows. So the rows are summed first, in integers (exact), and OpenCV's area resize then runs on a
-picture 8x smaller, in float: 0.22 ms instead of 0.97 ms per 640x480 frame (bench/preprocess.py,
-BENCHMARKS.md A.1). The result is OpenCV's direct INTER_AREA up to float rounding: at most 1 level
-apart, on at most 0.03 % of the values. Other sizes take OpenCV's direct resize.
+picture 8x smaller, in float: several times faster than the direct resize (bench/preprocess.py measures
+both and how far apart they are; BENCHMARKS.md has the figures). The result is OpenCV's direct
+INTER_AREA up to float rounding: at most 1 level apart, on a tiny share of the values. Other sizes
+take OpenCV's direct resize.
 """
 
 from __future__ import annotations

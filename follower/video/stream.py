@@ -1,18 +1,18 @@
 """The camera over the network: RTSP (a URL) or RTP described by an SDP file (the Bebop 2), decoded in a
 thread of its own that keeps only the newest frame, and tells subscribers (the tick) of each one.
 
-Two decoders (video.decoder; "auto", the default, is GStreamer where it is installed, else FFmpeg),
-measured on loopback at 640x480, 30 fps (bench/video_latency.py --decoder, BENCHMARKS.md):
+Two decoders (video.decoder; "auto", the default, is GStreamer where it is installed, else FFmpeg);
+bench/video_latency.py --decoder measures both on loopback (BENCHMARKS.md has the figures):
 - "gstreamer": gst_decoder.py in a process of its own (Debian's python3-gi), rtspsrc or
   sdpdemux with no jitter buffer, rtph264depay, avdec_h264 on one thread, raw pictures over a pipe.
-  The depayloader closes a picture at its last packet (the RTP marker): glass to latest() 3 ms p50 over
-  RTSP, 5 ms over RTP/SDP. It also says when that last packet was in (Frame.arrived). Each picture
+  The depayloader closes a picture at its last packet (the RTP marker): glass to latest() takes a few
+  milliseconds. It also says when that last packet was in (Frame.arrived). Each picture
   comes with its negotiated size, so a size change mid-stream is announced (no frame fault), and
   the open and read timeouts below are its own: no picture within them ends the process.
 - "ffmpeg": OpenCV's FFmpeg backend, one decoder thread (no frame-threading delay). Its H.264 parser
-  closes a picture only when the next one starts: glass to latest() one frame period plus 2-5 ms
-  (70 ms at 15 fps, 36 ms at 30, 18 ms at 60); FFmpeg's low-delay flags (flags low_delay, max_delay 0,
-  reorder_queue_size 0) change nothing (36 ms), fflags nobuffer loses the first key frame (below).
+  closes a picture only when the next one starts: glass to latest() is a frame period more, at any
+  frame rate; FFmpeg's low-delay flags (flags low_delay, max_delay 0, reorder_queue_size 0) change
+  nothing, fflags nobuffer loses the first key frame (below).
 With FFmpeg:
 - RTSP opens with a probe of the first packet only, which it keeps: the server's session description
   carries the H.264 parameters (sprop-parameter-sets), so the first frame comes 0.08 s after the open
