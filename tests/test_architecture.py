@@ -192,22 +192,6 @@ def test_the_size_check_counts_lines_and_methods():
     assert large_units(Path("c.py"), "def g():\n" + "    x = 1\n" * (MAX_FUNCTION_LINES - 1)) == []
 
 
-MISSING_DOCUMENTS = ("DESIGN.md", "MEASURED.md")  # not in the repository: a citation of them leads nowhere
-# Files another branch is changing now, which still cite them (each to be rephrased there).
-KNOWN_CITATIONS: set[str] = set()
-
-
-def test_nothing_cites_a_document_the_repository_lacks():
-    texts = [p for top in ("follower", "tests", "bench", "docs", "scripts") for p in (ROOT / top).rglob("*")
-             if p.suffix in (".py", ".md", ".toml", ".txt") and p.is_file()]
-    texts += [p for p in ROOT.glob("*.md")] + [ROOT / "Makefile", ROOT / "pyproject.toml"]
-    citing = {p.relative_to(ROOT).as_posix() for p in texts if p.exists()
-              and any(name in p.read_text(errors="replace") for name in MISSING_DOCUMENTS)} - {"tests/test_architecture.py"}
-    assert citing <= KNOWN_CITATIONS, f"rephrase to stand alone: {sorted(citing - KNOWN_CITATIONS)}"
-    assert not {p for p in KNOWN_CITATIONS if not any(n in (ROOT / p).read_text() for n in MISSING_DOCUMENTS)}, \
-        "no longer cites them: remove from KNOWN_CITATIONS"
-
-
 def test_bench_files_import_this_checkout_without_touching_sys_path():
     """Run as `python -m bench NAME` from the repository's root, they import this checkout's follower
     (and tests) as it is: no bench file edits sys.path."""

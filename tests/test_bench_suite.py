@@ -123,7 +123,7 @@ def test_missing_data_or_policies_are_one_line_not_a_traceback(tmp_path):
     assert done.returncode == 2 and "none.h5: no such file" in done.stderr and "Traceback" not in done.stderr
     assert record_of(out)["exit_status"] == 2
     for args, says in ((["loop", "--policy", str(tmp_path)], "not a policy folder"),
-                       (["flightlog_slow_disk", "--policy", "nothing"], "policies/nothing: not a policy folder"),
+                       (["flightlog_slow_disk", "--policy", "nothing"], "nothing: not a policy folder (no policy.toml)"),
                        (["subnormals", str(tmp_path / "m.onnx")], "no such file"),
                        (["pose_smoothing", "--data", str(tmp_path / "t.h5")], "no such file")):
         done = bench(*args)
