@@ -28,7 +28,7 @@ import numpy as np
 
 from bench import ROOT, frame_size, need_gstreamer, positive, standalone
 from follower.config import StreamVideo
-from follower.video.stream import StreamSource
+from follower.video.stream import StreamSource, resolve_decoder
 
 BITS = 16
 COLUMNS = 8  # cells per row; two rows across the top of the frame
@@ -142,6 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     width, height = args.size
     need_gstreamer()
+    decoder = resolve_decoder(args.decoder)  # "auto": GStreamer where it is installed
 
     sent, stop = {}, threading.Event()
     with tempfile.TemporaryDirectory() as workdir:
@@ -149,7 +150,7 @@ def main(argv: list[str] | None = None) -> dict:
         feeder = threading.Thread(target=feed, args=(sender, width, height, args.fps, sent, stop), daemon=True)
         feeder.start()
         try:
-            ms, unreadable, health = asyncio.run(measure(url, args.kind, args.seconds, args.latency_ms, sent, args.decoder))
+            ms, unreadable, health = asyncio.run(measure(url, args.kind, args.seconds, args.latency_ms, sent, decoder))
         finally:
             stop.set()
             sender.stdin.close()
@@ -159,13 +160,13 @@ def main(argv: list[str] | None = None) -> dict:
     if len(ms) == 0:
         sys.exit(f"no frame measured: {health.as_dict()}")
     pct = lambda column, q: float(np.percentile(ms[:, column], q))  # noqa: E731
-    print(f"{args.kind} {width}x{height} at {args.fps} fps, {args.decoder}, {len(ms)} frames measured after {WARM_UP_S:.0f} s, "
+    print(f"{args.kind} {width}x{height} at {args.fps} fps, {decoder}, {len(ms)} frames measured after {WARM_UP_S:.0f} s, "
           f"{unreadable} time codes unreadable; decoder: {health.frames} frames, {health.dropped} dropped, "
           f"{health.reconnects} reconnects, {health.detail.get('fps')} fps")  # fmt: skip
     print(f"glass to latest(): min {ms[:, 0].min():5.1f}  p50 {pct(0, 50):5.1f}  p90 {pct(0, 90):5.1f}  "
           f"p99 {pct(0, 99):5.1f}  max {ms[:, 0].max():5.1f} ms")  # fmt: skip
     print(f"capture-time error |estimate - glass| with latency_ms = {args.latency_ms:g}:")
-    figures = {"frames_count": len(ms), "unreadable_count": unreadable, "decoder_frames_count": health.frames,
+    figures = {"decoder": decoder, "frames_count": len(ms), "unreadable_count": unreadable, "decoder_frames_count": health.frames,
                "decoder_dropped_count": health.dropped, "reconnects_count": health.reconnects,
                "glass_to_latest_ms": {"min": float(ms[:, 0].min()), "p50": pct(0, 50), "p90": pct(0, 90), "p99": pct(0, 99),
                                       "max": float(ms[:, 0].max())},
