@@ -69,8 +69,8 @@ def test_no_tracked_file_cites_a_file_the_repository_lacks():
     bad = []
     for name in FILES:
         path = ROOT / name
-        if path.suffix not in TEXT or not path.is_file() or path.is_symlink():
-            continue
+        if path.suffix not in TEXT or not path.is_file() or path.is_symlink() or path == Path(__file__).resolve():
+            continue  # (this file cites missing ones on purpose, to test the checker)
         try:
             text = path.read_text()
         except UnicodeDecodeError:
