@@ -98,6 +98,17 @@ def outside_margin(position, fence: Fence) -> bool:
     return False
 
 
+def hover_reason(u, position, velocity, yaw, fence: Fence) -> str | None:
+    """Why clamp() answers hover whatever the command asks, None when it clamps the command: a
+    non-finite command, an unknown or non-finite position, velocity or yaw, or outside the margin."""
+    for value, what in ((u, "the command"), (position, "the position"), (velocity, "the velocity"), (yaw, "the yaw")):
+        if not _all_finite(value):
+            return f"{what} is {'unknown' if value is None else 'not finite'}"
+    if outside_margin(np.asarray(position, dtype=np.float64).reshape(3), fence):
+        return "outside the fence margin"
+    return None
+
+
 def braking_bounds(p: float, v: float, lo: float, hi: float, fence: Fence) -> tuple[float, float]:
     """(min, max) world acceleration along one axis from the braking law for both walls."""
     a_lo = ((lo - p - v * fence.delay) / fence.eta - v) / fence.tau
@@ -144,12 +155,10 @@ def clamp(u, position, velocity, yaw, fence: Fence | None = None) -> np.ndarray:
     """
     fence = fence or Fence()
     u = np.asarray(u, dtype=np.float64).reshape(4)
-    if not _all_finite(u, position, velocity, yaw):
+    if hover_reason(u, position, velocity, yaw, fence) is not None:
         return HOVER.as_array()
     position = np.asarray(position, dtype=np.float64).reshape(3)
     velocity = np.asarray(velocity, dtype=np.float64).reshape(-1)
-    if outside_margin(position, fence):
-        return HOVER.as_array()
 
     a_world = yaw_to_world(u[:2], yaw)
     for i, (lo, hi) in enumerate((fence.x, fence.y)):
