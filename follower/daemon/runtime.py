@@ -1,9 +1,12 @@
 """The tick: one asyncio task, run by each new frame (at most daemon.rate_hz), with a watchdog.
 
-Each tick takes the newest frame and odometry, runs the active policy in the one inference thread,
-lets the supervisor decide, clamps through the fence, sends, and hands the tick's messages to the
-flight log's and the live view's outlets (queues their own threads write from: a full, failed or
-slow disk never delays or stops the tick). A tick whose inference is not
+Each tick takes the newest frame and odometry, and carries out what the supervisor
+(follower.core.supervisor) decides: it shows it the inputs (observe: the frame's verdict, the fence
+margin, whether the policy runs and forgets first), runs the active policy in the one inference
+thread when told to, has it decide (step) and give the command (command: through the fence, and why
+it is what it is), sends that, and hands the tick's messages to the flight log's and the live view's
+outlets (queues their own threads write from: a full, failed or slow disk never delays or stops the
+tick). The tick takes no decision of its own. A tick whose inference is not
 back within the deadline sends hover (the supervisor sees `output_late`), and while the inference
 thread is still busy with a late frame the next ticks do not queue more work behind it.
 
@@ -33,9 +36,8 @@ import numpy as np
 from pydantic import ValidationError
 
 from follower.config import Config, ControllerParams, describe_error
-from follower.core import fence as fence_mod
-from follower.core.io import VEHICLE_ACTIONS, Connection, FrameSource, Link, LinkHealth
-from follower.core.supervisor import Decision, Output, State, Supervisor, TickInputs, judge_frame
+from follower.core.io import VEHICLE_ACTIONS, FrameSource, Link, LinkHealth
+from follower.core.supervisor import Command, Decision, Request, Supervisor
 from follower.daemon.clock import Bell, VirtualClock
 from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
@@ -53,9 +55,6 @@ FRAME_WATCHDOG_PERIODS = 2.0
 # decoder jitter); an earlier one is skipped. Over many ticks the rate stays at most rate_hz.
 RATE_SLACK = 0.25
 
-# States in which the policy runs (in HOLD too, so that its faults are seen before it flies again).
-FLYING = (State.ENGAGED, State.HOLD)
-
 
 @dataclass
 class TickRecord:
@@ -68,6 +67,9 @@ class TickRecord:
     output: str
     faults: tuple[str, ...]
     reason: str
+    # Why the command is what it is (follower.core.supervisor.CommandSource): the policy's, limited by
+    # the fence, the fence's hover, the supervisor's hold, ...; a hover and a policy's zero look alike.
+    command_source: str
     frame_time: float | None
     frame_seq: int | None
     frame_age: float | None
@@ -92,6 +94,7 @@ class TickRecord:
     # The setpoint as the link encoded it for the vehicle (MAVLink: its message type and fields), None
     # when nothing went out or the link does not say: what the vehicle was actually asked to do.
     sent: dict | None = None
+    frame_reason: str | None = None  # why the frame is black or corrupt (the supervisor's verdict); None: fine
 
     def as_dict(self) -> dict:
         return self.__dict__.copy()
@@ -141,8 +144,7 @@ class Daemon:
         self.encode_errors = 0
         self.notifier = notifier
         self.on_tick = on_tick  # called with each TickRecord (the demo uses it)
-        self.supervisor = Supervisor(config.supervisor)
-        self.fence = config.fence
+        self.supervisor = Supervisor(config.supervisor, config.fence)
         self.controller: ControllerParams | None = None  # None: each policy's manifest parameters
         self.period = 1.0 / config.daemon.rate_hz
         self.deadline = config.daemon.inference_deadline_ms / 1000.0
@@ -153,7 +155,6 @@ class Daemon:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._busy: Future | None = None
         self._late_steps = 0  # steps that missed the deadline (each one ends in _report_late_step)
-        self._was_flying = False  # the supervisor's state at the last tick was a flying one
         self._collector = CollectorTimer()
         self._stop = asyncio.Event()
         # Flight-log times are wall-clock nanoseconds (what Foxglove shows), anchored to our clock once.
@@ -175,15 +176,10 @@ class Daemon:
         self.active = name
         return True, f"using {name}"
 
-    def request(self, command: str) -> tuple[bool, str]:
-        now = self.clock.now()
-        if command == "land" and self.supervisor.state is State.PASSIVE:
-            # Not ours to fly, but an operator may still ask the vehicle to land itself.
-            if not self.link.health(now).airborne:
-                return False, "passive, and the vehicle is not airborne: nothing to land"
-            self.link.land(now)
-            return True, "passive: asked the vehicle to land itself"
-        return tuple(self.supervisor.request(now, command))
+    def request(self, command: Request | str) -> tuple[bool, str]:
+        """An operator's request (engage, hold, land, release): the supervisor's to grant; what it
+        changes goes out with the next tick."""
+        return tuple(self.supervisor.request(self.clock.now(), command))
 
     def vehicle(self, action: str) -> tuple[bool, str]:
         """An operator's action on the vehicle itself (arm, take-off, our mode, ...): never the daemon's own."""
@@ -241,6 +237,8 @@ class Daemon:
             "late_inferences": self.stats.late_inferences,
             "faults": list(r.faults) if r else [],
             "reason": r.reason if r else "starting",
+            "frame_reason": r.frame_reason if r else None,  # why the frame is black or corrupt
+            "command_source": r.command_source if r else None,
             # A latched HOLD waits for an operator's engage; a HOLD that resumes by itself says when.
             "latched": d.latched if d else False,
             "resume_in": d.resume_in if d else None,
@@ -351,43 +349,21 @@ class Daemon:
         frame = self.camera.latest()
         sample = self.link.latest()
         odo = sample.odometry if sample else None
-        implausible = sample.implausible if sample else None
         name = self.active  # the console may switch policies while this one steps
         policy = self.policies[name]
 
-        verdict = judge_frame(frame.image, self.config.supervisor.black_frame_level, fault=frame.fault) if frame else None
-        position = odo.position if odo and implausible is None else None
-        outside = bool(position is not None and np.all(np.isfinite(position)) and fence_mod.outside_margin(position, self.fence))
-
-        outputs, inference_ms, inference_cpu_ms, late_output = None, None, None, False
-        inputs_usable = frame is not None and verdict is not None and not (verdict.black or verdict.corrupt)
-        inputs_usable = inputs_usable and odo is not None and odo.is_finite and implausible is None
-        flying = self.supervisor.state in FLYING
-        if flying and not self._was_flying:  # engaged afresh: what the policy remembers is from an earlier flight
+        seen = self.supervisor.observe(now, frame, sample)
+        if seen.forget:  # engaged afresh: what the policy remembers is from an earlier flight
             self._forget(policy)
-        self._was_flying = flying
-        if inputs_usable and flying:
+        outputs, inference_ms, inference_cpu_ms, late_output = None, None, None, False
+        if seen.run_policy:
             outputs, inference_ms, inference_cpu_ms, late_output = await self._infer(policy, frame.image, odo.velocity())
         finite = outputs is None or bool(np.all(np.isfinite(outputs.control)))
         # After the step: the link went on receiving meanwhile, and the decision takes what it heard.
         health = self.link_health = self.link.health(now)
-
-        decision: Decision = self.supervisor.step(
-            now,
-            TickInputs(
-                frame_time=frame.time if frame else None,
-                odometry_time=sample.time if sample else None,
-                odometry_implausible=implausible,
-                frame_black=bool(verdict and verdict.black),
-                frame_corrupt=bool(verdict and verdict.corrupt),
-                output_finite=finite,
-                output_late=late_output,
-                outside_margin=outside,
-                landed=bool(sample and sample.landed),
-                **link_faults(health),
-            ),
-        )
-        command, sent = self._act(decision, outputs, odo, now)
+        decision = self.supervisor.step(now, seen.inputs(output_finite=finite, output_late=late_output, link=health))
+        order = self.supervisor.command(decision, outputs.control if outputs is not None else None, odo)
+        command, sent = self._act(order, now)
         gc_ms, gc_generation = self._collector.take()
 
         record = TickRecord(
@@ -398,6 +374,7 @@ class Daemon:
             output=decision.output.value,
             faults=decision.faults,
             reason=decision.reason,
+            command_source=order.source.value,
             frame_time=frame.time if frame else None,
             frame_seq=frame.seq if frame else None,
             frame_age=(now - frame.time) if frame else None,
@@ -420,6 +397,7 @@ class Daemon:
             battery_pct=health.battery.remaining_pct if health.battery else None,
             vehicle_says=self._new_vehicle_messages(health),
             sent=sent if isinstance(sent, dict) else None,
+            frame_reason=decision.frame_reason,
         )
         self._account(record, decision, frame)
         return record
@@ -472,21 +450,15 @@ class Daemon:
 
         return report
 
-    def _act(self, decision: Decision, outputs: Outputs | None, odo, now: float) -> tuple[list[float] | None, object]:
-        """(the fenced command, what the link says it sent: a dict where it says)."""
-        if decision.output is Output.NOTHING:
+    def _act(self, order: Command, now: float) -> tuple[list[float] | None, object]:
+        """Carry out the supervisor's command: (what was sent, what the link says it sent: a dict where it says)."""
+        if order.land:
+            self.link.land(now)
+        if order.values is None:
             return None, None
-        if decision.output is Output.LAND:
-            # Asked once, on entering LANDING; then the vehicle lands itself (repeating the request
-            # would fight a pilot who takes over during the landing).
-            if any(tr.target is State.LANDING for tr in decision.transitions):
-                self.link.land(now)
-            return None, None
-        if decision.output is Output.POLICY and outputs is not None:
-            velocity = odo.velocity_world[:2] if odo.velocity_world is not None else None
-            u = fence_mod.clamp(outputs.control, odo.position, velocity, odo.yaw, self.fence)
-            return u.tolist(), self.link.send(u, now)
-        return [0.0, 0.0, 0.0, 0.0], self.link.hover(now)
+        if order.hover:
+            return order.values.tolist(), self.link.hover(now)
+        return order.values.tolist(), self.link.send(order.values, now)
 
     def _account(self, record: TickRecord, decision: Decision, frame) -> None:
         self.stats.ticks += 1
@@ -528,7 +500,7 @@ class Daemon:
 
     def shutdown(self) -> None:
         """Hover if we were flying, flush the log, stop the inference thread."""
-        if self.supervisor.state in FLYING:
+        if self.supervisor.flying:
             self.link.hover(self.clock.now())
         self._executor.shutdown(wait=True, cancel_futures=True)
         # All outlets finish in parallel, within one bound: a hung disk must not stretch the stop.
@@ -538,14 +510,3 @@ class Daemon:
         for outlet in self.outlets.values():
             outlet.close(max(0.1, deadline - time.monotonic()))
 
-
-def link_faults(health: LinkHealth) -> dict:
-    """The supervisor's view of the link: lost (not connected), connected but refusing commands, or
-    accepting them from a vehicle that would not hold where it is if our link died."""
-    if health.connection is not Connection.CONNECTED:
-        return {"link_lost": f"vehicle link {health.connection.value}" + (f": {health.reason}" if health.reason else "")}
-    if not health.accepts_commands:
-        return {"vehicle_refuses": health.reason or "the vehicle does not accept commands"}
-    if health.link_loss_hazard:
-        return {"link_loss_hazard": health.link_loss_hazard}
-    return {}

@@ -4,8 +4,9 @@ The MCAP flight log and the live view (Foxglove WebSocket) carry the same channe
 once per tick, so a Foxglove layout made for one opens the other:
 
 - /tick         every tick: the TickRecord (times and ages of the inputs, the policy's raw and
-                intermediate outputs, the fenced command, supervisor state and reasons, link health).
-- /transition   supervisor transitions (time, source, target, reason).
+                intermediate outputs, the fenced command and why it is what it is, supervisor state and
+                reasons, the frame's verdict, link health).
+- /transition   supervisor transitions (time, source, target, reason, and the event that made it).
 - /frame        the 108x60 RGB camera frame as foxglove.CompressedImage (JPEG).
 - /annotations  the estimated head and the command drawn over /frame, as foxglove.ImageAnnotations
                 (the same shapes the demo draws on camera.mp4: follower.daemon.overlay).
@@ -21,6 +22,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from follower.core.supervisor import CommandSource
 from follower.daemon.jsonable import dumps, plain
 
 TICK, TRANSITION, FRAME, ANNOTATIONS = "/tick", "/transition", "/frame", "/annotations"
@@ -56,6 +58,12 @@ TICK_SCHEMA = {
         "output": {"type": "string"},
         "faults": {"type": "array", "items": {"type": "string"}},
         "reason": {"type": "string"},
+        "command_source": {"type": "string", "enum": [c.value for c in CommandSource],
+                           "description": "why the command is what it is: nothing sent, landing, the policy's, the "
+                                          "policy's limited by the fence, the fence's hover, the supervisor's hold, "
+                                          "no policy output"},
+        "frame_reason": {"type": ["string", "null"],
+                         "description": "why the frame is black or corrupt (the supervisor's verdict); null: it is fine"},
         "inference_ms": {"type": ["number", "null"]},
         "inference_cpu_ms": {"type": ["number", "null"],
                              "description": "the inference thread's CPU time for the step; far below inference_ms: it waited"},
@@ -80,6 +88,8 @@ TRANSITION_SCHEMA = {
         "source": {"type": "string"},
         "target": {"type": "string"},
         "reason": {"type": "string"},
+        "event": {"type": ["string", "null"], "description": "what made it: a request (engage, hold, land, release) "
+                                                              "or what a tick found (fault, latch, clear, landed, ...)"},
     },
     "additionalProperties": True,
 }
@@ -139,8 +149,11 @@ def encode_tick(record: Mapping[str, Any]) -> bytes:
 
 
 def encode_transition(transition: Any) -> bytes:
-    """A follower.core.supervisor.Transition or a dict."""
-    return dumps(plain(transition))
+    """A follower.core.supervisor.Transition or a dict (its event left out where it has none)."""
+    value = plain(transition)
+    if isinstance(value, dict) and value.get("event", "") is None:
+        del value["event"]
+    return dumps(value)
 
 
 # The logged frame is what `follower replay` feeds a policy. At 108x60, JPEG's default 4:2:0 chroma
