@@ -322,6 +322,10 @@ def test_status_for_a_person_without_battery_faults_or_anything():
     # A HOLD says what it waits for: the operator (latched), or the hold-off.
     assert "latched: needs an operator's engage" in render_status(dict(held, latched=True))
     assert "engages again in 0.3 s" in render_status(dict(held, latched=False, resume_in=0.3))
+    # Why a frame is corrupt, as the supervisor judged it, where one is.
+    assert "\nframe " not in render_status(held)
+    grey = render_status(dict(held, faults=["frame_corrupt"], frame_reason="frame is one flat colour (level spread 0.0)"))
+    assert "frame       frame is one flat colour (level spread 0.0)" in grey
 
 
 def test_console_status_is_for_a_person_and_json_for_scripts(capsys):

@@ -218,6 +218,8 @@ def render_status(status: dict) -> str:
     rows.append(("policy", f"{policy}{loaded}{latency}"))
     faults = status.get("faults") or []
     rows.append(("faults", ", ".join(map(str, faults)) if faults else "none"))
+    if status.get("frame_reason"):  # why the frame is black or corrupt, in the supervisor's words
+        rows.append(("frame", str(status["frame_reason"])))
     if link is None:
         rows.append(("vehicle", "no link report"))
     else:
