@@ -29,6 +29,8 @@ ALLOWED = {
     "sim": {"core", "dataset", "policy", "video", "links"},  # policy: the oracle; links: the Bebop codec
     "learn": {"core", "dataset", "files", "policy", "video"},
     "daemon": {"follower", "core", "config", "files", "policy"},
+    # The composition root: the one place that puts a daemon together (its devices, policies, outlets, console).
+    "compose": {"core", "config", "policy", "links", "video", "sim", "daemon"},
     "testing": {"core", "config", "daemon", "policy"},  # test doubles, for tests and benches
     "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon"},
     "commands": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "experiments",
