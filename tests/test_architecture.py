@@ -34,7 +34,7 @@ ALLOWED = {
     "testing": {"core", "config", "daemon", "policy"},  # test doubles, for tests and benches
     "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon"},
     "commands": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "experiments",
-                 "links", "video", "shipped"},
+                 "links", "video", "shipped", "compose"},
     "cli": {"follower", "commands"},
 }
 NEVER_DAEMON = ("sim", "learn", "policy", "core", "links", "video")

@@ -115,29 +115,29 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
 
 def run(args) -> int:
-    from follower.config import parse_config
-    from follower.daemon.app import handle_request, run_daemon
-    from follower.daemon.clock import MonotonicClock, VirtualClock
-    from follower.daemon.console import ConsoleServer
-    from follower.daemon.flightlog import FlightLog
-    from follower.daemon.runtime import Daemon
-    from follower.policy.base import PolicyError
-    from follower.progress import Heartbeat, say
-    from follower.policy.onnx import ModelError
-    from follower.policy.registry import load_policies
-    from follower.sim.devices import simulated_world
+    from follower.compose import BuildError
 
     try:
         args.out.mkdir(parents=True, exist_ok=True)
-        policies = load_policies(args.policies, list(SEGMENTS))
-    except (PolicyError, ModelError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except OSError as exc:
         print(f"error: {args.out}: {exc.strerror}", file=sys.stderr)
         return 2
-
     sockets = Path(tempfile.mkdtemp(prefix="follower-demo-"))
+    try:
+        return _fly(args, sockets)
+    except BuildError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        shutil.rmtree(sockets, ignore_errors=True)
+
+
+def _fly(args, sockets: Path) -> int:
+    from follower.compose import build
+    from follower.config import parse_config
+    from follower.daemon.clock import MonotonicClock, VirtualClock
+    from follower.progress import Heartbeat, say
+
     config = parse_config({
         # On the virtual clock simulated time stands still while the CPU works, so the inference
         # deadline would only measure how loaded this machine is; on the wall clock it applies.
@@ -145,13 +145,12 @@ def run(args) -> int:
         "policies": {"dir": str(args.policies), "load": list(SEGMENTS), "active": "a1"},
         # ipc:// sockets in a private (0700) folder of this run: no other user can reach the demo's console.
         "console": {"command": f"ipc://{sockets}/console.sock", "status": f"ipc://{sockets}/status.sock"},
-        "log": {"dir": str(args.out)},
+        "log": {"dir": str(args.out), "frames": True},
     })
     clock = MonotonicClock() if args.realtime else VirtualClock(0.0)
-    flight, camera, link = simulated_world(args.seed, clock)
-    recorder = Recorder(flight, video=not args.no_video)
-    flight_log = FlightLog(args.out / "flight.mcap", frames=True)
-    daemon = Daemon(config, camera, link, policies, clock, flight_log=flight_log)
+    parts = build(config, clock, seed=args.seed, flight_log=args.out / "flight.mcap", console=True)
+    daemon = parts.daemon
+    recorder = Recorder(parts.devices.world, video=not args.no_video)
     heartbeat = Heartbeat("demo", every=5.0)
     start_time = clock.now()
 
@@ -168,21 +167,16 @@ def run(args) -> int:
     script += [(args.duration - 0.5, {"cmd": "hold"})]
 
     async def main():
-        console = ConsoleServer(config.console, lambda req: handle_request(daemon, req))
-        operator = Operator(console.command_endpoint, clock, script)
+        operator = Operator(parts.console.command_endpoint, clock, script)
         start = clock.now()
         try:
-            flying = asyncio.ensure_future(run_daemon(daemon, config, duration=args.duration, console=console,
-                                                      handle_signals=False))
+            flying = asyncio.ensure_future(parts.run(duration=args.duration, handle_signals=False))
             await operator.run(start)
             return await flying, operator
         finally:
-            console.close()
+            parts.close()
 
-    try:
-        stats, operator = asyncio.run(main())
-    finally:
-        shutil.rmtree(sockets, ignore_errors=True)
+    stats, operator = asyncio.run(main())
     summary = recorder.summary(stats, daemon.period)
     summary["operator"] = [{"t": round(t, 3), "request": req, "reply": rep.get("message", rep)} for t, req, rep in operator.replies]
     (args.out / "summary.json").write_text(to_json(summary, indent=2) + "\n")

@@ -1,4 +1,5 @@
-"""Wires a Daemon to its console, flight log and systemd, for `follower run` and `follower demo`.
+"""Runs a Daemon with its console, status and systemd, for `follower run` and `follower demo` (the parts
+are built by follower.compose.build).
 
 The console is served between ticks on the loop's own thread (ConsoleServer.poll never blocks), so
 operator commands touch the runtime without locks and take effect on the next tick.
