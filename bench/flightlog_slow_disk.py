@@ -16,14 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.compose import build, load_policies
 from follower.config import parse_config
 from follower.daemon import runtime
 from follower.daemon.clock import MonotonicClock
 from follower.daemon.flightlog import FlightLog
 from follower.daemon.outlet import Outlet
-from follower.daemon.runtime import Daemon
-from follower.policy.registry import load_policies
-from follower.sim.devices import simulated_world
 
 from tests.test_hardening_flightlog import SlowFile  # (the tests' slow disk, the same one)
 
@@ -38,14 +36,14 @@ class OnTheTick(Outlet):
 
 
 def fly(policies, config, seconds: float, delay: float | None, inline: bool, out: Path) -> dict:
-    clock = MonotonicClock()
-    _, camera, link = simulated_world(0, clock)
     opener = None if delay is None else functools.partial(SlowFile, delay=delay)
     log = FlightLog(out, open_stream=opener)
     runtime.Outlet = OnTheTick if inline else Outlet
     records = []
-    daemon = Daemon(config, camera, link, policies, clock, flight_log=log, on_tick=records.append)
-    runtime.Outlet = Outlet
+    try:  # the simulated world of seed 0
+        daemon = build(config, MonotonicClock(), policies=policies, flight_log=log, on_tick=records.append).daemon
+    finally:
+        runtime.Outlet = Outlet
 
     asyncio.run(daemon.fly(seconds))
     late = np.array([r.late_ms for r in records])
@@ -62,8 +60,8 @@ def main():
     parser.add_argument("--policy", default="a1")
     parser.add_argument("--policies", default="policies")
     args = parser.parse_args()
-    policies = load_policies(args.policies, [args.policy])
     config = parse_config({"policies": {"dir": args.policies, "load": [args.policy], "active": args.policy}})
+    policies = load_policies(config)  # once, for the three flights
     cases = [("healthy disk, outlet", None, False), (f"{args.delay_ms:g} ms writes, outlet", args.delay_ms / 1000, False),
              (f"{args.delay_ms:g} ms writes, on the tick", args.delay_ms / 1000, True)]
     print(f"{args.seconds:g} s at 30 Hz on the wall clock, policy {args.policy}")

@@ -167,16 +167,13 @@ def network(path: str, seconds: float, policy: str, tmp: Path) -> tuple[list, in
 
 
 def in_process(seconds: float, policy: str) -> tuple[list, int, str]:
+    from follower.compose import build
     from follower.config import parse_config
     from follower.daemon.clock import MonotonicClock
-    from follower.daemon.runtime import Daemon
-    from follower.policy.registry import load_policies
-    from follower.sim.devices import simulated_world
 
     config = parse_config({"policies": {"dir": str(ROOT / "policies"), "load": [policy], "active": policy}})
-    clock = MonotonicClock()
-    _, camera, link = simulated_world(0, clock)
-    daemon = Daemon(config, camera, link, load_policies(ROOT / "policies", [policy]), clock)
+    parts = build(config, MonotonicClock())  # the simulated world of seed 0, the policy loaded as `follower run` does
+    daemon, link = parts.daemon, parts.devices.link
     sends: list[float] = []
     rows: list[tuple] = []
     unpaired, other = [0], [0]

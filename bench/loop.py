@@ -33,13 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.compose import build, open_devices
 from follower.config import parse_config
 from follower.core.types import IMAGE_SHAPE
 from follower.daemon.app import freeze_startup_heap
 from follower.daemon.clock import MonotonicClock
-from follower.daemon.runtime import Daemon
 from follower.policy.registry import load_policy
-from follower.sim.devices import simulated_world
 
 
 def pct(a, q) -> float:
@@ -83,12 +82,12 @@ def fly(folder: Path, seconds: float, freeze: bool = True) -> None:
     name = policy.name
     config = parse_config({"policies": {"dir": str(folder.parent), "load": [name], "active": name}})
     clock = MonotonicClock()
-    flight, camera, link = simulated_world(0, clock)
+    devices = open_devices(config, clock)  # the simulated world of seed 0
     sim_cpu = [0.0]
     for method in ("advance_to", "render_delayed"):
-        cpu_timed(flight, method, sim_cpu)
+        cpu_timed(devices.world, method, sim_cpu)
     records = []
-    daemon = Daemon(config, camera, link, {name: timed}, clock, on_tick=records.append)
+    daemon = build(config, clock, devices, policies={name: timed}, on_tick=records.append).daemon
 
     if freeze:
         freeze_startup_heap()  # as `follower run` does before it flies

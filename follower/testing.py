@@ -116,9 +116,10 @@ class StillPolicy(Policy):
 
 
 def build_daemon(rate_hz: float = 30.0, on_tick=None):
-    """(daemon, config, camera, link): a Daemon on the wall clock with the minimal world above."""
+    """(daemon, config, camera, link): a Daemon on the wall clock with the minimal world above, built
+    as every daemon is (follower.compose.build)."""
+    from follower.compose import Devices, build
     from follower.daemon.clock import MonotonicClock
-    from follower.daemon.runtime import Daemon
 
     config = parse_config({
         "daemon": {"rate_hz": rate_hz},
@@ -128,7 +129,7 @@ def build_daemon(rate_hz: float = 30.0, on_tick=None):
     clock = MonotonicClock()
     camera, link = StillCamera(clock), HoveringLink(clock)
     policies = {"still": StillPolicy("still"), "other": StillPolicy("other")}
-    return Daemon(config, camera, link, policies, clock, on_tick=on_tick), config, camera, link
+    return build(config, clock, Devices(camera, link), policies=policies, on_tick=on_tick).daemon, config, camera, link
 
 
 # -- request generation ----------------------------------------------------------------------------

@@ -31,8 +31,8 @@ ALLOWED = {
     "daemon": {"follower", "core", "config", "files", "policy"},
     # The composition root: the one place that puts a daemon together (its devices, policies, outlets, console).
     "compose": {"core", "config", "policy", "links", "video", "sim", "daemon"},
-    "testing": {"core", "config", "daemon", "policy"},  # test doubles, for tests and benches
-    "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon"},
+    "testing": {"core", "config", "daemon", "policy", "compose"},  # test doubles, for tests and benches
+    "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "compose"},
     "commands": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "experiments",
                  "links", "video", "shipped", "compose"},
     "cli": {"follower", "commands"},
@@ -208,6 +208,17 @@ def test_nothing_cites_a_document_the_repository_lacks():
     assert citing <= KNOWN_CITATIONS, f"rephrase to stand alone: {sorted(citing - KNOWN_CITATIONS)}"
     assert not {p for p in KNOWN_CITATIONS if not any(n in (ROOT / p).read_text() for n in MISSING_DOCUMENTS)}, \
         "no longer cites them: remove from KNOWN_CITATIONS"
+
+
+def test_one_composition_root_puts_every_daemon_together():
+    """follower/compose.py's build() is the one place that makes a Daemon (`follower run`, the demo, the
+    closed loop, the benches, follower.testing): no hand-wired copy to drift. Tests may make their own."""
+    calls = []
+    for path in [*all_files(), *sorted((ROOT / "bench").rglob("*.py"))]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == "Daemon":
+                calls.append(path.relative_to(ROOT).as_posix())
+    assert calls == ["follower/compose.py"], f"build these with follower.compose.build: {sorted(set(calls) - {'follower/compose.py'})}"
 
 
 def test_bench_files_import_this_checkout_without_touching_sys_path():

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from follower.compose import Devices, build, open_devices
 from follower.config import parse_config
 from follower.core.jsonable import to_json
 from follower.core.motion import CONTROL_PERIOD
 from follower.daemon.clock import VirtualClock
-from follower.daemon.runtime import Daemon
-from follower.sim.devices import simulated_world
 from follower.sim.oracle import TruePosePolicy
 
 REFERENCE = "C(true pose)"
@@ -45,14 +44,15 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None,
         raise ValueError(f"a closed-loop flight must last more than {ENGAGE_AT:g} s (the engage delay), got {seconds:g}")
 
     clock = VirtualClock(0.0)
-    if user is None:
-        flight, camera, link = simulated_world(seed, clock, renderer)
-    else:
-        flight, camera, link = _world_with(user, start, seed, look_seed, clock, renderer)
-    policy = TruePosePolicy(flight) if policy_dir is None else load_policy(policy_dir)
-    policy.warm_up()
     config = parse_config({"daemon": {"inference_deadline_ms": 1000},  # virtual time: compute is free
                            "policies": {"load": ["p"], "active": "p"}})
+    if user is None:
+        devices = open_devices(config, clock, seed, renderer)  # the config's: the simulated world of `seed`
+    else:
+        devices = _world_with(user, start, seed, look_seed, clock, renderer)
+    flight = devices.world
+    policy = TruePosePolicy(flight) if policy_dir is None else load_policy(policy_dir)
+    policy.warm_up()
     track = Track()
 
     def on_tick(record):
@@ -64,8 +64,7 @@ def fly(policy_dir: str | Path | None, seed: int, seconds: float, renderer=None,
         if record.state == "engaged":
             track.errors.append(flight.errors())
 
-    daemon = Daemon(config, camera, link, {"p": policy}, clock, on_tick=on_tick)
-
+    daemon = build(config, clock, devices, policies={"p": policy}, on_tick=on_tick).daemon
     asyncio.run(daemon.fly(seconds, [(ENGAGE_AT, "engage")]))
     return track
 
@@ -184,7 +183,7 @@ def _world_with(user, start, seed, look_seed, clock, renderer):
 
     look = sample_look(np.random.default_rng(seed if look_seed is None else look_seed), headwear="none")
     flight = SimFlight(renderer or Renderer(), look, user=user, seed=seed, start=start or (-0.5, 0.0, 1.5, 0.0))
-    return flight, SimCamera(flight, clock), SimLink(flight, clock)
+    return Devices(SimCamera(flight, clock), SimLink(flight, clock), flight)
 
 
 def approach_start(user, angle_deg: float, distance: float = DISTANCE, z: float = 1.5) -> tuple[float, float, float, float]:
