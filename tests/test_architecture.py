@@ -29,10 +29,12 @@ ALLOWED = {
     "sim": {"core", "dataset", "policy", "video", "links"},  # policy: the oracle; links: the Bebop codec
     "learn": {"core", "dataset", "files", "policy", "video"},
     "daemon": {"follower", "core", "config", "files", "policy"},
-    "testing": {"core", "config", "daemon", "policy"},  # test doubles, for tests and benches
-    "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon"},
+    # The composition root: the one place that puts a daemon together (its devices, policies, outlets, console).
+    "compose": {"core", "config", "policy", "links", "video", "sim", "daemon"},
+    "testing": {"core", "config", "daemon", "policy", "compose"},  # test doubles, for tests and benches
+    "experiments": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "compose"},
     "commands": {"core", "config", "dataset", "files", "learn", "policy", "progress", "sim", "daemon", "experiments",
-                 "links", "video", "shipped"},
+                 "links", "video", "shipped", "compose"},
     "cli": {"follower", "commands"},
 }
 NEVER_DAEMON = ("sim", "learn", "policy", "core", "links", "video")
@@ -190,6 +192,17 @@ def test_the_size_check_counts_lines_and_methods():
     assert large_units(Path("a.py"), long_function) == [("a.py: function f", f"{MAX_FUNCTION_LINES + 1} lines")]
     assert large_units(Path("b.py"), many_methods) == [("b.py: class C", f"{MAX_CLASS_METHODS + 1} methods")]
     assert large_units(Path("c.py"), "def g():\n" + "    x = 1\n" * (MAX_FUNCTION_LINES - 1)) == []
+
+
+def test_one_composition_root_puts_every_daemon_together():
+    """follower/compose.py's build() is the one place that makes a Daemon (`follower run`, the demo, the
+    closed loop, the benches, follower.testing): no hand-wired copy to drift. Tests may make their own."""
+    calls = []
+    for path in [*all_files(), *sorted((ROOT / "bench").rglob("*.py"))]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == "Daemon":
+                calls.append(path.relative_to(ROOT).as_posix())
+    assert calls == ["follower/compose.py"], f"build these with follower.compose.build: {sorted(set(calls) - {'follower/compose.py'})}"
 
 
 def test_bench_files_import_this_checkout_without_touching_sys_path():
