@@ -108,7 +108,7 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
     out.mkdir(parents=True, exist_ok=True)
     renderer = Renderer()
     named = [(REFERENCE, None)] + [(Path(p).name, p) for p in policy_dirs]
-    results, first_tracks, flown = {}, {}, 0
+    results, first_tracks, done = {}, {}, 0
     heartbeat = Heartbeat("closed loop", every=10.0)  # where there is no bar (a log, a pipe)
     with tqdm(total=len(named) * len(seeds), desc="closed loop", unit="flight", disable=not progress) as bar:
         for name, folder in named:
@@ -116,9 +116,9 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
             for seed in seeds:
                 tracks.append(fly(folder, seed, seconds, renderer, standoff=start_standoff(seed, standoff)))
                 bar.update()
-                flown += 1  # a disabled bar counts nothing
+                done += 1  # a disabled bar counts nothing
                 if not progress:
-                    heartbeat.beat(f"{flown} of {len(named) * len(seeds)} flights ({name}, seed {seed})")
+                    heartbeat.beat(f"{done} of {len(named) * len(seeds)} flights ({name}, seed {seed})")
             results[name] = summarise(tracks, CONTROL_PERIOD)
             # Each seed draws another person: the spread over people, and who is hardest to follow.
             per_seed = {str(seed): error_summary(tr.errors, CONTROL_PERIOD) for seed, tr in zip(seeds, tracks)}
