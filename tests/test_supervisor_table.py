@@ -259,3 +259,16 @@ def test_the_command_of_each_state():
         assert command.source is source
         assert (command.values.tolist() if command.values is not None else None) == values
         assert command.hover == (state is State.HOLD)
+
+
+def test_non_finite_odometry_is_a_fault_even_from_a_link_that_checks_nothing():
+    """A link without plausibility checks (the in-process simulated one) may hand over a NaN velocity:
+    the supervisor holds on it with a reason, instead of staying ENGAGED on a hover nobody explains."""
+    sup = in_state(State.ENGAGED)
+    bad = OdometrySample(Odometry(math.nan, 0.0, yaw=0.0, position=(0.0, 0.0, 1.2)), 10.05)
+    seen = sup.observe(10.1, Frame(picture(), 10.09, 1), bad)
+    assert not seen.run_policy
+    d = sup.step(10.1, seen.inputs())
+    assert d.state is State.HOLD and d.faults == (Fault.ODOMETRY_IMPLAUSIBLE,) and "not finite" in d.reason
+    seen = sup.observe(10.2, Frame(picture(), 10.19, 2), sample(10.2))
+    assert seen.run_policy  # a finite sample is flown on again

@@ -370,6 +370,8 @@ class Supervisor:
         whether it forgets its earlier flight first (the first flying tick after PASSIVE or LANDING)."""
         odo = sample.odometry if sample else None
         implausible = sample.implausible if sample else None
+        if implausible is None and odo is not None and not odo.is_finite:  # a link that checks nothing
+            implausible = "odometry is not finite"
         verdict = judge_frame(frame.image, self.black_level, fault=frame.fault) if frame else None
         position = odo.position if odo and implausible is None else None
         outside = bool(position is not None and np.all(np.isfinite(position))
