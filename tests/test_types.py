@@ -26,6 +26,7 @@ def test_round_trips_and_hover():
     assert Pose.from_array(p.as_array()) == p
     assert p.distance == pytest.approx(math.hypot(1.0, 0.5))
     assert HOVER.is_hover and not Control(0.1, 0, 0, 0).is_hover
-    assert not Control(float("nan"), 0, 0, 0).is_finite
+    with pytest.raises(ValueError, match="ax_mps2 must be finite"):
+        Control(float("nan"), 0, 0, 0)  # refused when built (it was only marked not finite)
     with pytest.raises(ValueError):
         Control.from_array([1, 2, 3])

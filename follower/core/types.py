@@ -10,6 +10,10 @@ The array forms are the canonical ones (the dataset, the models and the controll
 - velocity  shape (..., 2) = (vx, vy): the drone's horizontal velocity in its yaw frame.
 - control   shape (..., 4) = (ax, ay, vz, wz): horizontal accelerations (m/s^2), climb rate
             (m/s), yaw rate (rad/s, positive counter-clockwise, seen from above).
+
+The typed forms carry their units in their field names where a mistake would fly: a vehicle link's
+send() takes a `Control(ax_mps2, ay_mps2, vz_mps, wz_radps)`, which refuses a NaN, an infinity or a
+value in other units when it is built.
 """
 
 from __future__ import annotations
@@ -106,22 +110,67 @@ class Odometry:
         return _finite((self.vx, self.vy))
 
 
+# Control's fields: (name, unit as written in messages). The array form's order is CONTROL_FIELDS.
+CONTROL_UNITS = (("ax_mps2", "m/s^2"), ("ay_mps2", "m/s^2"), ("vz_mps", "m/s"), ("wz_radps", "rad/s"))
+_FLOAT_MAX = 1.7976931348623157e308
+
+
 @dataclass(frozen=True, slots=True)
 class Control:
-    """A command in SI units (see module docstring)."""
+    """A command in SI units, its unit in each field's name (see the module docstring): what a link's
+    send() takes. Refused at construction unless every field is a finite real number (a NaN, an
+    infinity, a bool, a string or a quantity that carries units of its own raise, naming the field)."""
 
-    ax: float
-    ay: float
-    vz: float
-    wz: float
+    ax_mps2: float  # forward acceleration, m/s^2, yaw frame
+    ay_mps2: float  # leftward acceleration, m/s^2
+    vz_mps: float  # climb rate, m/s, positive up
+    wz_radps: float  # yaw rate, rad/s, positive counter-clockwise seen from above
+
+    def __post_init__(self):
+        for name, unit in CONTROL_UNITS:
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                carried = getattr(value, "units", getattr(value, "unit", None))
+                what = f"a quantity in {carried}" if carried is not None else type(value).__name__
+                raise TypeError(f"Control.{name} must be a plain number in {unit}, not {what} ({value!r})")
+            number = float(value) if abs(value) <= _FLOAT_MAX else math.inf  # an int too large for a float
+            if not math.isfinite(number):
+                raise ValueError(f"Control.{name} must be finite (in {unit}), not {value!r}")
+            object.__setattr__(self, name, number)
 
     def as_array(self) -> np.ndarray:
-        return np.array([self.ax, self.ay, self.vz, self.wz], dtype=np.float64)
+        return np.array([self.ax_mps2, self.ay_mps2, self.vz_mps, self.wz_radps], dtype=np.float64)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """np.asarray(control): the array form, for code that still takes one."""
+        return self.as_array() if dtype is None else self.as_array().astype(dtype)
 
     @classmethod
     def from_array(cls, a) -> "Control":
-        ax, ay, vz, wz = (float(v) for v in np.asarray(a, dtype=np.float64).reshape(4))
-        return cls(ax, ay, vz, wz)
+        """From the array form (ax, ay, vz, wz) in m/s^2, m/s^2, m/s, rad/s; ValueError for another
+        shape or a value that is not finite."""
+        values = np.asarray(a, dtype=np.float64)
+        if values.shape != (4,):
+            raise ValueError(f"a control is (ax, ay, vz, wz) in m/s^2, m/s^2, m/s, rad/s: 4 numbers, "
+                             f"not an array of shape {values.shape}")
+        return cls(*(float(v) for v in values))
+
+    def as_dict(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name, _ in CONTROL_UNITS}
+
+    @classmethod
+    def from_dict(cls, fields: dict) -> "Control":
+        """From {"ax_mps2": ..., "ay_mps2": ..., "vz_mps": ..., "wz_radps": ...}. A key in other units
+        (wz_dps, vz_cmps, ...) or without any (ax) is refused, naming the field it should have been."""
+        names = [name for name, _ in CONTROL_UNITS]
+        quantity = {name.split("_")[0]: name for name in names}  # "wz" -> "wz_radps"
+        wrong = [f"{key!r} (convert it to {quantity[str(key).split('_')[0]]})" if str(key).split("_")[0] in quantity
+                 else repr(key) for key in fields if key not in names]
+        missing = [name for name in names if name not in fields]
+        if wrong or missing:
+            raise ValueError("a control's fields are " + ", ".join(names) + (
+                f"; not {', '.join(wrong)}" if wrong else "") + (f"; missing {', '.join(missing)}" if missing else ""))
+        return cls(**{name: fields[name] for name in names})
 
     @classmethod
     def hover(cls) -> "Control":
@@ -129,12 +178,8 @@ class Control:
         return cls(0.0, 0.0, 0.0, 0.0)
 
     @property
-    def is_finite(self) -> bool:
-        return _finite((self.ax, self.ay, self.vz, self.wz))
-
-    @property
     def is_hover(self) -> bool:
-        return self.ax == 0.0 and self.ay == 0.0 and self.vz == 0.0 and self.wz == 0.0
+        return self.ax_mps2 == 0.0 and self.ay_mps2 == 0.0 and self.vz_mps == 0.0 and self.wz_radps == 0.0
 
 
 HOVER = Control.hover()
