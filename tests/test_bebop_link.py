@@ -16,6 +16,7 @@ import pytest
 from follower.config import BebopLink as BebopConfig
 from follower.config import ConfigError, parse_config
 from follower.core.io import Battery, Connection, Link
+from follower.core.types import Control
 from follower.links.bebop.codec import ArNetwork, CommandReceived, Frame, FrameType
 from follower.links.bebop.discovery import HandshakeError, HandshakeRequest, HandshakeResponse, handshake, parse_request
 from follower.links.bebop.actions import FlightAction
@@ -102,15 +103,15 @@ def landed_sim(sim):
 def test_pcmd_percent_follows_the_xml_signs_and_the_drones_limits():
     tilt, rotation, vertical = math.radians(15.0), math.radians(100.0), 1.0
     full = G * math.tan(tilt)
-    assert pcmd_percent((full, 0, 0, 0), tilt, rotation, vertical) == (0, 100, 0, 0)  # forward: pitch > 0
-    assert pcmd_percent((0, full / 2, 0, 0), tilt, rotation, vertical)[0] < -45  # left: roll < 0 (right > 0)
-    assert pcmd_percent((0, 0, 0, rotation / 2), tilt, rotation, vertical) == (0, 0, -50, 0)  # ccw: yaw < 0
-    assert pcmd_percent((0, 0, -0.25, 0), tilt, rotation, vertical) == (0, 0, 0, -25)  # down: gaz < 0
-    assert pcmd_percent((100, -100, 9, -9), tilt, rotation, vertical) == (100, 100, 100, 100)  # clipped
+    assert pcmd_percent(Control(full, 0, 0, 0), tilt, rotation, vertical) == (0, 100, 0, 0)  # forward: pitch > 0
+    assert pcmd_percent(Control(0, full / 2, 0, 0), tilt, rotation, vertical)[0] < -45  # left: roll < 0 (right > 0)
+    assert pcmd_percent(Control(0, 0, 0, rotation / 2), tilt, rotation, vertical) == (0, 0, -50, 0)  # ccw: yaw < 0
+    assert pcmd_percent(Control(0, 0, -0.25, 0), tilt, rotation, vertical) == (0, 0, 0, -25)  # down: gaz < 0
+    assert pcmd_percent(Control(100, -100, 9, -9), tilt, rotation, vertical) == (100, 100, 100, 100)  # clipped
     # The exact atan form: half the tilt, not half the acceleration.
-    assert pcmd_percent((G * math.tan(tilt / 2), 0, 0, 0), tilt, rotation, vertical)[1] == 50
+    assert pcmd_percent(Control(G * math.tan(tilt / 2), 0, 0, 0), tilt, rotation, vertical)[1] == 50
     # The authors' linear map (a / 2.83, wz / 1.75) agrees for small commands at their limits.
-    assert abs(pcmd_percent((0.5, 0, 0, 0), math.atan(2.83 / G), 1.75, 1.0)[1] - 100 * 0.5 / 2.83) <= 1
+    assert abs(pcmd_percent(Control(0.5, 0, 0, 0), math.atan(2.83 / G), 1.75, 1.0)[1] - 100 * 0.5 / 2.83) <= 1
 
 
 def test_sdp_describes_the_h264_rtp_stream():

@@ -16,6 +16,7 @@ from pymavlink.quaternion import Quaternion
 
 from follower.config import MavlinkLink as MavlinkConfig
 from follower.config import SupervisorSection
+from follower.core.types import Control
 from follower.links.mavlink import frames
 from follower.links.mavlink.autopilots import PX4, ArduPilotCopter, Sequence, VehicleState
 from follower.links.mavlink.codec import Codec, mavlink
@@ -53,18 +54,18 @@ def attitude_of(message) -> tuple[float, float, float]:
 
 def test_ardupilot_forward_and_left_tilt_signs():
     ap = ArduPilotCopter(config())
-    m = ap.setpoint([G * math.tan(0.1), 0.0, 0.0, 0.0], flying(), 10.0)
+    m = ap.setpoint(Control(G * math.tan(0.1), 0.0, 0.0, 0.0), flying(), 10.0)
     assert m.get_type() == "SET_ATTITUDE_TARGET" and m.type_mask == 7
     assert (m.target_system, m.target_component) == (1, 1)
     assert attitude_of(m) == pytest.approx((0.0, -0.1, 0.3))  # nose down, heading held
     assert m.thrust == pytest.approx(0.5)
-    m = ap.setpoint([0.0, G * math.tan(0.05), 0.0, 0.0], flying(), 10.1)
+    m = ap.setpoint(Control(0.0, G * math.tan(0.05), 0.0, 0.0), flying(), 10.1)
     assert attitude_of(m)[:2] == pytest.approx((-0.05, 0.0))  # left in ours: negative FRD roll
 
 
 def test_ardupilot_tilt_is_limited():
     ap = ArduPilotCopter(config(max_tilt_deg=10.0))
-    roll, pitch, _ = attitude_of(ap.setpoint([50.0, -50.0, 0.0, 0.0], flying(), 1.0))
+    roll, pitch, _ = attitude_of(ap.setpoint(Control(50.0, -50.0, 0.0, 0.0), flying(), 1.0))
     assert (roll, pitch) == pytest.approx((math.radians(10.0), -math.radians(10.0)))
 
 
@@ -73,17 +74,17 @@ def test_ardupilot_tilt_is_limited():
 )
 def test_ardupilot_thrust_is_a_climb_rate(vz, thrust):
     ap = ArduPilotCopter(config())
-    assert ap.setpoint([0.0, 0.0, vz, 0.0], flying(), 1.0).thrust == pytest.approx(thrust)
+    assert ap.setpoint(Control(0.0, 0.0, vz, 0.0), flying(), 1.0).thrust == pytest.approx(thrust)
 
 
 def test_ardupilot_yaw_reference_integrates_the_rate_and_stays_near_the_measured_yaw():
     ap = ArduPilotCopter(config(yaw_lead_deg=30.0))
     vehicle = flying(yaw=0.3)
-    yaws = [attitude_of(ap.setpoint([0.0, 0.0, 0.0, 0.5], vehicle, 1.0 + 0.1 * k))[2] for k in range(6)]
+    yaws = [attitude_of(ap.setpoint(Control(0.0, 0.0, 0.0, 0.5), vehicle, 1.0 + 0.1 * k))[2] for k in range(6)]
     # Counter-clockwise (ours) is a decreasing NED yaw: 0.05 rad per 0.1 s from the measured 0.3.
     assert yaws == pytest.approx([0.3, 0.25, 0.2, 0.15, 0.1, 0.05])
     for k in range(6, 40):  # the vehicle does not turn: the reference stops 30 degrees ahead of it
-        yaw = attitude_of(ap.setpoint([0.0, 0.0, 0.0, 0.5], vehicle, 1.0 + 0.1 * k))[2]
+        yaw = attitude_of(ap.setpoint(Control(0.0, 0.0, 0.0, 0.5), vehicle, 1.0 + 0.1 * k))[2]
     assert yaw == pytest.approx(0.3 - math.radians(30.0))
     hover = ap.hover(vehicle, 5.0)
     assert attitude_of(hover) == pytest.approx((0.0, 0.0, 0.3 - math.radians(30.0)))  # level, yaw held
@@ -94,17 +95,17 @@ def test_ardupilot_yaw_reference_integrates_the_rate_and_stays_near_the_measured
 
 def test_ardupilot_needs_attitude_to_build_a_setpoint():
     ap = ArduPilotCopter(config())
-    assert ap.setpoint([1.0, 0.0, 0.0, 0.0], flying(yaw=None), 1.0) is None
+    assert ap.setpoint(Control(1.0, 0.0, 0.0, 0.0), flying(yaw=None), 1.0) is None
     assert ap.missing(flying(yaw=None))
 
 
 def test_ardupilot_climb_rates_are_the_vehicles_own_speeds():
     ap = ArduPilotCopter(config())
     # Thrust is a climb rate against WPNAV_SPEED_UP / _DN as the vehicle reports them (cm/s), not a config's.
-    assert ap.setpoint([0.0, 0.0, 1.0, 0.0], flying(params={"WPNAV_SPEED_UP": 100.0, "WPNAV_SPEED_DN": 50.0}),
+    assert ap.setpoint(Control(0.0, 0.0, 1.0, 0.0), flying(params={"WPNAV_SPEED_UP": 100.0, "WPNAV_SPEED_DN": 50.0}),
                        1.0).thrust == pytest.approx(1.0)
     unread = flying(params={})
-    assert ap.setpoint([0.0, 0.0, 1.0, 0.0], unread, 1.0) is None
+    assert ap.setpoint(Control(0.0, 0.0, 1.0, 0.0), unread, 1.0) is None
     assert "WPNAV_SPEED_UP" in ap.missing(unread)
 
 
@@ -161,7 +162,7 @@ def test_px4_setpoint_is_the_acceleration_as_feed_forward_beside_a_velocity_refe
     px4 = PX4(config(autopilot="px4", velocity_lead_mps=0.5))
     # Facing north (NED yaw 0), flying north at 1 m/s; forward 1 m/s^2, climb 0.5 m/s, turn left 0.4 rad/s.
     vehicle = flying(yaw=0.0, velocity=np.array([1.0, 0.0, 0.0]))
-    m = px4.setpoint([1.0, 0.0, 0.5, 0.4], vehicle, 1.0)
+    m = px4.setpoint(Control(1.0, 0.0, 0.5, 0.4), vehicle, 1.0)
     assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
     assert m.type_mask == 0x0507 and m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
     assert (m.vx, m.vy, m.vz) == pytest.approx((1.0, 0.0, -0.5))  # the reference starts at the measured velocity
@@ -169,19 +170,19 @@ def test_px4_setpoint_is_the_acceleration_as_feed_forward_beside_a_velocity_refe
     assert m.yaw_rate == pytest.approx(-0.4)
     # The reference integrates the command (0.1 s at 1 m/s^2), whatever the vehicle made of it so far, and the
     # velocity sent leads the measured one by REFERENCE_GAIN times the reference's lead...
-    assert px4.setpoint([1.0, 0.0, 0.5, 0.4], vehicle, 1.1).vx == pytest.approx(1.0 + PX4.REFERENCE_GAIN * 0.1)
+    assert px4.setpoint(Control(1.0, 0.0, 0.5, 0.4), vehicle, 1.1).vx == pytest.approx(1.0 + PX4.REFERENCE_GAIN * 0.1)
     # ...which never exceeds velocity_lead_mps.
     for k in range(2, 20):
-        m = px4.setpoint([1.0, 0.0, 0.0, 0.0], vehicle, 1.0 + 0.1 * k)
+        m = px4.setpoint(Control(1.0, 0.0, 0.0, 0.0), vehicle, 1.0 + 0.1 * k)
     assert m.vx == pytest.approx(1.0 + PX4.REFERENCE_GAIN * 0.5)
     # Facing east, standing still, accelerating left (north): after a pause the reference starts afresh.
-    m = px4.setpoint([0.0, 2.0, 0.0, 0.0], flying(yaw=math.pi / 2, velocity=np.zeros(3)), 5.0)
+    m = px4.setpoint(Control(0.0, 2.0, 0.0, 0.0), flying(yaw=math.pi / 2, velocity=np.zeros(3)), 5.0)
     assert (m.vx, m.vy, m.afx, m.afy) == pytest.approx((0.0, 0.0, 2.0, 0.0), abs=1e-12)
 
 
 def test_px4_hovers_without_odometry():
     px4 = PX4(config(autopilot="px4"))
-    m = px4.setpoint([1.0, 1.0, 1.0, 1.0], flying(velocity=None), 1.0)
+    m = px4.setpoint(Control(1.0, 1.0, 1.0, 1.0), flying(velocity=None), 1.0)
     assert (m.vx, m.vy, m.vz, m.yaw_rate) == (0.0, 0.0, 0.0, 0.0)
     assert px4.blind_hovers == 1
 
@@ -1038,7 +1039,7 @@ class PX4Bench:
 
     def achieved(self, u, setpoint=None, seconds: float = 2.0) -> np.ndarray:
         """The yaw-frame acceleration (ax, ay) achieved on average over `seconds` of holding command u."""
-        build = setpoint or (lambda: self.px4.setpoint(u, self.state, self.t))
+        build = setpoint or (lambda: self.px4.setpoint(Control.from_array(u), self.state, self.t))
         before = self.world.truth()
         self.run(seconds, build)
         after = self.world.truth()

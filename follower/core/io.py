@@ -3,7 +3,8 @@
 Implementations: follower.video (RTSP, SDP/RTP), follower.links (MAVLink, ARSDK3) and the simulated
 world (follower.sim.devices). They depend on this module only; the daemon wires them together.
 
-A source or a link is an object with an `async run()` task (receive, heartbeats, reconnect with
+The vehicle links derive from follower.links.base.LinkBase (one clock, one dead-man, one check of
+operator actions, one set of counters). A source or a link is an object with an `async run()` task (receive, heartbeats, reconnect with
 backoff; it returns when `close()` is called or is cancelled), and synchronous accessors the tick
 calls: `latest()` and `health(now)` never block and never do I/O, they read what `run()` stored.
 Times are on the daemon's clock (its `now()`), in seconds.
@@ -17,7 +18,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from follower.core.types import Odometry
+from follower.core.types import Control, Odometry
 
 
 class Connection(StrEnum):
@@ -160,9 +161,11 @@ class Link(Protocol):
 
     def health(self, now: float) -> LinkHealth: ...
 
-    def send(self, command: np.ndarray, now: float) -> None:
-        """Send a fenced (ax, ay, vz, wz) SI command in the yaw frame; the adapter converts to vehicle units.
-        An adapter may return what it sent, in the vehicle's units, as a dict (the flight log records it)."""
+    def send(self, control: Control, now: float) -> None:
+        """Send a fenced command (SI units, yaw frame); the adapter converts to vehicle units. The real
+        adapters (follower.links.base) also take its array form (ax, ay, vz, wz), as the tick still hands
+        it, and convert it once. An adapter may return what it sent, in the vehicle's units, as a dict
+        (the flight log records it)."""
 
     def hover(self, now: float) -> None:
         """Send the vehicle's own hover (level, hold altitude, no yaw rate); may return it as send() does."""

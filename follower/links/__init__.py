@@ -1,5 +1,8 @@
 """Vehicle links: MAVLink (ArduPilot, PX4) and ARSDK3 (Bebop 2), each implementing follower.core.io.Link.
 
+Each derives from follower.links.base.LinkBase: one clock, one dead-man, one check of the operator's
+vehicle actions, one set of counters, and send() taking a typed follower.core.types.Control.
+
 `open_link(section, clock)` builds the adapter a config's [link] section names. The in-process
 simulated link (kind "sim") is part of the simulated world (follower.sim.devices) and is built with its
 camera by follower.sim.devices.simulated_world, not here.

@@ -14,13 +14,14 @@ left and wz counter-clockwise, hence
 
 hover() is PCMD flag 0 with zeros. PCMDs go out only while the drone reports hovering or flying:
 taking off, landing or landed, send() and hover() send nothing (counted as pcmd_suppressed), and
-land() sends Landing once and no PCMD after it. The dead-man is a thread, not a task, so that a
-blocked event loop cannot stop it: once a movement PCMD (flag 1) has been followed by silence for
-deadman_ms (wall time), it sends hover PCMDs every 50 ms (libARController's PCMD period) until
+land() sends Landing once and no PCMD after it. The dead-man is follower.links.base's, a thread, not a
+task, so that a blocked event loop cannot stop it: once a movement PCMD (flag 1) has been followed by
+silence for deadman_ms, it sends hover PCMDs every 50 ms (libARController's PCMD period) until
 commands resume, while the drone hovers or flies. After a hover the daemon meant to stop (HOLD
 released to PASSIVE) and the drone holds its position on its own, so it stays silent. A lock
 serialises every use of the codec and the socket between the loop and that thread; the thread also
-resends unacknowledged commands, pings the drone and times out take-offs and landings.
+resends unacknowledged commands, pings the drone and times out take-offs and landings. Every timer,
+the protocol's and the dead-man's, runs on the one clock the link is given.
 
 TakeOff and Landing are acknowledged whether or not the drone flies them, so each is followed
 (follower.links.bebop.actions) until FlyingStateChanged confirms it, or reported failed when the drone
@@ -54,14 +55,13 @@ import logging
 import math
 import os
 import socket
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
-from follower.core.io import VEHICLE_ACTIONS, Battery, Connection, LinkHealth, OdometrySample, VehicleMessage
-from follower.core.types import Odometry, wrap_angle, world_to_yaw, yaw_to_world
+from follower.core.io import Battery, Connection, LinkHealth, OdometrySample, VehicleMessage
+from follower.core.types import Control, Odometry, wrap_angle, world_to_yaw, yaw_to_world
+from follower.links.base import LinkBase
 from follower.links.bebop.actions import FlightAction
 from follower.links.bebop.codec import (
     Acknowledged,
@@ -93,10 +93,10 @@ MESSAGES_KEPT = 10
 UNKNOWN_IDS_KEPT = 32  # distinct unknown commands counted by their ids; more are counted as "other"
 
 
-def pcmd_percent(command, max_tilt: float, max_rotation: float, max_vertical: float) -> tuple[int, int, int, int]:
-    """(roll, pitch, yaw, gaz) in [-100, 100] for an (ax, ay, vz, wz) SI command in the yaw frame,
-    given the drone's max tilt (rad), max rotation speed (rad/s) and max vertical speed (m/s)."""
-    ax, ay, vz, wz = (float(v) for v in command)
+def pcmd_percent(control: Control, max_tilt: float, max_rotation: float, max_vertical: float) -> tuple[int, int, int, int]:
+    """(roll, pitch, yaw, gaz) in [-100, 100] for a command in the yaw frame, given the drone's max
+    tilt (rad), max rotation speed (rad/s) and max vertical speed (m/s)."""
+    ax, ay, vz, wz = control.ax_mps2, control.ay_mps2, control.vz_mps, control.wz_radps
     raw = (-math.atan(ay / G) / max_tilt, math.atan(ax / G) / max_tilt, -wz / max_rotation, vz / max_vertical)
     return tuple(int(round(max(-100.0, min(100.0, 100.0 * r)))) for r in raw)
 
@@ -129,30 +129,33 @@ def parse_pose(data: bytes) -> tuple[tuple[float, float, float], float]:
     return (x, y, z), yaw
 
 
-class BebopLink:
+_NO_ARMING = "the Bebop has no separate arming: its motors start with take-off and stop on landing"
+
+
+class BebopLink(LinkBase):
     """See the module docstring. `config` has the fields of follower.config.BebopLink; `clock.now()`
-    is the daemon's clock (odometry and health times); protocol timers use the monotonic wall clock."""
+    is the daemon's clock, which times everything (odometry, health, the protocol and the dead-man)."""
+
+    NAME = "bebop"
+    COUNTERS = ("handshakes", "pcmd", "pcmd_suppressed", "unscaled_commands", "bad_values", "foreign_datagrams",
+                "pose_feed_malformed", "pose_feed_foreign", "alerts")
+    WATCH_PERIOD = PUMP_PERIOD
+    HOVER_PERIOD = PCMD_PERIOD
+    DEADMAN_HOVERS = "deadman_pcmd"
+    UNSUPPORTED = {"arm": _NO_ARMING, "disarm": _NO_ARMING}
+    NOTHING_TO_DO = {"guided": "the Bebop has no mode to enter: it obeys piloting commands whenever it hovers or flies"}
 
     def __init__(self, config, clock):
-        self.config = config
-        self.clock = clock
-        self._wall = time.monotonic
-        self._lock = threading.Lock()  # the codec and the socket: loop and dead-man thread
-        self._stop = threading.Event()
+        super().__init__(config, clock)  # its lock guards the codec and the socket: loop and dead-man thread
         self._net: ArNetwork | None = None
         self._sock: socket.socket | None = None
         self._drone: tuple[str, int] | None = None
         self._drone_ip = config.host
         self._reason = "not started"
         self._last_receive: float | None = None
-        self._last_command_wall: float | None = None
-        self._last_deadman = 0.0
-        self._last_ping = 0.0
+        self._last_ping = -math.inf
         self._pcmd_seq = 0
         self._moving = False  # the daemon's last PCMD moved the drone (flag 1): the dead-man may hover it
-        self._counts = {"handshakes": 0, "pcmd": 0, "deadman_pcmd": 0, "pcmd_suppressed": 0, "unscaled_commands": 0,
-                        "bad_values": 0, "foreign_datagrams": 0, "pose_feed_malformed": 0, "pose_feed_foreign": 0,
-                        "alerts": 0}
         self._unknown: dict[str, int] = {}  # unknown commands by "project.class.command"
         self._action: FlightAction | None = None  # the last take-off or landing, as the drone confirms it
         self._failures: list[str] = []
@@ -179,12 +182,11 @@ class BebopLink:
     # -- the Link contract -----------------------------------------------------------------------
 
     async def run(self) -> None:
-        pump = threading.Thread(target=self._pump, name="bebop-deadman", daemon=True)
-        pump.start()
+        self._start_watching()
         tasks = [asyncio.ensure_future(self._serve_pose_feed())] if self.config.pose_feed else []
         backoff = BACKOFF_FIRST
         try:
-            while not self._stop.is_set():
+            while not self._closing.is_set():
                 sock = None
                 try:
                     sock = self._open_socket()
@@ -203,7 +205,7 @@ class BebopLink:
                     backoff = min(2.0 * backoff, BACKOFF_MAX)
                     continue
                 backoff = BACKOFF_FIRST
-                self._counts["handshakes"] += 1
+                self.counts.add("handshakes")
                 try:
                     await self._session(sock, response.c2d_port)
                 finally:
@@ -211,11 +213,11 @@ class BebopLink:
                         self._net = self._sock = None
                     sock.close()
         finally:
-            self._stop.set()
+            self._closing.set()
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-            pump.join(timeout=1.0)
+            self._stop_watching()
 
     def latest(self) -> OdometrySample | None:
         return self._latest
@@ -236,16 +238,15 @@ class BebopLink:
         return LinkHealth(Connection.CONNECTED, self._last_receive, not reason, reason, state, armed, airborne, detail,
                           **said)
 
-    def send(self, command, now: float) -> None:
+    def _send(self, control: Control | None, now: float) -> None:
         if not self._pcmd_acts():
             return
-        u = np.asarray(command, dtype=np.float64).reshape(4)
         limits = (self.max_tilt, self.max_rotation_speed, self.max_vertical_speed)
-        if None in limits or not np.all(np.isfinite(u)):
-            self._counts["unscaled_commands"] += 1
+        if None in limits or control is None:
+            self.counts.add("unscaled_commands")
             self._pcmd(0, 0, 0, 0, 0)  # a command we cannot express safely becomes a hover
             return
-        self._pcmd(1, *pcmd_percent(u, *limits))
+        self._pcmd(1, *pcmd_percent(control, *limits))
 
     def hover(self, now: float) -> None:
         if self._pcmd_acts():
@@ -260,13 +261,7 @@ class BebopLink:
                 return
         self._start("land", "ardrone3.Piloting.Landing")
 
-    def vehicle(self, action: str, now: float) -> tuple[bool, str]:
-        if action not in VEHICLE_ACTIONS:
-            return False, f"unknown action {action!r}: one of {', '.join(VEHICLE_ACTIONS)}"
-        if action in ("arm", "disarm"):
-            return False, "the Bebop has no separate arming: its motors start with take-off and stop on landing"
-        if action == "guided":
-            return True, "the Bebop has no mode to enter: it obeys piloting commands whenever it hovers or flies"
+    def _act(self, action: str, now: float) -> tuple[bool, str]:
         if self._net is None:
             return False, f"not connected to the Bebop ({self._reason})"
         if action == "emergency":
@@ -283,9 +278,6 @@ class BebopLink:
         return True, (f"takeoff started: TakeOff sent; the Bebop must report taking off within {timeout:g} s "
                       "(status: link.action)")
 
-    def close(self) -> None:
-        self._stop.set()
-
     # -- sending (loop or dead-man thread) ---------------------------------------------------------
 
     def _pcmd_acts(self) -> bool:
@@ -293,29 +285,34 @@ class BebopLink:
         taking off, none (nothing to hover, and positive gaz would cancel a landing)."""
         if self.flying_state in ACCEPTING_STATES:
             return True
-        self._counts["pcmd_suppressed"] += 1
+        self.counts.add("pcmd_suppressed")
         self._moving = False
         return False
 
-    def _pcmd(self, flag: int, roll: int, pitch: int, yaw: int, gaz: int, *, deadman: bool = False) -> None:
-        wall = self._wall()
+    def _pcmd(self, flag: int, roll: int, pitch: int, yaw: int, gaz: int, *, deadman: bool = False,
+              now: float | None = None) -> bool:
+        """Send one PCMD (at `now`, by default the clock's); whether it went out (not without a session).
+        The dead-man's own (`deadman`) neither count as the daemon's commands nor move the drone."""
+        now = self.clock.now() if now is None else now
         with self._lock:
             if not deadman:
-                self._last_command_wall = wall
+                self.deadman.commanded(now)
                 self._moving = flag == 1
             if self._net is None:
-                return
-            stamp = (self._pcmd_seq << 24) | (int(wall * 1000.0) & 0xFFFFFF)
+                return False
+            stamp = (self._pcmd_seq << 24) | (int(now * 1000.0) & 0xFFFFFF)
             self._pcmd_seq = (self._pcmd_seq + 1) & 0xFF
-            self._net.send("ardrone3.Piloting.PCMD", wall, flag=flag, roll=roll, pitch=pitch, yaw=yaw, gaz=gaz,
+            self._net.send("ardrone3.Piloting.PCMD", now, flag=flag, roll=roll, pitch=pitch, yaw=yaw, gaz=gaz,
                            timestampAndSeqNum=stamp)
-            self._counts["deadman_pcmd" if deadman else "pcmd"] += 1
+            if not deadman:
+                self.counts.add("pcmd")
             self._flush()
+            return True
 
     def _command(self, name: str, **args) -> None:
         with self._lock:
             if self._net is not None:
-                self._net.send(name, self._wall(), **args)
+                self._net.send(name, self.clock.now(), **args)
                 self._flush()
 
     def _start(self, action: str, command: str) -> None:
@@ -323,7 +320,8 @@ class BebopLink:
         with self._lock:
             if self._action is not None:
                 self._action.cancel(f"{action} requested")
-            self._action = FlightAction(action, self.flying_state, self._wall(), self.config.action_timeout_ms / 1000.0)
+            self._action = FlightAction(action, self.flying_state, self.clock.now(),
+                                        self.config.action_timeout_ms / 1000.0)
             log.info("%s", self._action.message)
         self._command(command)
 
@@ -336,40 +334,37 @@ class BebopLink:
                 self._net.counters["send_errors"] += 1
                 self._net.last_problem = f"send: {exc}"
 
-    def _pump(self) -> None:
-        """The dead-man thread: hover PCMDs when movement commands stop, retries, pings, action timeouts.
-        It hovers the drone only after a movement (flag 1), and only while it hovers or flies: after a
-        hover, a landing or on the ground the daemon meant to stop (HOLD released to PASSIVE, LANDING)."""
-        deadman = self.config.deadman_ms / 1000.0
-        while not self._stop.wait(PUMP_PERIOD):
-            try:
-                wall = self._wall()
-                last = self._last_command_wall
-                if (self._moving and self.flying_state in ACCEPTING_STATES and last is not None
-                        and wall - last > deadman and wall - self._last_deadman >= PCMD_PERIOD):
-                    self._last_deadman = wall
-                    self._pcmd(0, 0, 0, 0, 0, deadman=True)
-                with self._lock:
-                    action = self._action
-                    if action is not None:
-                        before = action.message
-                        action.poll(wall)
-                        if action.message != before:
-                            log.warning("%s", action.message)
-                    if self._net is None:
-                        continue
-                    for event in self._net.handle_timer(wall):
-                        if isinstance(event, SendFailed):
-                            failure = f"{event.name} not acknowledged after {event.tries} tries"
-                            self._failures = [*self._failures[-4:], failure]
-                            if action is not None and event.name.endswith(("TakeOff", "Landing")):
-                                action.on_send_failed(event.tries)
-                    if wall - self._last_ping >= PING_PERIOD:
-                        self._last_ping = wall
-                        self._net.ping(wall)
-                    self._flush()
-            except Exception:  # the safety thread must outlive any bug: log it and keep going
-                log.exception("bebop dead-man thread")
+    # -- the dead-man and the protocol's timers (follower.links.base runs them in its thread) ----------
+
+    def _deadman_may_hover(self, now: float) -> bool:
+        """Only after a movement (flag 1), and only while the drone hovers or flies: after a hover, a
+        landing or on the ground the daemon meant to stop (HOLD released to PASSIVE, LANDING)."""
+        return self._moving and self.flying_state in ACCEPTING_STATES
+
+    def _deadman_hover(self, now: float) -> bool:
+        return self._pcmd(0, 0, 0, 0, 0, deadman=True, now=now)
+
+    def _on_watch(self, now: float) -> None:
+        """Retries, pings and the take-off's or landing's timeout."""
+        with self._lock:
+            action = self._action
+            if action is not None:
+                before = action.message
+                action.poll(now)
+                if action.message != before:
+                    log.warning("%s", action.message)
+            if self._net is None:
+                return
+            for event in self._net.handle_timer(now):
+                if isinstance(event, SendFailed):
+                    failure = f"{event.name} not acknowledged after {event.tries} tries"
+                    self._failures = [*self._failures[-4:], failure]
+                    if action is not None and event.name.endswith(("TakeOff", "Landing")):
+                        action.on_send_failed(event.tries)
+            if now - self._last_ping >= PING_PERIOD:
+                self._last_ping = now
+                self._net.ping(now)
+            self._flush()
 
     # -- receiving -------------------------------------------------------------------------------
 
@@ -401,13 +396,13 @@ class BebopLink:
             self._command(name, **args)
         self._write_sdp()
         silent_limit = RECONNECT_AFTER_TIMEOUTS * self.config.link_timeout_ms / 1000.0
-        heard = self._wall()
-        while not self._stop.is_set():
+        heard = self.clock.now()
+        while not self._closing.is_set():
             try:
                 async with asyncio.timeout(RECEIVE_POLL):
                     data, source = await loop.sock_recvfrom(sock, 65535)
             except TimeoutError:
-                if self._wall() - heard > silent_limit:
+                if self.clock.now() - heard > silent_limit:
                     self._reason = f"no data from the Bebop for {silent_limit:g} s: handshaking again"
                     return
                 continue
@@ -415,9 +410,9 @@ class BebopLink:
                 self._reason = f"receive failed ({exc}): handshaking again"
                 return
             if source != self._drone:  # the drone's address and the port it named in the handshake only
-                self._counts["foreign_datagrams"] += 1
+                self.counts.add("foreign_datagrams")
                 continue
-            heard = self._wall()
+            heard = self.clock.now()
             t = self.clock.now()
             with self._lock:
                 events = self._net.feed(data, heard)
@@ -467,14 +462,14 @@ class BebopLink:
             if a["battery_percent"] <= 100:
                 self._battery = Battery(remaining_pct=float(a["battery_percent"]))
             else:
-                self._counts["bad_values"] += 1
+                self.counts.add("bad_values")
         elif name == "AlertStateChanged":
             self._on_alert(command.label("state"), t)
         elif name == "VideoEnableChanged":
             self._video = command.label("enabled")
 
     def _on_alert(self, alert: str, t: float) -> None:
-        self._counts["alerts"] += 1
+        self.counts.add("alerts")
         before, self._alert = self._alert, alert
         if alert == "none":
             if before != "none":
@@ -493,7 +488,7 @@ class BebopLink:
     def _finite(self, value: float) -> bool:
         if math.isfinite(value):
             return True
-        self._counts["bad_values"] += 1
+        self.counts.add("bad_values")
         return False
 
     def _limit(self, value: float, low: float, high: float, to_si) -> float | None:
@@ -501,7 +496,7 @@ class BebopLink:
         si = to_si(value) if math.isfinite(value) else math.nan
         if low <= si <= high:
             return si
-        self._counts["bad_values"] += 1
+        self.counts.add("bad_values")
         return None
 
     def _on_speed(self, north: float, east: float, down: float, t: float) -> None:
@@ -538,7 +533,7 @@ class BebopLink:
             log.error("%s", self._reason)
             return
         try:
-            while not self._stop.is_set():
+            while not self._closing.is_set():
                 try:
                     async with asyncio.timeout(RECEIVE_POLL):
                         data, sender = await loop.sock_recvfrom(sock, 4096)
@@ -548,7 +543,7 @@ class BebopLink:
                     log.debug("external pose feed: %s", exc)
                     continue
                 if sender[0] != source_ip or (source_port and sender[1] != int(source_port)):
-                    self._counts["pose_feed_foreign"] += 1
+                    self.counts.add("pose_feed_foreign")
                     continue
                 self._on_pose(data, self.clock.now())
         finally:
@@ -558,7 +553,7 @@ class BebopLink:
         try:
             position, yaw = parse_pose(data)
         except ValueError as exc:
-            self._counts["pose_feed_malformed"] += 1
+            self.counts.add("pose_feed_malformed")
             log.debug("external pose dropped: %s", exc)
             return
         if self._bebop_yaw is not None:
@@ -591,7 +586,8 @@ class BebopLink:
             "rtt_ms": None if self._rtt is None else 1000.0 * self._rtt,
             "send_failures": list(self._failures),
             "action": action,
-            **self._counts,
+            "deadman": self.deadman.engaged,
+            **self.counts.as_dict(),
             "unknown_commands": dict(self._unknown),
             "codec": dict(net.counters) if net is not None else {},
             "codec_last_problem": net.last_problem if net is not None else "",
@@ -611,6 +607,6 @@ class BebopLink:
             log.error("%s", self._reason)
 
     async def _sleep(self, seconds: float) -> None:
-        end = self._wall() + seconds
-        while not self._stop.is_set() and self._wall() < end:
-            await asyncio.sleep(min(RECEIVE_POLL, end - self._wall()))
+        end = self.clock.now() + seconds
+        while not self._closing.is_set() and self.clock.now() < end:
+            await asyncio.sleep(min(RECEIVE_POLL, end - self.clock.now()))

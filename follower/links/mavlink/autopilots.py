@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 
 from follower.core.io import Battery, VehicleMessage
-from follower.core.types import yaw_to_world
+from follower.core.types import Control, yaw_to_world
 from follower.links.mavlink import frames
 from follower.links.mavlink.codec import mavlink, mavutil
 
@@ -243,8 +243,8 @@ class Autopilot(ABC):
         """The vehicle left our mode: forget per-flight references."""
 
     @abstractmethod
-    def setpoint(self, u, vehicle: VehicleState, now: float):
-        """The setpoint message for a fenced (ax, ay, vz, wz) command, or None if it cannot be built yet."""
+    def setpoint(self, control: Control, vehicle: VehicleState, now: float):
+        """The setpoint message for a fenced command, or None if it cannot be built yet."""
 
     @abstractmethod
     def hover(self, vehicle: VehicleState, now: float):
@@ -399,10 +399,9 @@ class ArduPilotCopter(Autopilot):
             frames.quaternion_from_euler(roll, pitch, yaw), 0.0, 0.0, 0.0, self.thrust(climb, speeds),
         )  # fmt: skip
 
-    def setpoint(self, u, vehicle: VehicleState, now: float):
-        ax, ay, vz, wz = (float(v) for v in u)
-        roll, pitch = frames.tilt_from_acceleration(ax, ay, self.max_tilt)
-        return self._attitude_target(vehicle, now, roll, pitch, -wz, vz)
+    def setpoint(self, control: Control, vehicle: VehicleState, now: float):
+        roll, pitch = frames.tilt_from_acceleration(control.ax_mps2, control.ay_mps2, self.max_tilt)
+        return self._attitude_target(vehicle, now, roll, pitch, -control.wz_radps, control.vz_mps)
 
     def hover(self, vehicle: VehicleState, now: float):
         return self._attitude_target(vehicle, now, 0.0, 0.0, 0.0, 0.0)
@@ -526,12 +525,12 @@ class PX4(Autopilot):
             0.0, 0.0, 0.0, *(float(v) for v in velocity_ned), *(float(a) for a in accel_ned), 0.0, yaw_rate,
         )  # fmt: skip
 
-    def setpoint(self, u, vehicle: VehicleState, now: float):
-        ax, ay, vz, wz = (float(v) for v in u)
+    def setpoint(self, control: Control, vehicle: VehicleState, now: float):
         if vehicle.velocity is None or vehicle.yaw is None:
             self.blind_hovers += 1
             return self.hover(vehicle, now)
-        accel_en = yaw_to_world(np.array([ax, ay]), frames.yaw_ned_to_enu(vehicle.yaw))
+        vz, wz = control.vz_mps, control.wz_radps
+        accel_en = yaw_to_world(np.array([control.ax_mps2, control.ay_mps2]), frames.yaw_ned_to_enu(vehicle.yaw))
         accel_ne = frames.enu_to_ned([accel_en[0], accel_en[1], 0.0])[:2]
         measured = vehicle.velocity[:2]
         lead = self.velocity.advance(accel_ne, measured, now) - measured

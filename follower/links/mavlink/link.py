@@ -19,11 +19,13 @@ are bounded where they are built), and send() and hover() return what went out, 
 Movement setpoints are only sent while the vehicle is in our mode, armed and airborne: a pilot who
 switches mode takes the vehicle from us at once, and we never ask for our mode back on our own.
 
-The dead-man runs in its own thread: when neither send() nor hover() has produced a setpoint for
-deadman_ms while the vehicle is in our mode and armed, it streams the autopilot's hover at 20 Hz until
-setpoints resume. A thread, so that it holds even while the event loop is blocked. One lock guards the
-vehicle state, the codec and the socket writes; the HEARTBEAT stays on the loop, so a daemon that hangs
-still lets the vehicle's own GCS failsafe notice.
+The dead-man is follower.links.base's, in its own thread on the link's clock: when no setpoint (from
+send(), hover() or an operator action's steps) has gone out for deadman_ms while the vehicle is in our
+mode and armed, it streams the autopilot's hover at 20 Hz until setpoints resume. A thread, so that it
+holds even while the event loop is blocked. One lock guards the vehicle state, the codec and the socket
+writes; the HEARTBEAT stays on the loop, so a daemon that hangs still lets the vehicle's own GCS
+failsafe notice. What the run task repeats (HEARTBEAT, TIMESYNC, stream, parameter and version requests)
+goes out at most once a period each, by one rule (`Every`).
 """
 
 from __future__ import annotations
@@ -31,13 +33,14 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import threading
 import time
 
 import numpy as np
 
-from follower.core.io import VEHICLE_ACTIONS, Battery, Connection, LinkHealth, OdometrySample, VehicleMessage
+from follower.core.io import Battery, Connection, LinkHealth, OdometrySample, VehicleMessage
 from follower.core.plausibility import OdometryCheck, OdometryLimits
+from follower.core.types import HOVER, Control
+from follower.links.base import LinkBase
 from follower.links.mavlink import frames
 from follower.links.mavlink.autopilots import (
     FLAVOURS,
@@ -56,7 +59,7 @@ from follower.links.mavlink.transport import open_transport, parse_address
 log = logging.getLogger(__name__)
 
 PERIOD = 0.05  # s: the run task's step (action steps, stream requests, flushing)
-DEADMAN_PERIOD = 0.05  # s: the dead-man's check, and its hover rate while engaged
+DEADMAN_PERIOD = 0.05  # s: the dead-man's look, and its hover rate while engaged
 HEARTBEAT_PERIOD = 1.0  # s
 STATE_HZ = 5.0  # EXTENDED_SYS_STATE
 STATUS_HZ = 1.0  # SYS_STATUS: battery, RC receiver
@@ -66,12 +69,35 @@ MAX_FEEDFORWARD = 5.0  # m/s^2: the largest horizontal acceleration feed-forward
 HEARTBEAT_MAVLINK_VERSION = 3  # HEARTBEAT.mavlink_version: 3 for MAVLink 1.0 and later, by the standard
 
 
-class MavlinkLink:
+class Every:
+    """At most once a period per key: the one rule for everything the run task repeats until it is
+    answered or for good. Times on the link's clock."""
+
+    def __init__(self):
+        self._last: dict[tuple, float] = {}
+
+    def due(self, key: tuple, now: float, period: float) -> bool:
+        """Whether `key` is due at `now`; if so, it counts as done now."""
+        if now - self._last.get(key, -math.inf) < period:
+            return False
+        self._last[key] = now
+        return True
+
+    def forget(self, kind: str) -> None:
+        """Make every key of `kind` (its first element) due again."""
+        self._last = {key: t for key, t in self._last.items() if key[0] != kind}
+
+
+class MavlinkLink(LinkBase):
+    NAME = "mavlink"
+    COUNTERS = ("suppressed", "hover_suppressed", "nonfinite", "reordered", "implausible", "bounded")
+    WATCH_PERIOD = DEADMAN_PERIOD
+    UNSUPPORTED = {"emergency": "MAVLink has no emergency stop here: use the RC kill switch on the pilot's transmitter"}
+
     def __init__(self, config, clock):
         """`config` as follower.config.MavlinkLink (duck-typed); `clock.now()` in seconds.
         A malformed address or signing key file raises ValueError here."""
-        self.config = config
-        self.clock = clock
+        super().__init__(config, clock)
         self.address = parse_address(config.address)
         key = read_key_file(config.signing_key) if config.signing_key is not None else None
         self._codec = Codec(config.system_id, vehicle=(config.vehicle_system_id, config.vehicle_component_id),
@@ -82,7 +108,6 @@ class MavlinkLink:
             config.odometry_max_speed_mps, config.odometry_max_accel_mps2, config.odometry_max_jump_m))
         self._implausible: str | None = None  # why the last implausible odometry was refused
         self._plausible_time = -math.inf  # measurement time of the newest plausible LOCAL_POSITION_NED
-        self._lock = threading.RLock()
         self._vehicle = VehicleState()
         self._autopilot: Autopilot | None = None
         self._unfit: str | None = "no HEARTBEAT from the vehicle yet"  # why this vehicle may not be flown
@@ -94,35 +119,23 @@ class MavlinkLink:
         self._time = VehicleTime()
         self._sequence: Sequence | None = None
         self._land_done = False  # a land we asked for completed; not repeated until we fly it again
-        self._last_setpoint = -math.inf
-        self._next_heartbeat = -math.inf
+        self._every = Every()
         self._streams = {
             mavlink.MAVLINK_MSG_ID_ATTITUDE: config.telemetry_hz,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: config.telemetry_hz,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: STATE_HZ,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: STATUS_HZ,
         }
-        self._next_timesync = -math.inf
-        self._param_requested: dict[str, float] = {}
         self._firmware: str | None = None  # from AUTOPILOT_VERSION, asked for once connected
-        self._version_requested = -math.inf
         self._seen: dict[int, float] = {}
-        self._requested: dict[int, float] = {}
         self._last_ack: dict | None = None
-        counters = ("suppressed", "hover_suppressed", "nonfinite", "reordered", "implausible", "bounded",
-                    "deadman_hovers", "deadman_engaged")
-        self._counts = dict.fromkeys(counters, 0)
-        self._deadman_on = False
-        self._closing = threading.Event()
-        self._deadman_thread: threading.Thread | None = None
 
     # -- the Link contract ---------------------------------------------------------------------
 
     async def run(self) -> None:
         if self._closing.is_set():
             return
-        self._deadman_thread = threading.Thread(target=self._deadman, name="mavlink-deadman", daemon=True)
-        self._deadman_thread.start()
+        self._start_watching()
         transport = asyncio.ensure_future(self._transport.run())
         try:
             while not self._closing.is_set():
@@ -160,35 +173,34 @@ class MavlinkLink:
                     "vehicle_system": self._codec.vehicle[0] if self._codec.vehicle else None,
                     "last_ack": self._last_ack,
                     "action": {"state": sequence.state, "message": sequence.message} if sequence else None,
-                    "deadman": self._deadman_on,
+                    "deadman": self.deadman.engaged,
                     "streams": {mavlink.mavlink_map[i].msgname: i in self._seen for i in self._streams},
                     "vehicle_time": self._time.health(),
                     "firmware": self._firmware,
                     "failsafe_params": {name: v.params.get(name) for name in self._autopilot.PARAMS}
                     if self._autopilot else None,
                     "last_implausible": self._implausible,
-                    **self._counts,
+                    **self.counts.as_dict(),
                     "codec": self._codec.counters(),
                     "transport": self._transport.counters(),
                 },
             )
 
-    def send(self, command, now: float) -> dict | None:
+    def _send(self, control: Control | None, now: float) -> dict | None:
         """The setpoint that went out (its MAVLink fields), or None when none did."""
         with self._lock:
             if self._refusal(now) is not None:
-                self._counts["suppressed"] += 1
+                self.counts.add("suppressed")
                 return None
-            u = np.asarray(command, dtype=np.float64).reshape(4)
-            if not np.all(np.isfinite(u)):
-                self._counts["nonfinite"] += 1
-                u = np.zeros(4)
-            return self._send_setpoint(self._autopilot.setpoint(u, self._vehicle, now), now)
+            if control is None:  # not a valid command: the zero command, counted
+                self.counts.add("nonfinite")
+                control = HOVER
+            return self._send_setpoint(self._autopilot.setpoint(control, self._vehicle, now), now)
 
     def hover(self, now: float) -> dict | None:
         with self._lock:
             if not self._ours_and_armed() or (self._sequence and self._sequence.streaming):
-                self._counts["hover_suppressed"] += 1
+                self.counts.add("hover_suppressed")
                 return None
             return self._send_setpoint(self._autopilot.hover(self._vehicle, now), now)
 
@@ -204,11 +216,7 @@ class MavlinkLink:
             self._sequence = self._autopilot.land(self._vehicle, now)
             log.info("land: %s", self._sequence.message)
 
-    def vehicle(self, action: str, now: float) -> tuple[bool, str]:
-        if action not in VEHICLE_ACTIONS:
-            return False, f"unknown action {action!r}: one of {', '.join(VEHICLE_ACTIONS)}"
-        if action == "emergency":
-            return False, "MAVLink has no emergency stop here: use the RC kill switch on the pilot's transmitter"
+    def _act(self, action: str, now: float) -> tuple[bool, str]:
         with self._lock:
             if self._connection(now) is not Connection.CONNECTED:
                 return False, f"{action} refused: the vehicle is not connected"
@@ -238,11 +246,7 @@ class MavlinkLink:
             self._sequence = started
             return True, f"{action} started: " + ", then ".join(step.name for step in started.steps)
 
-    def close(self) -> None:
-        self._closing.set()
-        thread = self._deadman_thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=1.0)
+    def _on_close(self) -> None:
         self._transport.close()
 
     # -- state ---------------------------------------------------------------------------------
@@ -298,7 +302,7 @@ class MavlinkLink:
     def _on_connect(self) -> None:
         with self._lock:
             self._seen.clear()
-            self._requested.clear()
+            self._every.forget("stream")
 
     def _on_bytes(self, data: bytes, datagram: bool) -> bool:
         """Whether `data` held a valid message from the vehicle's autopilot."""
@@ -375,28 +379,28 @@ class MavlinkLink:
             self._vehicle.yaw = float(m.yaw)
             self._time.to_clock(m.time_boot_ms, now)
         else:
-            self._counts["nonfinite"] += 1
+            self.counts.add("nonfinite")
 
     def _on_local_position(self, m, now: float) -> None:
         position = np.array([m.x, m.y, m.z], dtype=np.float64)
         velocity = np.array([m.vx, m.vy, m.vz], dtype=np.float64)
         if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
-            self._counts["nonfinite"] += 1
+            self.counts.add("nonfinite")
             return
         v = self._vehicle
         measured = self._time.to_clock(m.time_boot_ms, now)
         if measured < self._plausible_time:
-            self._counts["reordered"] += 1  # an older estimate overtaken by a newer one: keep the newer
+            self.counts.add("reordered")  # an older estimate overtaken by a newer one: keep the newer
             return
         implausible = self._odometry_check.check(measured, frames.ned_to_enu(position), frames.ned_to_enu(velocity))
         if implausible is None:
             v.position, v.velocity = position, velocity
             self._plausible_time = measured  # (an implausible sample's time, maybe forged, orders nothing)
         else:  # published for the supervisor's fault; our setpoints keep the last plausible estimate
-            self._counts["implausible"] += 1
+            count = self.counts.add("implausible")
             self._implausible = implausible
-            if self._counts["implausible"] == 1 or self._counts["implausible"] % 1000 == 0:
-                log.warning("implausible odometry (%d so far): %s", self._counts["implausible"], implausible)
+            if count == 1 or count % 1000 == 0:
+                log.warning("implausible odometry (%d so far): %s", count, implausible)
         if v.yaw is not None:
             odometry = frames.odometry_from_ned(position, velocity, v.yaw)
             self._latest = OdometrySample(odometry, time=measured, received=now, landed=v.landed,
@@ -441,10 +445,10 @@ class MavlinkLink:
     def _send_setpoint(self, message, now: float) -> dict | None:
         message = self._bounded(message)
         if message is None:  # the autopilot cannot build one yet (e.g. no attitude known)
-            self._counts["suppressed"] += 1
+            self.counts.add("suppressed")
             return None
         self._write(message)
-        self._last_setpoint = now
+        self.deadman.commanded(now)
         return sent_fields(message)
 
     def _bounded(self, message):
@@ -456,16 +460,16 @@ class MavlinkLink:
             v = np.array([message.vx, message.vy, message.vz], dtype=np.float64)
             a = np.array([message.afx, message.afy], dtype=np.float64)
             if not (np.all(np.isfinite(v)) and np.all(np.isfinite(a)) and math.isfinite(message.yaw_rate)):
-                self._counts["bounded"] += 1
+                self.counts.add("bounded")
                 message.vx = message.vy = message.vz = message.yaw_rate = message.afx = message.afy = 0.0  # hover
                 return message
             accel = math.hypot(a[0], a[1])
             if accel > MAX_FEEDFORWARD:  # the fence bounds the command far below this: only a bug gets here
-                self._counts["bounded"] += 1
+                self.counts.add("bounded")
                 message.afx, message.afy = (float(c * MAX_FEEDFORWARD / accel) for c in a)
             speed = math.hypot(v[0], v[1])
             if speed > limit or abs(v[2]) > limit:
-                self._counts["bounded"] += 1
+                self.counts.add("bounded")
                 scale = min(1.0, limit / speed) if speed > 0.0 else 1.0
                 message.vx, message.vy = float(v[0] * scale), float(v[1] * scale)
                 message.vz = float(np.clip(v[2], -limit, limit))
@@ -473,53 +477,48 @@ class MavlinkLink:
         if message.get_type() == "SET_ATTITUDE_TARGET":
             values = [*message.q, message.thrust]
             if not all(math.isfinite(x) for x in values) or not 0.0 <= message.thrust <= 1.0:
-                self._counts["bounded"] += 1
+                self.counts.add("bounded")
                 return None  # built bounded (max_tilt_deg, thrust in [0, 1]): anything else is a bug
         return message
 
     def _periodic(self, now: float) -> None:
+        """What the run task sends on its own, each message at most once its period (`Every`)."""
         with self._lock:
-            if now >= self._next_heartbeat:
-                self._next_heartbeat = now + HEARTBEAT_PERIOD
-                self._write(mavlink.MAVLink_heartbeat_message(
-                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE,
-                    HEARTBEAT_MAVLINK_VERSION,
-                ))  # fmt: skip
-            if self._heartbeat is not None:
-                self._request_streams(now)
-                self._request_params(now)
-                if self._firmware is None and now - self._version_requested >= REQUEST_RETRY:
-                    self._version_requested = now
-                    self._write(command_long(self._vehicle, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                                             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
-                if now >= self._next_timesync:
-                    self._next_timesync = now + TIMESYNC_PERIOD
-                    self._write(mavlink.MAVLink_timesync_message(0, self._time.round_trips.request(now)))
+            for message in self._due_messages(now):
+                self._write(message)
             if self._sequence and self._sequence.running:
                 self._step_sequence(now)
             self._transport.flush()
 
-    def _request_streams(self, now: float) -> None:
-        """Ask for each stream that has not come at its rate while other messages did (measured against
-        the latest message, so that a stalled loop or a silent link does not count as a stream gone
-        missing). The rate matters: PX4 streams LOCAL_POSITION_NED unasked, but slowly."""
+    def _due_messages(self, now: float) -> list:
+        """Our HEARTBEAT; once the vehicle is heard: a request for each stream that has not come at its
+        rate while other messages did (measured against the latest message, so that a stalled loop or a
+        silent link does not count as a stream gone missing; the rate matters: PX4 streams
+        LOCAL_POSITION_NED unasked, but slowly), for each parameter the autopilot class needs until it
+        has answered, and for the firmware version; and a TIMESYNC round trip."""
+        due, v = self._every.due, self._vehicle
+        messages = []
+        if due(("heartbeat",), now, HEARTBEAT_PERIOD):
+            messages.append(mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE,
+                HEARTBEAT_MAVLINK_VERSION,
+            ))  # fmt: skip
+        if self._heartbeat is None:
+            return messages
         for message_id, hz in self._streams.items():
             seen = self._seen.get(message_id)
-            if seen is not None and self._last_receive - seen <= 3.0 / hz:
-                continue
-            if now - self._requested.get(message_id, -math.inf) < REQUEST_RETRY:
-                continue
-            self._requested[message_id] = now
-            self._write(command_long(self._vehicle, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, message_id, 1e6 / hz))
-
-    def _request_params(self, now: float) -> None:
-        """Read the parameters the autopilot class needs, each once it has answered."""
-        if self._autopilot is None:
-            return
-        for name in self._autopilot.unread_params(self._vehicle):
-            if now - self._param_requested.get(name, -math.inf) >= REQUEST_RETRY:
-                self._param_requested[name] = now
-                self._write(mavlink.MAVLink_param_request_read_message(*self._vehicle.target, name.encode(), -1))
+            missing = seen is None or self._last_receive - seen > 3.0 / hz
+            if missing and due(("stream", message_id), now, REQUEST_RETRY):
+                messages.append(command_long(v, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, message_id, 1e6 / hz))
+        for name in self._autopilot.unread_params(v) if self._autopilot is not None else ():
+            if due(("param", name), now, REQUEST_RETRY):
+                messages.append(mavlink.MAVLink_param_request_read_message(*v.target, name.encode(), -1))
+        if self._firmware is None and due(("version",), now, REQUEST_RETRY):
+            version = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            messages.append(command_long(v, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, version))
+        if due(("timesync",), now, TIMESYNC_PERIOD):
+            messages.append(mavlink.MAVLink_timesync_message(0, self._time.round_trips.request(now)))
+        return messages
 
     def _step_sequence(self, now: float) -> None:
         sequence = self._sequence
@@ -534,25 +533,18 @@ class MavlinkLink:
         if sequence.action == "land" and sequence.state == "done":
             self._land_done = True
 
-    def _deadman(self) -> None:
-        deadman = self.config.deadman_ms / 1000.0
-        while not self._closing.wait(DEADMAN_PERIOD):
-            now = self.clock.now()
-            with self._lock:
-                quiet = now - self._last_setpoint >= deadman
-                streaming = self._sequence is not None and self._sequence.streaming
-                engaged = quiet and not streaming and self._ours_and_armed()
-                if engaged:
-                    message = self._bounded(self._autopilot.hover(self._vehicle, now))
-                    if message is not None:
-                        self._write(message)
-                        self._counts["deadman_hovers"] += 1
-                    if not self._deadman_on:
-                        self._counts["deadman_engaged"] += 1
-                        quiet_ms = 1000.0 * (now - self._last_setpoint)
-                        log.warning("dead-man: hovering (%s)", f"no setpoint for {quiet_ms:.0f} ms"
-                                    if math.isfinite(quiet_ms) else "no setpoint yet in our mode")
-                self._deadman_on = engaged
+    # -- the dead-man (follower.links.base runs it) ----------------------------------------------
+
+    def _deadman_may_hover(self, now: float) -> bool:
+        """In our mode and armed, unless an operator action streams its own setpoints."""
+        streaming = self._sequence is not None and self._sequence.streaming
+        return not streaming and self._ours_and_armed()
+
+    def _deadman_hover(self, now: float) -> bool:
+        message = self._bounded(self._autopilot.hover(self._vehicle, now))
+        if message is not None:
+            self._write(message)
+        return message is not None
 
 
 def sent_fields(message) -> dict:
