@@ -154,9 +154,7 @@ def test_the_checker_places_top_level_modules_in_their_own_row():
 MAX_FUNCTION_LINES = 100
 MAX_CLASS_METHODS = 40
 # Known offenders in files another branch is changing now, each named so that it can be cleared.
-KNOWN_LARGE = {
-    "follower/sim/vehicles/mavlink.py: class MavlinkVehicle",
-}
+KNOWN_LARGE: set[str] = set()
 
 
 def large_units(path: Path, source: str | None = None) -> list[str]:

@@ -28,7 +28,8 @@ os.environ["MAVLINK_DIALECT"] = "ardupilotmega"
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from follower.sim.vehicles.ardupilot import SimArduCopter  # noqa: E402
-from follower.sim.vehicles.mavlink import parse_address, quaternion_from_euler  # noqa: E402
+from follower.sim.vehicles.mavlink import parse_address  # noqa: E402
+from follower.sim.vehicles.wire import quaternion_from_euler  # noqa: E402
 from follower.sim.vehicles.px4 import SimPX4  # noqa: E402
 from follower.sim.vehicles.world import TruthClient, VehicleWorld  # noqa: E402
 from tests.sockets import free_port

@@ -19,16 +19,9 @@ import math
 import numpy as np
 from pymavlink.mavutil import mode_mapping_acm
 
-from follower.sim.vehicles.mavlink import (
-    AIRFRAME,
-    POSITION_P,
-    MavlinkVehicle,
-    euler_from_quaternion,
-    finite,
-    limit_lean,
-    mavlink,
-    ned_yaw,
-)
+from follower.sim.vehicles.guidance import POSITION_P, limit_lean
+from follower.sim.vehicles.mavlink import AIRFRAME, MavlinkVehicle
+from follower.sim.vehicles.wire import euler_from_quaternion, finite, mavlink, ned_yaw
 
 MODES = {name: number for number, name in mode_mapping_acm.items()}
 SIMULATED = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "POSHOLD", "BRAKE", "GUIDED_NOGPS")

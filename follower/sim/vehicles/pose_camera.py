@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from follower.sim.vehicles.mavlink import bound_socket, finite, mavlink, ned_to_world, ned_yaw, parse_address
+from follower.sim.vehicles.mavlink import bound_socket, parse_address
+from follower.sim.vehicles.wire import finite, mavlink, ned_to_world, ned_yaw
 from follower.core.types import wrap_angle
 from follower.sim.vehicles.world import START, VehicleWorld
 

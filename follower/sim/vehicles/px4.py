@@ -29,20 +29,11 @@ import math
 import numpy as np
 from pymavlink.mavutil import interpret_px4_mode, px4_map
 
-from follower.sim.vehicles.mavlink import (
-    AIRFRAME,
-    ORIGIN,
-    POSITION_P,
-    MavlinkVehicle,
-    VelocityLoop,
-    euler_from_quaternion,
-    finite,
-    limit_lean,
-    mavlink,
-    ned_yaw,
-    param_int_bytewise,
-    param_int_from_bytewise,
-)
+from follower.sim.vehicles.guidance import POSITION_P, VelocityLoop, limit_lean
+from follower.sim.vehicles.mavlink import AIRFRAME, MavlinkVehicle
+from follower.sim.vehicles.parameters import param_int_bytewise, param_int_from_bytewise
+from follower.sim.vehicles.telemetry import ORIGIN
+from follower.sim.vehicles.wire import euler_from_quaternion, finite, mavlink, ned_yaw
 
 NEEDS_POSITION = ("POSCTL", "LOITER", "TAKEOFF", "OFFBOARD")
 SIMULATED = ("MANUAL", "STABILIZED", "ALTCTL", "POSCTL", "LOITER", "TAKEOFF", "LAND", "OFFBOARD")
