@@ -1225,3 +1225,14 @@ def test_an_implausible_sample_from_the_future_does_not_hold_back_the_genuine_on
         assert link.latest().implausible is None and link.health(clock.t).detail["reordered"] == 0
     finally:
         link.close()
+
+
+def test_the_run_tasks_repeats_share_one_rule_at_most_once_a_period_per_key():
+    from follower.links.mavlink.link import Every
+
+    every = Every()
+    assert every.due(("stream", 30), 0.0, 1.0) and not every.due(("stream", 30), 0.99, 1.0)
+    assert every.due(("stream", 32), 0.99, 1.0)  # each key on its own
+    assert every.due(("stream", 30), 1.0, 1.0) and every.due(("heartbeat",), 1.0, 1.0)
+    every.forget("stream")  # a new connection: ask for every stream again at once
+    assert every.due(("stream", 30), 1.01, 1.0) and not every.due(("heartbeat",), 1.01, 1.0)
