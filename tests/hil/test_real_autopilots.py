@@ -110,8 +110,9 @@ def test_px4_lands_from_the_console_and_takes_off_again(hil):
     assert not reply["ok"] and "take off first" in reply["message"]
     reply = daemon.vehicle("takeoff")
     assert reply["ok"] and "switch to LOITER" in reply["message"], reply
-    link = wait_for(lambda: (s := daemon.status()["link"])["action"] and s["action"]["state"] != "running" and s,
-                    30, "the take-off to end")
+    # Status is as of the last tick: until one has run, its action can still be the landing, long done.
+    link = wait_for(lambda: (s := daemon.status()["link"])["action"] and s["action"]["message"].startswith("takeoff")
+                    and s["action"]["state"] != "running" and s, 30, "the take-off to end")
     assert link["action"]["state"] == "done", link["action"]
     assert vehicle.state()["position"][2] > 1.0
     wait_for(lambda: daemon.vehicle("guided")["ok"], 15, "guided again")
