@@ -285,7 +285,7 @@ class ForgedOdometryLink:
 
     def send(self, command, now: float) -> dict:
         self.inner.send(command, now)
-        self.outgoing.append({"type": "sim", "command": [float(v) for v in command]})
+        self.outgoing.append({"type": "sim", "command": [float(v) for v in np.asarray(command)]})
         return self.outgoing[-1]
 
     def hover(self, now: float) -> dict:

@@ -38,6 +38,7 @@ from pydantic import ValidationError
 from follower.config import Config, ControllerParams, describe_error
 from follower.core.io import VEHICLE_ACTIONS, FrameSource, Link, LinkHealth
 from follower.core.supervisor import Command, Decision, Request, Supervisor
+from follower.core.types import HOVER, Control
 from follower.daemon.clock import Bell, VirtualClock
 from follower.daemon.collector import CollectorTimer
 from follower.daemon.outlet import Outlet
@@ -458,7 +459,11 @@ class Daemon:
             return None, None
         if order.hover:
             return order.values.tolist(), self.link.hover(now)
-        return order.values.tolist(), self.link.send(order.values, now)
+        try:
+            control = Control.from_array(order.values)  # the typed command every link takes
+        except ValueError:  # the fence lets nothing non-finite through; should it ever, hover
+            return HOVER.as_array().tolist(), self.link.hover(now)
+        return order.values.tolist(), self.link.send(control, now)
 
     def _account(self, record: TickRecord, decision: Decision, frame) -> None:
         self.stats.ticks += 1
