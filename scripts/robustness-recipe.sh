@@ -20,18 +20,17 @@ step "robustness sets"; $F experiments robustness make --dir data
     --init policies/a1 --lr 1e-4 --threads 2 --epochs-max 2 --no-progress; }
 [ -e runs/robust/m2/model.pt ] || { step "train m2"; $F train --model m2 --data data/broad-100.h5 --out runs/robust/m2 \
     --val-mode sessions --val-sessions 8 --augment photometric --init policies/a2 --lr 1e-4 --threads 2 --epochs-max 2 --no-progress; }
-# M1 again, from where the first two epochs left it, on 400 broad users: the first pass had made its range
-# worse at 1-2 m (range R² 0.02 on the standard set) while learning the far heads.
+# M1 again, from where the first two epochs left it, on 200,000 frames of 400 broad users: the first pass had
+# made its range worse at 1-2 m (range R² 0.02 on the standard set) while learning the far heads.
 [ -e runs/robust/m1b/model.pt ] || { step "train m1, stage 2"; $F train --model m1 --data data/broad-100.h5 data/broad-300.h5 \
     --out runs/robust/m1b --val-mode sessions --val-sessions 8 --augment photometric --pose-head polar --control-loss 1.0 \
-    --control-error r2 --init runs/robust/m1 --lr 1e-4 --threads 2 --epochs-max 1 --no-progress; }
+    --control-error r2 --init runs/robust/m1 --lr 1e-4 --size 200000 --threads 2 --epochs-max 1 --no-progress; }
 [ -e runs/robust/a1-noview ] || { step "export a1 (no view head)"; $F export runs/robust/m1b --out runs/robust/a1-noview --mirror-average --no-metrics; }
 [ -e runs/robust/a1 ] || { step "view head"; $F view-head runs/robust/a1-noview --data data/broad-view-120.h5 --val-users 30 --features bands --out runs/robust/a1 --name a1; }
 [ -e runs/robust/a2 ] || { step "export a2"; $F export runs/robust/m2 --out runs/robust/a2 --mirror-average --name a2 --test-data data/test-users.h5; }
 [ -e runs/robust/m3/model.pt ] || { step "train m3"; $F train --model m3 --data data/broad-40b.h5 --out runs/robust/m3 \
     --val-mode sessions --val-sessions 6 --pose-from runs/robust/a1 --threads 2 --no-progress; }
 [ -e runs/robust/a3 ] || { step "export a3"; $F export --approach A3 --m1 runs/robust/a1 --m3 runs/robust/m3 --out runs/robust/a3 --name a3 --test-data data/test-users.h5; }
-step "robustness of the shipped and the new policies"
-$F experiments robustness evaluate --dir data --baseline-data data/broad-100.h5 --policies policies/a1 policies/a2 policies/a3 --out runs/robust/r2-shipped
+step "robustness of the new policies"
 $F experiments robustness evaluate --dir data --baseline-data data/broad-100.h5 --policies runs/robust/a1 runs/robust/a2 runs/robust/a3 --out runs/robust/r2-new
 step done
