@@ -158,7 +158,7 @@ def export_onnx(model: torch.nn.Module, kind: str, path: str | Path) -> Path:
 def flush_subnormals(path: str | Path) -> int:
     """Set the float32 weights too small for a normal float (|w| < 1.2e-38) to zero, in place; returns
     how many. Weight decay leaves a fifth of the convolution kernels' values subnormal, and every
-    product with one costs the CPU a slow microcode path: M2 ran 1.8x slower for it (bench/subnormals.py).
+    product with one costs the CPU a slow microcode path (how much: `follower bench subnormals`, BENCHMARKS.md).
     The outputs do not change (their contribution is below float32's resolution)."""
     import onnx
     from onnx import numpy_helper
