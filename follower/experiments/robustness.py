@@ -19,12 +19,12 @@ file), which says how much of an R² the image has to earn.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from follower.core.jsonable import to_json
 from follower.core.types import CONTROL_FIELDS
 from follower.dataset import ROBUSTNESS_SEEDS, TEST_SEED, Dataset, held_out
 from follower.files import write_text_atomic
@@ -210,7 +210,7 @@ def plot(results: dict, path: Path) -> None:
 def write(results: dict, out: str | Path) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "robustness.json", json.dumps(results, indent=1) + "\n")
+    write_text_atomic(out / "robustness.json", to_json(results, indent=1) + "\n")
     write_text_atomic(out / "robustness.md", table(results))
     plot(results, out / "robustness.png")
 
