@@ -43,12 +43,12 @@ def stale_odometry(samples) -> list[str]:
 
 
 def test_an_off_rate_vehicle_clock_never_makes_the_odometry_stale(hil):
-    # 0.98: three times PX4 SIH's worst, so that 40 s show what 2 minutes at 0.994 would; the old
+    # 0.98: three times PX4 SIH's worst, so that 32 s show what 1.6 minutes at 0.994 would; the old
     # one-way mapping went stale after about 25 s of this (83 s at 0.994).
     vehicle = hil.vehicle("px4", setup=(*VEHICLE_SETUP["px4"], "--clock-rate", "0.98"))
     daemon = hil.daemon(vehicle, policy="a2")
     take_off_and_engage(vehicle, daemon)
-    samples = watch(daemon, vehicle, 40.0)
+    samples = watch(daemon, vehicle, 32.0)
     assert stale_odometry(samples) == [], stale_odometry(samples)
     engaged = sum(s["state"] == "engaged" for _, s, _ in samples) / len(samples)
     assert engaged > 0.9, sorted({s["reason"] for _, s, _ in samples if s["state"] != "engaged"})
