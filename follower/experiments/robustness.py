@@ -199,7 +199,10 @@ def plot(results: dict, path: Path) -> None:
         ax.axhline(PAPER_R2[v], color="k", ls="--", lw=1, label="paper")
         ax.set_xticks(x + width * len(approaches) / 2, sets, rotation=30)
         ax.set_title(v)
-        ax.set_ylim(-0.5, 1.0)
+    values = ([x["r2"][v] for r in results["sets"].values() for x in r["approaches"].values() for v in CONTROL_FIELDS]
+              + [r["odometry_linear"][v] for r in results["sets"].values() for v in CONTROL_FIELDS])
+    lowest = min((v for v in values if v is not None and np.isfinite(v)), default=0.0)
+    axes[0].set_ylim(min(-0.5, lowest - 0.1), 1.0)  # shared: every bar whole, however far below zero
     axes[0].set_ylabel("R²")
     axes[-1].legend(fontsize=8)
     fig.tight_layout()
