@@ -65,11 +65,6 @@ class DatasetError(Exception):
     """A dataset file that cannot be used; the message names the file."""
 
 
-def is_standard_test_set(attrs: dict) -> bool:
-    """Whether a file's attributes say it is the standard unseen-user test set (TEST_SEED)."""
-    return attrs.get("generator") == SIM_GENERATOR and int(attrs.get("seed", -1)) == TEST_SEED
-
-
 def held_out(attrs: dict) -> str | None:
     """What a file kept for testing is (the standard test set or a robustness set), or None: no model
     may train on such a file."""

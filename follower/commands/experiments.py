@@ -115,8 +115,9 @@ def register(sub) -> None:
     rp.set_defaults(handler=_report)
 
 
-
 def _add_robustness(esub) -> None:
+    from follower.dataset import ROBUSTNESS_SEEDS
+
     rb = esub.add_parser("robustness", help="R² on far users, crowds, dark rooms and look-away, beside the standard test set")
     rsub = rb.add_subparsers(dest="action", metavar="ACTION", required=True)
     mk = rsub.add_parser("make", help="acquire the robustness sets a folder does not hold yet")
@@ -129,12 +130,13 @@ def _add_robustness(esub) -> None:
     ev.add_argument("--policies", nargs="+", required=True, type=InputDir(), help="policy folders, one per approach")
     ev.add_argument("--baseline-data", required=True, type=InputFile(),
                     help="training file the odometry-only linear fit is fitted on")
-    ev.add_argument("--sets", nargs="+", choices=["standard", "far", "crowd", "dark", "look-away"],
+    ev.add_argument("--sets", nargs="+", choices=["standard", *ROBUSTNESS_SEEDS],
                     help="which sets (default: all)")
     ev.add_argument("--out", type=OutputDir(*ROBUSTNESS_OUTPUTS, COMMAND_FILE), required=True,
                     help="folder for robustness.md/.json/.png")
     add_force(ev, "outputs in --out")
     ev.set_defaults(handler=_robustness_evaluate)
+
 
 def _r2(args) -> int:
     from follower.learn.evaluation import evaluate, table, write
@@ -199,11 +201,8 @@ def _closed_loop(args) -> int:
 
     try:
         standoff = tuple(args.standoff) if args.standoff else None
-        if standoff is not None and not standoff[0] < standoff[1]:
-            print(f"error: --standoff MIN MAX needs MIN < MAX, got {standoff[0]:g} {standoff[1]:g}", file=sys.stderr)
-            return 2
         results = run(args.policies, args.seeds, args.seconds, args.out, progress=sys.stderr.isatty(), standoff=standoff)
-    except (PolicyError, ModelError) as exc:
+    except (PolicyError, ModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     _record_command(args, args.out)

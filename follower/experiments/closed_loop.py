@@ -105,6 +105,8 @@ def run(policy_dirs: list[str | Path], seeds: list[int], seconds: float, out: Pa
     from follower.progress import Heartbeat
     from follower.sim.render import Renderer
 
+    if standoff is not None and not standoff[0] < standoff[1]:
+        raise ValueError(f"--standoff MIN MAX needs MIN < MAX, got {standoff[0]:g} {standoff[1]:g}")
     out.mkdir(parents=True, exist_ok=True)
     renderer = Renderer()
     named = [(REFERENCE, None)] + [(Path(p).name, p) for p in policy_dirs]

@@ -29,7 +29,7 @@ from follower.core.types import CONTROL_FIELDS
 from follower.dataset import ROBUSTNESS_SEEDS, TEST_SEED, Dataset, held_out
 from follower.files import write_text_atomic
 from follower.learn import metrics as M
-from follower.learn.evaluation import PAPER_R2, Evaluation, evaluate
+from follower.learn.evaluation import PAPER_R2, Evaluation, evaluate, over_sessions
 from follower.sim.acquire import AcquireConfig
 from follower.sim.world import Conditions
 
@@ -124,8 +124,8 @@ def _summary(ev: Evaluation) -> dict:
     for a, per in ev.per_session.items():
         out[a] = {
             "r2": ev.r2[a],
-            "median": {v: float(np.median([r[v] for r in per.values()])) for v in CONTROL_FIELDS},
-            "worst": {v: float(np.min([r[v] for r in per.values()])) for v in CONTROL_FIELDS},
+            "median": over_sessions(per, np.median),
+            "worst": over_sessions(per, np.min),
             "pose_r2": ev.pose_r2.get(a, {}),
         }
     return out

@@ -177,6 +177,12 @@ def table(ev: Evaluation) -> str:
     return "\n".join(lines) + "\n"
 
 
+def over_sessions(by_session: dict[str, dict[str, float]], how) -> dict[str, float]:
+    """`how` (np.median, np.min, ...) of each variable's per-session figure: the spread over users."""
+    fields = next(iter(by_session.values()), {})
+    return {f: float(how([r[f] for r in by_session.values()])) for f in fields}
+
+
 def spread(by_session: dict[str, dict[str, float]], var: str) -> str:
     """'median [min, max]' of one variable's R² over sessions."""
     v = np.array([r[var] for r in by_session.values()], dtype=float)

@@ -220,7 +220,7 @@ def _sample_frames(ds: Dataset, n: int) -> dict[str, torch.Tensor]:
 def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None, split_name: str = "test") -> Metrics:
     """Test metrics of the policy in `folder`, loaded and run as the daemon runs it (follower
     experiments r2 does the same evaluation), with the spread over the sessions (users)."""
-    from follower.learn.evaluation import evaluate
+    from follower.learn.evaluation import evaluate, over_sessions
 
     ev = evaluate(data, [folder], split_name=split_name, max_frames=eval_max, progress=False)
 
@@ -228,8 +228,7 @@ def _metrics(folder: Path, data: Path, approach: str, eval_max: int | None, spli
         return {k: round(v, 4) for k, v in values.items()}
 
     def over_users(by_session: dict, how) -> dict:
-        fields = next(iter(by_session.values()), {})
-        return {f: round(float(how([r[f] for r in by_session.values()])), 4) for f in fields}
+        return rounded(over_sessions(by_session, how))
 
     per_user = ev.per_session.get(approach, {})
     pose_per_user = ev.pose_per_session.get(approach, {})
@@ -464,8 +463,8 @@ def model_card(m: Manifest) -> str:
         lines += ["## Range guard", "",
                   f"M1 was trained on heads {g.min_m:g}-{g.max_m:g} m away ({g.source}). The approach acts on M1's "
                   "range only within that interval: an estimate beyond it is brought back to the nearest trained "
-                  "distance, bearing kept (follower.core.guard), so it never backs away from a user on a distance "
-                  "M1 has not learnt. The metrics below include it.", ""]
+                  "distance, bearing kept (follower.core.guard), so a head read farther than any trained on is "
+                  "approached from the farthest trained distance, never extrapolated. The metrics below include it.", ""]
     for section in (_card_view, _card_metrics, _card_quantization_and_provenance, _card_training):
         lines += section(m)
     return "\n".join(lines)
